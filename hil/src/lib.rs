@@ -1,0 +1,1 @@
+//! avp hardware-in-the-loop bench library.

@@ -1,0 +1,2 @@
+//! `avp-hil`: the test bench binary.
+fn main() {}

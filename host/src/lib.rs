@@ -1,0 +1,1 @@
+//! avp host controller library: what the `avp` binary is made of.

@@ -1,0 +1,2 @@
+//! `avp`: the host controller binary.
+fn main() {}
