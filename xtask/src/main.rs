@@ -3,7 +3,9 @@
 //! Deliberately std-only: it must build on a fresh machine before libtorch, QEMU or the
 //! embedded target exist, because installing them is its first job.
 
+mod fuzz;
 mod setup;
+mod uf2;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, ExitCode};
@@ -14,6 +16,9 @@ commands:
   setup    install what is missing (embedded target, Debian packages, libtorch cache); fast when nothing is
   demo     set up, build, and run the main job on the emulated robot
   test     set up, then run every test (workspace tests, embedded build, fuzz smoke run, lints)
+  firmware build the edge firmware for both boards (QEMU mps2-an386, XIAO nRF52840 Sense)
+  flash    build the XIAO firmware as UF2 and copy it to the board's bootloader drive
+           (--probe: flash and stream defmt logs with probe-rs through a debug probe instead)
 ";
 
 fn main() -> ExitCode {
@@ -22,6 +27,8 @@ fn main() -> ExitCode {
         Some("setup") => setup::run(&root()),
         Some("demo") => setup::run(&root()).and_then(|()| demo(&root())),
         Some("test") => setup::run(&root()).and_then(|()| test(&root())),
+        Some("firmware") => firmware(&root()),
+        Some("flash") => flash(&root(), args.get(1).map(String::as_str) == Some("--probe")),
         Some("-h" | "--help") => {
             print!("{USAGE}");
             return ExitCode::SUCCESS;
@@ -93,14 +100,68 @@ fn demo(root: &Path) -> Result {
     run_in(root, avp, &["onsets", wav])
 }
 
+/// Board crates are their own workspaces with their own `.cargo/config.toml` (target,
+/// linker scripts), so cargo runs inside their folders.
+pub const BOARDS: &[&str] = &["edge/boards/qemu-mps2", "edge/boards/xiao-nrf52840"];
+
+fn board_elf(root: &Path, board: &str, bin: &str) -> PathBuf {
+    root.join(board).join("target").join(setup::MCU_TARGET).join("release").join(bin)
+}
+
+fn firmware(root: &Path) -> Result {
+    for board in BOARDS {
+        cargo(&root.join(board), &["build", "--release", "--locked"])?;
+    }
+    Ok(())
+}
+
+fn flash(root: &Path, probe: bool) -> Result {
+    let board = root.join("edge/boards/xiao-nrf52840");
+    if probe {
+        return cargo(&board, &["run", "--release", "--locked"]);
+    }
+    cargo(&board, &["build", "--release", "--locked"])?;
+    let elf = board_elf(root, "edge/boards/xiao-nrf52840", "avp-xiao-nrf52840");
+    let bytes = std::fs::read(&elf).map_err(|e| format!("cannot read {}: {e}", elf.display()))?;
+    let image = uf2::uf2(&uf2::elf_segments(&bytes)?, uf2::NRF52840_FAMILY);
+    let out = root.join("target/avp-xiao-nrf52840.uf2");
+    std::fs::create_dir_all(root.join("target")).map_err(|e| e.to_string())?;
+    std::fs::write(&out, &image).map_err(|e| format!("cannot write {}: {e}", out.display()))?;
+    eprintln!("wrote {} ({} bytes)", out.display(), image.len());
+    match bootloader_drive() {
+        Some(drive) => {
+            let dest = drive.join("avp.uf2");
+            std::fs::copy(&out, &dest).map_err(|e| format!("cannot copy to {}: {e}", dest.display()))?;
+            eprintln!("copied to {}: the board reboots into the new firmware", drive.display());
+        }
+        None => eprintln!(
+            "no UF2 drive found: double-tap the XIAO's reset button (the XIAO-SENSE drive appears), \
+             then run this again or copy the file onto the drive"
+        ),
+    }
+    Ok(())
+}
+
+/// A mounted UF2 bootloader drive of an nRF52840 board (its INFO_UF2.TXT names the chip).
+fn bootloader_drive() -> Option<PathBuf> {
+    let user = std::env::var("USER").unwrap_or_default();
+    let parents = [PathBuf::from("/media").join(&user), PathBuf::from("/run/media").join(&user), "/media".into(), "/mnt".into()];
+    parents
+        .iter()
+        .filter_map(|p| std::fs::read_dir(p).ok())
+        .flat_map(|d| d.filter_map(|e| e.ok()).map(|e| e.path()))
+        .find(|drive| {
+            std::fs::read_to_string(drive.join("INFO_UF2.TXT")).is_ok_and(|info| info.contains("nRF52840"))
+        })
+}
+
 fn test(root: &Path) -> Result {
     cargo(root, &["fmt", "--all", "--", "--check"])?;
+    // The edge crate must stay no_std: prove it builds for the MCU, then build both boards
+    // (the QEMU one is what the HIL tests run).
+    cargo(root, &["build", "--package", "avp-edge", "--target", setup::MCU_TARGET])?;
+    firmware(root)?;
     cargo(root, &["clippy", "--workspace", "--all-targets", "--", "-D", "warnings"])?;
     cargo(root, &["test", "--workspace"])?;
-    // The edge crate must stay no_std: prove it builds for the MCU.
-    cargo(
-        root,
-        &["build", "--package", "avp-edge", "--target", setup::MCU_TARGET],
-    )?;
-    Ok(())
+    fuzz::smoke(root)
 }
