@@ -14,8 +14,8 @@
 //! 5. further behind: the edge rebooted and its first frames were lost. Restart.
 //!
 //! A restart counts no loss (the frames before and after a reboot are not one sequence) and
-//! takes `seq` as the new `last`. The edge also sends a Hello at boot; a host that calls
-//! [`SeqTracker::reset`] on every Hello never mistakes a reboot for late frames.
+//! takes `seq` as the new `last`. Hosts do not reset the tracker on a Hello (they request one
+//! after every reconnect, and the frames lost meanwhile must still count).
 
 /// How far behind `last` a frame may be and still count as late or duplicate, not a restart.
 pub const REORDER_WINDOW: u32 = 16;
