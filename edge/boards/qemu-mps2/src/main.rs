@@ -1,0 +1,144 @@
+//! avp edge firmware for QEMU's `mps2-an386` (Cortex-M4F).
+//!
+//! A thin board layer over [`avp_edge::firmware::Firmware`]: UART0 carries the protocol, the
+//! microphone is PCM read through semihosting, TIMER0 is the edge clock, logs are defmt over
+//! semihosting. The main loop never blocks on the link: frames wait in the core's bounded
+//! queue and are dropped (and counted) when it is full.
+#![no_std]
+#![no_main]
+
+mod args;
+mod clock;
+mod microphone;
+mod uart;
+
+use avp_edge::firmware::{BoardInfo, Firmware, WireFrame};
+use avp_edge::HOP_US;
+use avp_protocol::edge_link::CostUnit;
+use cortex_m_rt::entry;
+use defmt_semihosting as _;
+use static_cell::StaticCell;
+
+use crate::clock::Clock;
+use crate::microphone::{Microphone, Poll};
+use crate::uart::Uart0;
+
+static FIRMWARE: StaticCell<Firmware> = StaticCell::new();
+
+/// Instructions per timer tick under `-icount shift=0` (1 ns per instruction, 25 MHz timer).
+const INSTRUCTIONS_PER_TICK: u64 = 40;
+/// A hop arriving this far from where the sample clock expects it re-anchors the timestamps.
+const REANCHOR_US: u64 = 5_000;
+
+#[entry]
+fn main() -> ! {
+    let args = args::Args::read();
+    let mut clock = Clock::start(args.drift_ppm);
+    let mut uart = Uart0::new();
+    let Some(mut mic) = Microphone::open(args.pcm_path()) else {
+        defmt::error!("cannot open the PCM stream (pass arg=pcm=PATH)");
+        exit(false);
+    };
+    let cost_unit = if args.icount { CostUnit::Instructions } else { CostUnit::Cycles };
+    let core = FIRMWARE.init(Firmware::new(BoardInfo { board: "mps2-an386", cost_unit }));
+    core.boot(clock.now_us());
+    defmt::info!("avp edge up: {} bytes of core state", core::mem::size_of::<Firmware>());
+
+    let mut stamps = HopStamps::default();
+    let mut tx = Transmitter::default();
+    loop {
+        match mic.poll() {
+            Poll::Hop(hop) => {
+                let t_first = stamps.next(clock.now_us());
+                let start = clock.ticks();
+                core.audio_hop(&hop, t_first);
+                let ticks = clock.ticks() - start;
+                core.hop_cost(hop_cost(ticks, args.icount));
+            }
+            Poll::Pending => {}
+            Poll::Ended => break,
+        }
+        while let Some(byte) = uart.try_read() {
+            core.receive(&[byte], clock.now_us());
+        }
+        core.tick(clock.now_us());
+        tx.pump(&mut uart, core);
+    }
+    // Flush what is queued, then leave: the bench reads the exit status.
+    while tx.pump(&mut uart, core) {}
+    defmt::info!("audio ended: {} frames sent", core.counters().frames_sent);
+    exit(true)
+}
+
+/// Cost of one hop in the unit the hello announces: instructions under icount, otherwise
+/// cycles of a 25 MHz MPS2 (virtual time at the timer's clock).
+fn hop_cost(ticks: u64, icount: bool) -> u32 {
+    let cost = if icount { ticks * INSTRUCTIONS_PER_TICK } else { ticks };
+    cost.min(u64::from(u32::MAX)) as u32
+}
+
+/// Timestamps of each hop's first sample on the sample clock (exactly 10 ms apart), anchored
+/// to edge time at the first hop and again whenever arrival drifts away (stall, fast mode).
+#[derive(Default)]
+struct HopStamps {
+    next: Option<u64>,
+}
+
+impl HopStamps {
+    fn next(&mut self, arrived_us: u64) -> u64 {
+        let by_arrival = arrived_us.saturating_sub(HOP_US);
+        let stamp = match self.next {
+            Some(expected) if expected.abs_diff(by_arrival) < REANCHOR_US => expected,
+            _ => by_arrival,
+        };
+        self.next = Some(stamp + HOP_US);
+        stamp
+    }
+}
+
+/// The frame being sent, byte by byte as the UART accepts them.
+#[derive(Default)]
+struct Transmitter {
+    frame: Option<(WireFrame, usize)>,
+}
+
+impl Transmitter {
+    /// Sends what the UART takes now; true while something is still pending.
+    fn pump(&mut self, uart: &mut Uart0, core: &mut Firmware) -> bool {
+        loop {
+            let (frame, sent) = match &mut self.frame {
+                Some(f) => f,
+                None => match core.pop_tx() {
+                    Some(f) => self.frame.insert((f, 0)),
+                    None => return false,
+                },
+            };
+            while let Some(&byte) = frame.get(*sent) {
+                if !uart.try_write(byte) {
+                    return true;
+                }
+                *sent += 1;
+            }
+            self.frame = None;
+        }
+    }
+}
+
+fn exit(ok: bool) -> ! {
+    use cortex_m_semihosting::debug;
+    debug::exit(if ok { debug::EXIT_SUCCESS } else { debug::EXIT_FAILURE });
+    loop {
+        cortex_m::asm::wfi();
+    }
+}
+
+#[panic_handler]
+fn panic(info: &core::panic::PanicInfo) -> ! {
+    defmt::error!("panic: {}", defmt::Display2Format(info));
+    exit(false)
+}
+
+#[defmt::panic_handler]
+fn defmt_panic() -> ! {
+    exit(false)
+}
