@@ -140,21 +140,23 @@ impl Firmware {
     /// One 10 ms block of microphone samples; `t_first_sample_us` is the edge time of its
     /// first sample. Returns the features if a frame completed (the board may ignore them).
     pub fn audio_hop(&mut self, hop: &[i16; HOP_LEN], t_first_sample_us: u64) -> Option<Features> {
-        let slot = self.hops_seen as usize % HOP_TIMES;
-        self.hop_times[slot] = t_first_sample_us;
+        let this_hop = self.hops_seen as usize;
+        self.hop_times[this_hop % HOP_TIMES] = t_first_sample_us;
         self.hops_seen = self.hops_seen.wrapping_add(1);
         let features = self.front_end.push_hop(hop)?;
-        // The frame started HOP_TIMES - 1 hops before the hop that completed it.
-        let start = (self.hops_seen as usize + 1) % HOP_TIMES;
-        let frame = FeatureFrame {
-            seq: self.next_seq,
-            t_edge_us: self.hop_times[start],
-            mel: features.mel_q,
-            onset_strength: features.onset_strength_q,
-            onset: features.onset,
-        };
-        self.next_seq = self.next_seq.wrapping_add(1);
+        // The frame started HOP_TIMES - 1 hops before the hop that completed it, which is the
+        // slot this hop's successor will overwrite: (this_hop + 1) mod HOP_TIMES.
+        let start = (this_hop + 1) % HOP_TIMES;
         if self.streaming {
+            // Numbers are spent only on frames meant for the host, so a gap is always loss.
+            let frame = FeatureFrame {
+                seq: self.next_seq,
+                t_edge_us: self.hop_times[start],
+                mel: features.mel_q,
+                onset_strength: features.onset_strength_q,
+                onset: features.onset,
+            };
+            self.next_seq = self.next_seq.wrapping_add(1);
             self.queue_frame(&EdgeMsg::Frame(frame));
         }
         Some(features)

@@ -1,1 +1,25 @@
 //! avp host controller library: what the `avp` binary is made of.
+
+pub mod audio_file;
+pub mod commands;
+pub mod edge_link;
+pub mod host_time;
+pub mod microphone;
+
+/// An error caused by what the user typed or gave us (exit code 2), as opposed to a runtime
+/// failure (exit code 1).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct BadInput(pub String);
+
+impl BadInput {
+    /// Wraps a message as bad input.
+    pub fn msg(message: impl Into<String>) -> anyhow::Error {
+        anyhow::Error::new(BadInput(message.into()))
+    }
+
+    /// Wraps any error as bad input, keeping its message.
+    pub fn from_error(error: impl std::fmt::Display) -> anyhow::Error {
+        Self::msg(error.to_string())
+    }
+}

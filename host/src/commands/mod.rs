@@ -1,0 +1,4 @@
+//! One module per `avp` subcommand: its clap arguments and its `run`.
+
+pub mod features;
+pub mod listen;
