@@ -66,6 +66,10 @@ fn read_samples<R: std::io::Read>(
         hound::Error::IoError(ref io) if io.kind() == std::io::ErrorKind::UnexpectedEof => {
             AudioFileError::Truncated { path: name.to_owned() }
         }
+        // hound's word for a sample cut in half by the end of the file.
+        hound::Error::FormatError(msg) if msg.contains("enough bytes") => {
+            AudioFileError::Truncated { path: name.to_owned() }
+        }
         other => AudioFileError::NotWav { path: name.to_owned(), reason: other.to_string() },
     };
     let samples: Vec<f64> = match spec.sample_format {
@@ -114,7 +118,11 @@ fn resample(mono: &MonoF64, rate_out: u32, name: &str) -> Result<Vec<f64>, Audio
         } else {
             // The tail, then zeros, flush the filter's delay.
             let tail = std::mem::take(&mut rest);
-            resampler.process_partial(Some(&[tail]), None)
+            if tail.is_empty() {
+                resampler.process_partial(None::<&[&[f64]]>, None)
+            } else {
+                resampler.process_partial(Some(&[tail]), None)
+            }
         }
         .map_err(|e| err(e.to_string()))?;
         out.extend_from_slice(&chunk[0]);
@@ -215,8 +223,9 @@ mod tests {
         write_wav(&good, spec(16_000, 1, 16, false), 16_000, tone(16_000, 440.0));
         let bytes = std::fs::read(&good).unwrap();
         let cut = dir.path().join("cut.wav");
-        std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
-        assert!(matches!(load_pcm16k(&cut), Err(AudioFileError::Truncated { .. })));
+        std::fs::write(&cut, &bytes[..bytes.len() / 2 + 1]).unwrap();
+        let result = load_pcm16k(&cut);
+        assert!(matches!(result, Err(AudioFileError::Truncated { .. })), "{result:?}");
 
         let header_only = dir.path().join("header.wav");
         std::fs::write(&header_only, &bytes[..30]).unwrap();
