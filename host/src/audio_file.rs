@@ -63,11 +63,10 @@ fn read_samples<R: std::io::Read>(
     let spec = reader.spec();
     let expected = reader.len() as usize;
     let map_err = |e: hound::Error| match e {
-        hound::Error::IoError(ref io) if io.kind() == std::io::ErrorKind::UnexpectedEof => {
-            AudioFileError::Truncated { path: name.to_owned() }
-        }
-        // hound's word for a sample cut in half by the end of the file.
-        hound::Error::FormatError(msg) if msg.contains("enough bytes") => {
+        // hound reports a sample cut short by the end of the file as this I/O error.
+        hound::Error::IoError(ref io)
+            if io.kind() == std::io::ErrorKind::UnexpectedEof || io.to_string().contains("enough bytes") =>
+        {
             AudioFileError::Truncated { path: name.to_owned() }
         }
         other => AudioFileError::NotWav { path: name.to_owned(), reason: other.to_string() },
