@@ -92,6 +92,8 @@ pub struct Firmware {
     info: BoardInfo,
     front_end: FrontEnd,
     rx: HostMsgDecoder,
+    /// Edge time of the first byte of the frame being received.
+    rx_frame_start_us: u64,
     tx: Deque<WireFrame, TX_QUEUE_LEN>,
     config: Config,
     streaming: bool,
@@ -119,6 +121,7 @@ impl Firmware {
             info,
             front_end: FrontEnd::new(),
             rx: HostMsgDecoder::new(),
+            rx_frame_start_us: 0,
             tx: Deque::new(),
             config: Self::default_config(),
             streaming: true,
@@ -172,11 +175,16 @@ impl Firmware {
         self.cost.add(cost);
     }
 
-    /// Bytes received from the host; `now_us` stamps pongs.
+    /// Bytes received from the host; `now_us` stamps pongs. Boards that can should pass
+    /// bytes as they arrive: a ping is stamped with the arrival of its first byte, so a slow
+    /// UART (QEMU's delivers byte by byte) does not bias the clock mapping.
     pub fn receive(&mut self, bytes: &[u8], now_us: u64) {
         for &byte in bytes {
+            if self.rx.pending() == 0 && byte != 0 {
+                self.rx_frame_start_us = now_us;
+            }
             match self.rx.push(byte) {
-                Some(Ok(msg)) => self.handle(msg, now_us),
+                Some(Ok(msg)) => self.handle(msg, self.rx_frame_start_us, now_us),
                 Some(Err(_)) => {
                     self.counters.host_rx_errors = self.counters.host_rx_errors.saturating_add(1)
                 }
@@ -205,12 +213,14 @@ impl Firmware {
         self.counters
     }
 
-    fn handle(&mut self, msg: HostMsg, now_us: u64) {
+    /// `rx_us`: arrival of the message's first byte; `now_us`: its last (the pong leaves
+    /// next: it jumps the queue).
+    fn handle(&mut self, msg: HostMsg, rx_us: u64, now_us: u64) {
         match msg {
             HostMsg::Ping(ping) => self.queue_control(&EdgeMsg::Pong(Pong {
                 id: ping.id,
                 t_host_us: ping.t_host_us,
-                t_edge_rx_us: now_us,
+                t_edge_rx_us: rx_us,
                 t_edge_tx_us: now_us,
             })),
             HostMsg::Configure(config) => {

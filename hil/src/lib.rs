@@ -1,1 +1,4 @@
 //! avp hardware-in-the-loop bench library.
+
+pub mod faults;
+pub mod mcu;

@@ -52,11 +52,12 @@ pub struct LinkOptions {
 }
 
 impl LinkOptions {
-    /// Defaults for `port`: ping every 100 ms, 2 s for the hello, back off up to 0.5 s.
+    /// Defaults for `port`: ping every 50 ms (the clock map keeps the fastest exchange per
+    /// second, so more pings mean a tighter bound), 2 s for the hello, back off up to 0.5 s.
     pub fn new(port: impl Into<String>) -> Self {
         Self {
             port: port.into(),
-            ping_interval: Duration::from_millis(100),
+            ping_interval: Duration::from_millis(50),
             hello_timeout: Duration::from_secs(2),
             max_backoff: Duration::from_millis(500),
         }
@@ -342,6 +343,7 @@ fn apply(state: &mut LinkState, event: EdgeEvent, t_rx_us: u64) -> bool {
         EdgeEvent::Heartbeat(hb) => state.heartbeat = Some(hb),
         EdgeEvent::Pong(pong) => {
             let (offset, rtt) = pong.offset_and_rtt(t_rx_us);
+            tracing::debug!(id = pong.id, offset, rtt, "pong");
             state.clock.add(t_rx_us, offset, rtt);
         }
         EdgeEvent::ConfigAck(_) => {}

@@ -46,7 +46,11 @@ fn main() -> ! {
 
     let mut stamps = HopStamps::default();
     let mut tx = Transmitter::default();
+    let _tick = start_wakeup_tick();
+    let mut checks_since_audio = 0u32;
+    let mut ending = false;
     loop {
+        let mut busy = false;
         match mic.poll() {
             Poll::Hop(hop) => {
                 let t_first = stamps.next(clock.now_us());
@@ -54,21 +58,55 @@ fn main() -> ! {
                 core.audio_hop(&hop, t_first);
                 let ticks = clock.ticks() - start;
                 core.hop_cost(hop_cost(ticks, args.icount));
+                busy = true;
+                checks_since_audio = 0;
             }
-            Poll::Pending => {}
-            Poll::Ended => break,
+            // The marker comes after the last write: nothing left now means the end.
+            Poll::Pending if ending => break,
+            Poll::Pending => checks_since_audio += 1,
+        }
+        // Looking for the end marker costs a host open(): only after a quiet spell.
+        if checks_since_audio >= END_CHECK_TICKS {
+            checks_since_audio = 0;
+            ending = mic.end_marked();
         }
         while let Some(byte) = uart.try_read() {
             core.receive(&[byte], clock.now_us());
+            busy = true;
         }
         core.tick(clock.now_us());
-        tx.pump(&mut uart, core);
+        busy |= tx.pump(&mut uart, core);
+        if !busy {
+            // Sleep until the next tick: QEMU then runs its I/O (UART bytes) at once.
+            cortex_m::asm::wfi();
+        }
     }
     // Flush what is queued, then leave: the bench reads the exit status.
     while tx.pump(&mut uart, core) {}
     defmt::info!("audio ended: {} frames sent", core.counters().frames_sent);
     exit(true)
 }
+
+/// Wake-up period while idle: bounds how late a host byte is noticed.
+const WAKEUP_TICK_US: u32 = 250;
+/// Idle ticks between looks for the end-of-audio marker (~100 ms).
+const END_CHECK_TICKS: u32 = 400;
+
+/// SysTick at the 25 MHz core clock, interrupting every [`WAKEUP_TICK_US`] to end a `wfi`.
+fn start_wakeup_tick() -> cortex_m::peripheral::SYST {
+    use cortex_m::peripheral::syst::SystClkSource;
+    // SAFETY: taken once at boot; nothing else uses SysTick.
+    let mut syst = unsafe { cortex_m::Peripherals::steal() }.SYST;
+    syst.set_clock_source(SystClkSource::Core);
+    syst.set_reload(WAKEUP_TICK_US * 25 - 1);
+    syst.clear_current();
+    syst.enable_interrupt();
+    syst.enable_counter();
+    syst
+}
+
+#[cortex_m_rt::exception]
+fn SysTick() {}
 
 /// Cost of one hop in the unit the hello announces: instructions under icount, otherwise
 /// cycles of a 25 MHz MPS2 (virtual time at the timer's clock).

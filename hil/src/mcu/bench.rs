@@ -1,0 +1,294 @@
+//! The bench loop: MCU → fault injector → pty, host commands back, unplug and replug.
+
+use super::inprocess::InProcessMcu;
+use super::pty::{point_link, remove_link, Pty, PtyError};
+use super::qemu::{QemuMcu, QemuOptions};
+use super::Mcu;
+use crate::faults::{Chunk, FaultInjector, FaultReport, FaultSpec, LinkPhase};
+use std::collections::VecDeque;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// Audio pace.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pace {
+    /// 10 ms of audio per 10 ms.
+    Realtime,
+    /// As fast as the firmware (and the link) take it.
+    Fast,
+}
+
+/// How to run the bench.
+#[derive(Debug, Clone)]
+pub struct BenchOptions {
+    /// 16 kHz mono PCM the microphone plays.
+    pub pcm: Vec<i16>,
+    /// Run the real firmware under QEMU (else the core in process).
+    pub qemu: bool,
+    /// Firmware ELF for QEMU.
+    pub firmware: PathBuf,
+    /// Count instructions under QEMU.
+    pub icount: bool,
+    /// Audio pace.
+    pub pace: Pace,
+    /// Repeat the audio forever.
+    pub looping: bool,
+    /// Faults between MCU and host.
+    pub faults: FaultSpec,
+    /// A stable symlink to the device node (needed for unplug: the pty changes on replug).
+    pub link: Option<PathBuf>,
+}
+
+/// What the bench did.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct BenchReport {
+    /// Faults injected, frames lost to them.
+    pub faults: FaultReport,
+    /// Bytes delivered to the host.
+    pub bytes_to_host: u64,
+    /// Bytes the host sent to the MCU.
+    pub bytes_from_host: u64,
+}
+
+/// Why the bench stopped abnormally.
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    /// The device node.
+    #[error(transparent)]
+    Pty(#[from] PtyError),
+    /// QEMU.
+    #[error(transparent)]
+    Qemu(#[from] super::qemu::QemuError),
+}
+
+/// Chunks waiting for the host above which the bench stops taking MCU output (the MCU's own
+/// queue then fills and it drops frames, as with a host that does not read).
+const BACKLOG_LIMIT: usize = 24;
+/// Chunks written to the pty that are remembered, to tell which the host never read.
+const WRITTEN_HISTORY: usize = 256;
+/// The loop's tick.
+const TICK: Duration = Duration::from_micros(500);
+
+/// A running bench; the loop runs on its own thread.
+pub struct Bench {
+    path: PathBuf,
+    report: Arc<Mutex<BenchReport>>,
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<Result<(), BenchError>>>,
+}
+
+impl Bench {
+    /// Starts the MCU and exposes it on a pty.
+    pub fn start(options: BenchOptions) -> Result<Self, BenchError> {
+        let mcu: Box<dyn Mcu> = if options.qemu {
+            let qemu = QemuOptions {
+                firmware: options.firmware.clone(),
+                pace: options.pace,
+                looping: options.looping,
+                icount: options.icount,
+                drift_ppm: options.faults.drift_ppm,
+            };
+            Box::new(QemuMcu::start(options.pcm.clone(), &qemu)?)
+        } else {
+            let mcu = InProcessMcu::new(options.pcm.clone(), options.pace, options.looping, options.faults.drift_ppm);
+            Box::new(mcu)
+        };
+        let pty = Pty::open()?;
+        let path = match &options.link {
+            Some(link) => {
+                point_link(link, pty.path())?;
+                link.clone()
+            }
+            None => pty.path().to_path_buf(),
+        };
+        let report = Arc::new(Mutex::new(BenchReport::default()));
+        let stop = Arc::new(AtomicBool::new(false));
+        let mut runner = Runner {
+            mcu,
+            pty: Some(pty),
+            link: options.link.clone(),
+            injector: FaultInjector::new(options.faults.clone()),
+            backlog: VecDeque::new(),
+            front_sent: 0,
+            written: VecDeque::new(),
+            report: report.clone(),
+            counts: BenchReport::default(),
+        };
+        let stop_flag = stop.clone();
+        let thread = std::thread::Builder::new()
+            .name("hil-bench".into())
+            .spawn(move || runner.run(&stop_flag))
+            .expect("spawning the bench thread");
+        Ok(Self { path, report, stop, thread: Some(thread) })
+    }
+
+    /// The device node for the host (the `--link` path if given).
+    pub fn path(&self) -> &std::path::Path {
+        &self.path
+    }
+
+    /// What the bench has done so far.
+    pub fn report(&self) -> BenchReport {
+        self.report.lock().map(|r| r.clone()).unwrap_or_default()
+    }
+
+    /// True once the MCU finished and everything was delivered (or the bench failed).
+    pub fn is_done(&self) -> bool {
+        self.thread.as_ref().is_none_or(|t| t.is_finished())
+    }
+
+    /// Stops the bench and returns its report.
+    pub fn stop(mut self) -> Result<BenchReport, BenchError> {
+        self.stop.store(true, Ordering::Relaxed);
+        let result = self.thread.take().map_or(Ok(()), |t| t.join().unwrap_or(Ok(())));
+        result.map(|()| self.report())
+    }
+
+    /// Waits for the MCU to finish (audio over, everything delivered).
+    pub fn wait(mut self) -> Result<BenchReport, BenchError> {
+        let result = self.thread.take().map_or(Ok(()), |t| t.join().unwrap_or(Ok(())));
+        result.map(|()| self.report())
+    }
+}
+
+impl Drop for Bench {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+struct Runner {
+    mcu: Box<dyn Mcu>,
+    pty: Option<Pty>,
+    link: Option<PathBuf>,
+    injector: FaultInjector,
+    /// Chunks not yet (fully) written to the pty; `front_sent` bytes of the first are.
+    backlog: VecDeque<Chunk>,
+    front_sent: usize,
+    /// Chunks written to the current pty: (stream offset of their end, chunk).
+    written: VecDeque<(u64, Chunk)>,
+    report: Arc<Mutex<BenchReport>>,
+    counts: BenchReport,
+}
+
+impl Runner {
+    fn run(&mut self, stop: &AtomicBool) -> Result<(), BenchError> {
+        let start = Instant::now();
+        let mut phase = LinkPhase::Up;
+        let mut raw = Vec::new();
+        while !stop.load(Ordering::Relaxed) {
+            let t_us = start.elapsed().as_micros() as u64;
+            let now = self.injector.phase(t_us);
+            if now != phase {
+                self.transition(phase, now, t_us)?;
+                phase = now;
+            }
+            self.mcu.advance(t_us);
+            match phase {
+                LinkPhase::Up if self.backlog.len() < BACKLOG_LIMIT => {
+                    raw.clear();
+                    self.mcu.take_tx(&mut raw);
+                    self.injector.pass(&raw, t_us, &mut self.backlog);
+                }
+                LinkPhase::Unplugged => {
+                    raw.clear();
+                    self.mcu.take_tx(&mut raw);
+                    self.injector.swallow(&raw);
+                }
+                _ => {}
+            }
+            if phase == LinkPhase::Up {
+                self.exchange(t_us);
+            }
+            self.publish();
+            if self.mcu.finished() && self.backlog.is_empty() && self.host_has_read_all() {
+                break;
+            }
+            std::thread::sleep(TICK);
+        }
+        Ok(())
+    }
+
+    /// Moves bytes both ways between the MCU and the host's pty.
+    fn exchange(&mut self, t_us: u64) {
+        let Some(pty) = self.pty.as_mut() else { return };
+        while let Some(chunk) = self.backlog.front() {
+            let sent = pty.write_host(&chunk.bytes[self.front_sent..]);
+            self.front_sent += sent;
+            self.counts.bytes_to_host += sent as u64;
+            if self.front_sent < chunk.bytes.len() {
+                break;
+            }
+            self.front_sent = 0;
+            if let Some(chunk) = self.backlog.pop_front() {
+                self.written.push_back((self.counts.bytes_to_host, chunk));
+                if self.written.len() > WRITTEN_HISTORY {
+                    self.written.pop_front();
+                }
+            }
+        }
+        let mut buf = [0u8; 512];
+        let n = pty.read_host(&mut buf);
+        if n > 0 {
+            self.mcu.deliver_rx(&buf[..n], t_us);
+            self.counts.bytes_from_host += n as u64;
+        }
+    }
+
+    fn transition(&mut self, from: LinkPhase, to: LinkPhase, t_us: u64) -> Result<(), BenchError> {
+        match (from, to) {
+            (_, LinkPhase::Unplugged) => {
+                // Pulling the cable: the device node vanishes, bytes in flight are lost.
+                self.lose_in_flight();
+                if let Some(link) = &self.link {
+                    remove_link(link);
+                }
+                self.injector.report_mut().unplugs += 1;
+            }
+            (LinkPhase::Unplugged, _) => {
+                let pty = Pty::open()?;
+                if let Some(link) = &self.link {
+                    point_link(link, pty.path())?;
+                }
+                self.pty = Some(pty);
+                self.injector.report_mut().replug_times_us.push(t_us);
+            }
+            (_, LinkPhase::Stalled) => self.injector.report_mut().stalls += 1,
+            _ => {}
+        }
+        Ok(())
+    }
+
+    fn host_has_read_all(&self) -> bool {
+        self.pty.as_ref().is_none_or(|p| p.unread() == 0)
+    }
+
+    /// Frames written that the host had not read yet, and frames still queued, are lost
+    /// with the pty.
+    fn lose_in_flight(&mut self) {
+        let unread = self.pty.take().map_or(0, |pty| pty.unread()) as u64;
+        let read_up_to = self.counts.bytes_to_host.saturating_sub(unread);
+        for (end, chunk) in std::mem::take(&mut self.written) {
+            if end > read_up_to {
+                self.injector.lost_in_flight(&chunk);
+            }
+        }
+        for chunk in std::mem::take(&mut self.backlog) {
+            self.injector.lost_in_flight(&chunk);
+        }
+        self.front_sent = 0;
+    }
+
+    fn publish(&mut self) {
+        if let Ok(mut report) = self.report.lock() {
+            report.faults = self.injector.report().clone();
+            report.bytes_to_host = self.counts.bytes_to_host;
+            report.bytes_from_host = self.counts.bytes_from_host;
+        }
+    }
+}

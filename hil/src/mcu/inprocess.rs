@@ -1,0 +1,93 @@
+//! The firmware core in process, paced by the bench's clock: the same state machine the
+//! boards run, with an edge clock that has its own offset and, if asked, drift.
+
+use super::bench::Pace;
+use super::Mcu;
+use avp_edge::firmware::{BoardInfo, Firmware};
+use avp_edge::{HOP_LEN, HOP_US};
+use avp_protocol::edge_link::CostUnit;
+
+/// Edge clock at bench time zero: an arbitrary, clearly non-zero offset, so a host that
+/// forgets the clock mapping is caught.
+const EDGE_EPOCH_US: u64 = 42_000_000;
+/// In fast mode, hops fed per bench tick at most.
+const FAST_HOPS_PER_TICK: usize = 20;
+
+/// The in-process MCU.
+pub struct InProcessMcu {
+    core: Firmware,
+    pcm: Vec<i16>,
+    pace: Pace,
+    looping: bool,
+    drift_ppm: i32,
+    hops_fed: u64,
+    booted: bool,
+}
+
+impl InProcessMcu {
+    /// An MCU that will hear `pcm` (16 kHz mono).
+    pub fn new(pcm: Vec<i16>, pace: Pace, looping: bool, drift_ppm: i32) -> Self {
+        let info = BoardInfo { board: "hil-inprocess", cost_unit: CostUnit::Cycles };
+        Self { core: Firmware::new(info), pcm, pace, looping, drift_ppm, hops_fed: 0, booted: false }
+    }
+
+    /// Edge clock at bench time `t_us`.
+    fn edge_us(&self, t_us: u64) -> u64 {
+        EDGE_EPOCH_US + (t_us as i128 + t_us as i128 * i128::from(self.drift_ppm) / 1_000_000) as u64
+    }
+
+    fn hops_total(&self) -> u64 {
+        (self.pcm.len() / HOP_LEN) as u64
+    }
+
+    fn hop(&self, index: u64) -> Option<&[i16; HOP_LEN]> {
+        let total = self.hops_total();
+        if total == 0 || (!self.looping && index >= total) {
+            return None;
+        }
+        let start = (index % total) as usize * HOP_LEN;
+        self.pcm.get(start..start + HOP_LEN)?.try_into().ok()
+    }
+
+    /// Hops whose last sample the microphone has delivered by edge time `edge_us`.
+    fn hops_due(&self, edge_us: u64) -> u64 {
+        edge_us.saturating_sub(EDGE_EPOCH_US) / HOP_US
+    }
+}
+
+impl Mcu for InProcessMcu {
+    fn advance(&mut self, t_us: u64) {
+        let now = self.edge_us(t_us);
+        if !self.booted {
+            self.core.boot(now);
+            self.booted = true;
+        }
+        let due = match self.pace {
+            Pace::Realtime => self.hops_due(now),
+            Pace::Fast => self.hops_fed + FAST_HOPS_PER_TICK as u64,
+        };
+        while self.hops_fed < due {
+            let Some(hop) = self.hop(self.hops_fed).copied() else { break };
+            // The sample clock is the edge clock: hop j starts at j × 10 ms.
+            let t_first = EDGE_EPOCH_US + self.hops_fed * HOP_US;
+            self.core.audio_hop(&hop, t_first);
+            self.hops_fed += 1;
+        }
+        self.core.tick(now);
+    }
+
+    fn take_tx(&mut self, out: &mut Vec<u8>) {
+        while let Some(frame) = self.core.pop_tx() {
+            out.extend_from_slice(&frame);
+        }
+    }
+
+    fn deliver_rx(&mut self, bytes: &[u8], t_us: u64) {
+        let now = self.edge_us(t_us);
+        self.core.receive(bytes, now);
+    }
+
+    fn finished(&mut self) -> bool {
+        !self.looping && self.hops_fed >= self.hops_total()
+    }
+}
