@@ -185,7 +185,7 @@ impl Runner {
             let t_us = start.elapsed().as_micros() as u64;
             let now = self.injector.phase(t_us);
             if now != phase {
-                self.transition(phase, now, t_us)?;
+                self.transition(phase, now)?;
                 phase = now;
             }
             self.mcu.advance(t_us);
@@ -240,7 +240,7 @@ impl Runner {
         }
     }
 
-    fn transition(&mut self, from: LinkPhase, to: LinkPhase, t_us: u64) -> Result<(), BenchError> {
+    fn transition(&mut self, from: LinkPhase, to: LinkPhase) -> Result<(), BenchError> {
         match (from, to) {
             (_, LinkPhase::Unplugged) => {
                 // Pulling the cable: the device node vanishes, bytes in flight are lost.
@@ -256,7 +256,7 @@ impl Runner {
                     point_link(link, pty.path())?;
                 }
                 self.pty = Some(pty);
-                self.injector.report_mut().replug_times_us.push(t_us);
+                self.injector.report_mut().replug_times_us.push(avp_host::host_time::now_us());
             }
             (_, LinkPhase::Stalled) => self.injector.report_mut().stalls += 1,
             _ => {}

@@ -73,6 +73,8 @@ pub struct LinkStats {
     pub reconnects: u64,
     /// Host time of the last disconnect and of the reconnect after it, µs.
     pub last_outage_us: Option<(u64, u64)>,
+    /// Host time of every reconnection, µs.
+    pub reconnect_times_us: Vec<u64>,
     /// Host time of the newest frame, µs.
     pub last_frame_host_us: Option<u64>,
 }
@@ -314,7 +316,9 @@ impl Reader {
         if let Some((down, up)) = state.stats.last_outage_us.as_mut() {
             if *up == 0 {
                 *up = host_time::now_us().max(*down);
+                let up = *up;
                 state.stats.reconnects += 1;
+                state.stats.reconnect_times_us.push(up);
             }
         }
     }
