@@ -14,6 +14,7 @@ use avp_protocol::PROTOCOL_VERSION;
 use heapless::{Deque, Vec};
 
 use crate::frontend::{Features, FrontEnd};
+use crate::profile::{Stage, StageTimer};
 use crate::{quant, FRAME_LEN, HOP_LEN, HOP_US, N_MELS, SAMPLE_RATE_HZ};
 
 /// One encoded frame, ready for the UART.
@@ -143,10 +144,20 @@ impl Firmware {
     /// One 10 ms block of microphone samples; `t_first_sample_us` is the edge time of its
     /// first sample. Returns the features if a frame completed (the board may ignore them).
     pub fn audio_hop(&mut self, hop: &[i16; HOP_LEN], t_first_sample_us: u64) -> Option<Features> {
+        self.audio_hop_timed(hop, t_first_sample_us, &mut ())
+    }
+
+    /// [`Firmware::audio_hop`], reporting the end of each stage to `timer`.
+    pub fn audio_hop_timed(
+        &mut self,
+        hop: &[i16; HOP_LEN],
+        t_first_sample_us: u64,
+        timer: &mut impl StageTimer,
+    ) -> Option<Features> {
         let this_hop = self.hops_seen as usize;
         self.hop_times[this_hop % HOP_TIMES] = t_first_sample_us;
         self.hops_seen = self.hops_seen.wrapping_add(1);
-        let features = self.front_end.push_hop(hop)?;
+        let features = self.front_end.push_hop_timed(hop, timer)?;
         // The frame started HOP_TIMES - 1 hops before the hop that completed it, which is the
         // slot this hop's successor will overwrite: (this_hop + 1) mod HOP_TIMES.
         let start = (this_hop + 1) % HOP_TIMES;
@@ -162,12 +173,14 @@ impl Firmware {
             self.next_seq = self.next_seq.wrapping_add(1);
             self.queue_frame(&EdgeMsg::Frame(frame));
         }
+        timer.end(Stage::Encode);
         Some(features)
     }
 
     /// The board lost `blocks` audio blocks (e.g. a DMA overrun) before handing them over.
     pub fn audio_dropped(&mut self, blocks: u32) {
-        self.counters.audio_blocks_dropped = self.counters.audio_blocks_dropped.saturating_add(blocks);
+        self.counters.audio_blocks_dropped =
+            self.counters.audio_blocks_dropped.saturating_add(blocks);
     }
 
     /// What processing the last hop cost, in the board's [`BoardInfo::cost_unit`].
@@ -254,7 +267,12 @@ impl Firmware {
                 break;
             }
         }
-        Hello { protocol_version: PROTOCOL_VERSION, firmware_version, board, dsp: dsp_config() }
+        Hello {
+            protocol_version: PROTOCOL_VERSION,
+            firmware_version,
+            board,
+            dsp: dsp_config(),
+        }
     }
 
     fn heartbeat(&self, now_us: u64) -> Heartbeat {

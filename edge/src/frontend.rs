@@ -9,6 +9,7 @@
 
 use crate::mel::MelSpectrum;
 use crate::onset::{OnsetDetector, ONSET_TIME_CORRECTION_US};
+use crate::profile::{Stage, StageTimer};
 use crate::quant::{onset_strength_to_u16, quantise};
 use crate::{FRAME_LEN, HOP_LEN, HOP_US, N_MELS};
 
@@ -84,11 +85,20 @@ impl FrontEnd {
     /// Takes the next hop of 160 samples; returns frame k = j − 3 after hop j ≥ 3, `None`
     /// before (see the module docs for the exact timing).
     pub fn push_hop(&mut self, hop: &[i16; HOP_LEN]) -> Option<Features> {
+        self.push_hop_timed(hop, &mut ())
+    }
+
+    /// [`FrontEnd::push_hop`], reporting the end of each stage to `timer`.
+    pub fn push_hop_timed(
+        &mut self,
+        hop: &[i16; HOP_LEN],
+        timer: &mut impl StageTimer,
+    ) -> Option<Features> {
         self.append(hop);
         if self.hops_filled < HOPS_BUFFERED {
             return None;
         }
-        Some(self.analyse_frame())
+        Some(self.analyse_frame(timer))
     }
 
     /// Shifts the buffer by one hop and appends `hop` at the end.
@@ -102,16 +112,19 @@ impl FrontEnd {
     }
 
     /// Computes the features of the frame at the start of the buffer.
-    fn analyse_frame(&mut self) -> Features {
+    fn analyse_frame(&mut self, timer: &mut impl StageTimer) -> Features {
         let k = self.next_frame;
         self.next_frame = k.wrapping_add(1);
         let mut mel_db = [0.0f32; N_MELS];
-        self.spectrum.compute(frame_of(&self.samples), &mut mel_db);
+        self.spectrum
+            .compute_timed(frame_of(&self.samples), &mut mel_db, timer);
         let decision = self.onset.push(&mel_db);
+        timer.end(Stage::Onset);
         let mut mel_q = [0u8; N_MELS];
         for (q, &db) in mel_q.iter_mut().zip(mel_db.iter()) {
             *q = quantise(db);
         }
+        timer.end(Stage::Quantise);
         Features {
             index: k as u32,
             t_us: k.wrapping_mul(HOP_US),

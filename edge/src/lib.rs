@@ -38,6 +38,7 @@ pub mod firmware;
 pub mod frontend;
 pub mod mel;
 pub mod onset;
+pub mod profile;
 pub mod quant;
 mod tables;
 

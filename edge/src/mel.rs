@@ -8,6 +8,7 @@
 //! Cost per frame, beyond the FFT: 512 multiplies for the window, 257 squared magnitudes,
 //! 498 multiply-adds for the sparse filterbank and 64 logarithms (one per band, never per bin).
 
+use crate::profile::{Stage, StageTimer};
 use crate::tables::{MelBand, MEL_BANDS, MEL_WEIGHTS, WINDOW};
 use crate::{FRAME_LEN, N_BINS, N_MELS};
 
@@ -44,9 +45,22 @@ impl MelSpectrum {
 
     /// Log-Mel spectrum in dB of one frame of PCM samples (full scale = ±32768).
     pub fn compute(&mut self, frame: &[i16; FRAME_LEN], mel_db: &mut [f32; N_MELS]) {
+        self.compute_timed(frame, mel_db, &mut ());
+    }
+
+    /// [`MelSpectrum::compute`], reporting the end of each stage to `timer`.
+    pub fn compute_timed(
+        &mut self,
+        frame: &[i16; FRAME_LEN],
+        mel_db: &mut [f32; N_MELS],
+        timer: &mut impl StageTimer,
+    ) {
         apply_window(frame, &mut self.fft);
+        timer.end(Stage::Window);
         power_spectrum(&mut self.fft, &mut self.power);
+        timer.end(Stage::Fft);
         mel_bands_db(&self.power, mel_db);
+        timer.end(Stage::Mel);
     }
 
     /// The power spectrum of the last computed frame (bins 0..=256), for diagnostics.

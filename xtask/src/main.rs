@@ -3,6 +3,7 @@
 //! Deliberately std-only: it must build on a fresh machine before libtorch, QEMU or the
 //! embedded target exist, because installing them is its first job.
 
+mod bench_mcu;
 mod fuzz;
 mod setup;
 mod uf2;
@@ -17,6 +18,7 @@ commands:
   demo     set up, build, and run the main job on the emulated robot
   test     set up, then run every test (workspace tests, embedded build, fuzz smoke run, lints)
   firmware build the edge firmware for both boards (QEMU mps2-an386, XIAO nRF52840 Sense)
+  bench-mcu  instructions per hop by stage, flash/RAM and wire rate of the firmware under QEMU
   flash    build the XIAO firmware as UF2 and copy it to the board's bootloader drive
            (--probe: flash and stream defmt logs with probe-rs through a debug probe instead)
 ";
@@ -28,6 +30,7 @@ fn main() -> ExitCode {
         Some("demo") => setup::run(&root()).and_then(|()| demo(&root())),
         Some("test") => setup::run(&root()).and_then(|()| test(&root())),
         Some("firmware") => firmware(&root()),
+        Some("bench-mcu") => bench_mcu::run(&root()),
         Some("flash") => flash(&root(), args.get(1).map(String::as_str) == Some("--probe")),
         Some("-h" | "--help") => {
             print!("{USAGE}");
@@ -77,7 +80,17 @@ fn cargo(dir: &Path, args: &[&str]) -> Result {
 }
 
 fn demo(root: &Path) -> Result {
-    cargo(root, &["build", "--release", "--package", "avp-host", "--bin", "avp"])?;
+    cargo(
+        root,
+        &[
+            "build",
+            "--release",
+            "--package",
+            "avp-host",
+            "--bin",
+            "avp",
+        ],
+    )?;
     let avp = root.join("target/release/avp");
     let avp = avp.to_str().ok_or("non-UTF-8 path")?;
     let wav = "assets/demo_impacts.wav";
@@ -88,7 +101,10 @@ fn demo(root: &Path) -> Result {
         .output()
         .map_err(|e| format!("cannot start avp: {e}"))?;
     if !out.status.success() {
-        return Err(format!("avp features failed: {}", String::from_utf8_lossy(&out.stderr)));
+        return Err(format!(
+            "avp features failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        ));
     }
     let csv = String::from_utf8_lossy(&out.stdout);
     for line in csv.lines().take(6) {
@@ -105,7 +121,11 @@ fn demo(root: &Path) -> Result {
 pub const BOARDS: &[&str] = &["edge/boards/qemu-mps2", "edge/boards/xiao-nrf52840"];
 
 fn board_elf(root: &Path, board: &str, bin: &str) -> PathBuf {
-    root.join(board).join("target").join(setup::MCU_TARGET).join("release").join(bin)
+    root.join(board)
+        .join("target")
+        .join(setup::MCU_TARGET)
+        .join("release")
+        .join(bin)
 }
 
 fn firmware(root: &Path) -> Result {
@@ -145,13 +165,19 @@ fn flash(root: &Path, probe: bool) -> Result {
 /// A mounted UF2 bootloader drive of an nRF52840 board (its INFO_UF2.TXT names the chip).
 fn bootloader_drive() -> Option<PathBuf> {
     let user = std::env::var("USER").unwrap_or_default();
-    let parents = [PathBuf::from("/media").join(&user), PathBuf::from("/run/media").join(&user), "/media".into(), "/mnt".into()];
+    let parents = [
+        PathBuf::from("/media").join(&user),
+        PathBuf::from("/run/media").join(&user),
+        "/media".into(),
+        "/mnt".into(),
+    ];
     parents
         .iter()
         .filter_map(|p| std::fs::read_dir(p).ok())
         .flat_map(|d| d.filter_map(|e| e.ok()).map(|e| e.path()))
         .find(|drive| {
-            std::fs::read_to_string(drive.join("INFO_UF2.TXT")).is_ok_and(|info| info.contains("nRF52840"))
+            std::fs::read_to_string(drive.join("INFO_UF2.TXT"))
+                .is_ok_and(|info| info.contains("nRF52840"))
         })
 }
 
@@ -159,9 +185,28 @@ fn test(root: &Path) -> Result {
     cargo(root, &["fmt", "--all", "--", "--check"])?;
     // The edge crate must stay no_std: prove it builds for the MCU, then build both boards
     // (the QEMU one is what the HIL tests run).
-    cargo(root, &["build", "--package", "avp-edge", "--target", setup::MCU_TARGET])?;
+    cargo(
+        root,
+        &[
+            "build",
+            "--package",
+            "avp-edge",
+            "--target",
+            setup::MCU_TARGET,
+        ],
+    )?;
     firmware(root)?;
-    cargo(root, &["clippy", "--workspace", "--all-targets", "--", "-D", "warnings"])?;
+    cargo(
+        root,
+        &[
+            "clippy",
+            "--workspace",
+            "--all-targets",
+            "--",
+            "-D",
+            "warnings",
+        ],
+    )?;
     cargo(root, &["test", "--workspace"])?;
     fuzz::smoke(root)
 }

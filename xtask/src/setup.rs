@@ -11,7 +11,12 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 pub const MCU_TARGET: &str = "thumbv7em-none-eabihf";
-const DEBIAN_PACKAGES: &[&str] = &["qemu-system-arm", "libasound2-dev", "libudev-dev", "pkg-config"];
+const DEBIAN_PACKAGES: &[&str] = &[
+    "qemu-system-arm",
+    "libasound2-dev",
+    "libudev-dev",
+    "pkg-config",
+];
 const REQUIREMENTS: &str = include_str!("../python-requirements.txt");
 const VENV_NAME: &str = "py-torch-2.11.0";
 
@@ -27,19 +32,28 @@ fn rust_target() -> Result {
         .args(["target", "list", "--installed"])
         .output()
         .map_err(|e| format!("rustup not found ({e}); install Rust with rustup"))?;
-    if String::from_utf8_lossy(&out.stdout).lines().any(|l| l.trim() == MCU_TARGET) {
+    if String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .any(|l| l.trim() == MCU_TARGET)
+    {
         return Ok(());
     }
     run_in(Path::new("."), "rustup", &["target", "add", MCU_TARGET])
 }
 
 fn debian_packages() -> Result {
-    let missing: Vec<&str> = DEBIAN_PACKAGES.iter().copied().filter(|p| !dpkg_installed(p)).collect();
+    let missing: Vec<&str> = DEBIAN_PACKAGES
+        .iter()
+        .copied()
+        .filter(|p| !dpkg_installed(p))
+        .collect();
     if missing.is_empty() {
         return Ok(());
     }
     if which("apt-get").is_none() {
-        return Err(format!("missing system packages {missing:?} and no apt-get to install them"));
+        return Err(format!(
+            "missing system packages {missing:?} and no apt-get to install them"
+        ));
     }
     let sudo = !is_root();
     let apt = |args: &[&str]| -> Result {
@@ -73,7 +87,9 @@ fn is_root() -> bool {
 
 fn which(program: &str) -> Option<PathBuf> {
     std::env::var_os("PATH").and_then(|paths| {
-        std::env::split_paths(&paths).map(|p| p.join(program)).find(|p| p.is_file())
+        std::env::split_paths(&paths)
+            .map(|p| p.join(program))
+            .find(|p| p.is_file())
     })
 }
 
@@ -97,19 +113,39 @@ fn python_env() -> Result<PathBuf> {
     if std::fs::read_to_string(&stamp).ok().as_deref() == Some(REQUIREMENTS) {
         return Ok(venv);
     }
-    std::fs::create_dir_all(&cache).map_err(|e| format!("cannot create {}: {e}", cache.display()))?;
+    std::fs::create_dir_all(&cache)
+        .map_err(|e| format!("cannot create {}: {e}", cache.display()))?;
     if !venv.join("bin/python").exists() {
         let python = which("python3").ok_or("python3 not found; install Python 3.9+")?;
         let venv_str = venv.to_str().ok_or("non-UTF-8 cache path")?;
-        run_in(&cache, python.to_str().ok_or("non-UTF-8 path")?, &["-m", "venv", venv_str])?;
+        run_in(
+            &cache,
+            python.to_str().ok_or("non-UTF-8 path")?,
+            &["-m", "venv", venv_str],
+        )?;
     }
     let requirements = cache.join("requirements.txt");
     std::fs::write(&requirements, REQUIREMENTS).map_err(|e| e.to_string())?;
     let py = venv.join("bin/python");
     let py = py.to_str().ok_or("non-UTF-8 cache path")?;
     let req = requirements.to_str().ok_or("non-UTF-8 cache path")?;
-    eprintln!("installing the Python environment (libtorch ~4 GB) into {}", venv.display());
-    run_in(&cache, py, &["-m", "pip", "install", "-q", "--disable-pip-version-check", "-r", req])?;
+    eprintln!(
+        "installing the Python environment (libtorch ~4 GB) into {}",
+        venv.display()
+    );
+    run_in(
+        &cache,
+        py,
+        &[
+            "-m",
+            "pip",
+            "install",
+            "-q",
+            "--disable-pip-version-check",
+            "-r",
+            req,
+        ],
+    )?;
     // Written last: an interrupted install is retried next time.
     std::fs::write(&stamp, REQUIREMENTS).map_err(|e| e.to_string())?;
     Ok(venv)
@@ -121,11 +157,17 @@ pub fn venv_python() -> Result<PathBuf> {
 
 fn link_libtorch(root: &Path, venv: &Path) -> Result {
     let out = Command::new(venv.join("bin/python"))
-        .args(["-c", "import os, torch; print(os.path.dirname(torch.__file__))"])
+        .args([
+            "-c",
+            "import os, torch; print(os.path.dirname(torch.__file__))",
+        ])
         .output()
         .map_err(|e| format!("cannot run the venv's python: {e}"))?;
     if !out.status.success() {
-        return Err(format!("torch does not import: {}", String::from_utf8_lossy(&out.stderr)));
+        return Err(format!(
+            "torch does not import: {}",
+            String::from_utf8_lossy(&out.stderr)
+        ));
     }
     let torch_dir = PathBuf::from(String::from_utf8_lossy(&out.stdout).trim());
     let link = root.join(".cache/libtorch");

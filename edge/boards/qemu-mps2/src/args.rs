@@ -11,17 +11,29 @@ pub struct Args {
     pub icount: bool,
     /// Emulated crystal error of the edge clock.
     pub drift_ppm: i32,
+    /// Print a per-stage cost breakdown at the end of the audio.
+    pub profile: bool,
 }
 
 impl Args {
     /// Reads the command line from the host.
     pub fn read() -> Self {
-        let mut args = Self { buf: [0; 256], pcm: (0, 0), icount: false, drift_ppm: 0 };
+        let mut args = Self {
+            buf: [0; 256],
+            pcm: (0, 0),
+            icount: false,
+            drift_ppm: 0,
+            profile: false,
+        };
         let mut block = [args.buf.as_mut_ptr() as usize, args.buf.len() - 1];
         // SAFETY: the block points at our buffer; the host writes at most its length and
         // updates the block's length field (so pass the block itself, via `syscall1`).
         let failed = unsafe { syscall1!(GET_CMDLINE, block.as_mut_ptr()) } != 0;
-        let len = if failed { 0 } else { block[1].min(args.buf.len()) };
+        let len = if failed {
+            0
+        } else {
+            block[1].min(args.buf.len())
+        };
         let mut start = 0;
         for end in 0..=len {
             if end == len || args.buf[end] == b' ' {
@@ -36,6 +48,8 @@ impl Args {
         let token = &self.buf[start..end];
         if token == b"icount" {
             self.icount = true;
+        } else if token == b"profile" {
+            self.profile = true;
         } else if let Some(path) = token.strip_prefix(b"pcm=") {
             self.pcm = (end - path.len(), end);
         } else if let Some(ppm) = token.strip_prefix(b"drift_ppm=") {
@@ -56,7 +70,9 @@ fn parse_i32(s: &[u8]) -> Option<i32> {
     };
     let mut v: i32 = 0;
     for &d in digits {
-        v = v.checked_mul(10)?.checked_add(i32::from(d.checked_sub(b'0').filter(|d| *d < 10)?))?;
+        v = v
+            .checked_mul(10)?
+            .checked_add(i32::from(d.checked_sub(b'0').filter(|d| *d < 10)?))?;
     }
     Some(if neg { -v } else { v })
 }

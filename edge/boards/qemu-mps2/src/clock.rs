@@ -30,7 +30,11 @@ impl Clock {
             write_volatile(VALUE as *mut u32, u32::MAX);
             write_volatile(CTRL as *mut u32, 1);
         }
-        Self { last: u32::MAX, ticks: 0, drift_ppm }
+        Self {
+            last: u32::MAX,
+            ticks: 0,
+            drift_ppm,
+        }
     }
 
     /// Timer ticks since start (25 per µs of virtual time).

@@ -13,6 +13,7 @@ mod microphone;
 mod uart;
 
 use avp_edge::firmware::{BoardInfo, Firmware, WireFrame};
+use avp_edge::profile::{Stage, StageTimer};
 use avp_edge::HOP_US;
 use avp_protocol::edge_link::CostUnit;
 use cortex_m_rt::entry;
@@ -39,23 +40,41 @@ fn main() -> ! {
         defmt::error!("cannot open the PCM stream (pass arg=pcm=PATH)");
         exit(false);
     };
-    let cost_unit = if args.icount { CostUnit::Instructions } else { CostUnit::Cycles };
-    let core = FIRMWARE.init(Firmware::new(BoardInfo { board: "mps2-an386", cost_unit }));
+    let cost_unit = if args.icount {
+        CostUnit::Instructions
+    } else {
+        CostUnit::Cycles
+    };
+    let core = FIRMWARE.init(Firmware::new(BoardInfo {
+        board: "mps2-an386",
+        cost_unit,
+    }));
     core.boot(clock.now_us());
-    defmt::info!("avp edge up: {} bytes of core state", core::mem::size_of::<Firmware>());
+    defmt::info!(
+        "avp edge up: {} bytes of core state",
+        core::mem::size_of::<Firmware>()
+    );
 
     let mut stamps = HopStamps::default();
     let mut tx = Transmitter::default();
     let _tick = start_wakeup_tick();
     let mut checks_since_audio = 0u32;
     let mut ending = false;
+    let mut profile = Profile::default();
     loop {
         let mut busy = false;
         match mic.poll() {
             Poll::Hop(hop) => {
                 let t_first = stamps.next(clock.now_us());
                 let start = clock.ticks();
-                core.audio_hop(&hop, t_first);
+                let mut timer = StageTicks {
+                    clock: &mut clock,
+                    last: start,
+                    profile: &mut profile,
+                };
+                if core.audio_hop_timed(&hop, t_first, &mut timer).is_some() {
+                    profile.hops += 1;
+                }
                 let ticks = clock.ticks() - start;
                 core.hop_cost(hop_cost(ticks, args.icount));
                 busy = true;
@@ -84,6 +103,9 @@ fn main() -> ! {
     // Flush what is queued, then leave: the bench reads the exit status.
     while tx.pump(&mut uart, core) {}
     defmt::info!("audio ended: {} frames sent", core.counters().frames_sent);
+    if args.profile {
+        profile.report(args.icount);
+    }
     exit(true)
 }
 
@@ -111,8 +133,56 @@ fn SysTick() {}
 /// Cost of one hop in the unit the hello announces: instructions under icount, otherwise
 /// cycles of a 25 MHz MPS2 (virtual time at the timer's clock).
 fn hop_cost(ticks: u64, icount: bool) -> u32 {
-    let cost = if icount { ticks * INSTRUCTIONS_PER_TICK } else { ticks };
+    let cost = if icount {
+        ticks * INSTRUCTIONS_PER_TICK
+    } else {
+        ticks
+    };
     cost.min(u64::from(u32::MAX)) as u32
+}
+
+/// Timer ticks spent per stage, summed over the hops that produced a frame.
+#[derive(Default)]
+struct Profile {
+    ticks: [u64; Stage::ALL.len()],
+    hops: u64,
+}
+
+impl Profile {
+    /// One plain-text line on the semihosting console (the bench parses it):
+    /// `avp-profile unit=instructions hops=N window=… fft=… … total=…`, means per hop.
+    fn report(&self, icount: bool) {
+        use core::fmt::Write;
+        let Ok(mut out) = cortex_m_semihosting::hio::hstdout() else {
+            return;
+        };
+        let unit = if icount {
+            "instructions"
+        } else {
+            "cycles25mhz"
+        };
+        let per_hop = |t: u64| hop_cost(t / self.hops.max(1), icount);
+        let _ = write!(out, "\navp-profile unit={unit} hops={}", self.hops);
+        for (stage, &t) in Stage::ALL.iter().zip(&self.ticks) {
+            let _ = write!(out, " {}={}", stage.name(), per_hop(t));
+        }
+        let _ = writeln!(out, " total={}", per_hop(self.ticks.iter().sum()));
+    }
+}
+
+/// Reads the timer at each stage boundary.
+struct StageTicks<'a> {
+    clock: &'a mut Clock,
+    last: u64,
+    profile: &'a mut Profile,
+}
+
+impl StageTimer for StageTicks<'_> {
+    fn end(&mut self, stage: Stage) {
+        let now = self.clock.ticks();
+        self.profile.ticks[stage as usize] += now - self.last;
+        self.last = now;
+    }
 }
 
 /// Timestamps of each hop's first sample on the sample clock (exactly 10 ms apart), anchored
@@ -164,7 +234,11 @@ impl Transmitter {
 
 fn exit(ok: bool) -> ! {
     use cortex_m_semihosting::debug;
-    debug::exit(if ok { debug::EXIT_SUCCESS } else { debug::EXIT_FAILURE });
+    debug::exit(if ok {
+        debug::EXIT_SUCCESS
+    } else {
+        debug::EXIT_FAILURE
+    });
     loop {
         cortex_m::asm::wfi();
     }

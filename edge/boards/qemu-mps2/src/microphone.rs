@@ -53,8 +53,16 @@ impl Microphone {
         let mut end_marker = [0u8; PATH_MAX + 1];
         let end_marker_len = path.len() + 4;
         end_marker.get_mut(..path.len())?.copy_from_slice(path);
-        end_marker.get_mut(path.len()..end_marker_len)?.copy_from_slice(b".end");
-        Some(Self { fd, buf: [0; HOP_BYTES], filled: 0, end_marker, end_marker_len })
+        end_marker
+            .get_mut(path.len()..end_marker_len)?
+            .copy_from_slice(b".end");
+        Some(Self {
+            fd,
+            buf: [0; HOP_BYTES],
+            filled: 0,
+            end_marker,
+            end_marker_len,
+        })
     }
 
     /// Reads what is there, never waiting.

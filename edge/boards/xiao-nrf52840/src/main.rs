@@ -108,7 +108,12 @@ fn enable_cycle_counter() {
     cp.DWT.enable_cycle_counter();
 }
 
-fn usb_device(driver: UsbDriver) -> (UsbDevice<'static, UsbDriver>, CdcAcmClass<'static, UsbDriver>) {
+fn usb_device(
+    driver: UsbDriver,
+) -> (
+    UsbDevice<'static, UsbDriver>,
+    CdcAcmClass<'static, UsbDriver>,
+) {
     let mut config = embassy_usb::Config::new(USB_VID, USB_PID);
     config.manufacturer = Some("avp");
     config.product = Some("avp edge (XIAO nRF52840 Sense)");
@@ -155,7 +160,12 @@ async fn link_task(class: CdcAcmClass<'static, UsbDriver>, core: &'static Core) 
                     }
                 }
             }
-            match select(rx.read_packet(&mut buf), select(TX_READY.wait(), Timer::after_millis(5))).await {
+            match select(
+                rx.read_packet(&mut buf),
+                select(TX_READY.wait(), Timer::after_millis(5)),
+            )
+            .await
+            {
                 Either::First(Ok(n)) => core.lock(|c| c.borrow_mut().receive(&buf[..n], now_us())),
                 Either::First(Err(_)) => break,
                 Either::Second(_) => {}
