@@ -35,14 +35,15 @@ pub struct Microphone {
 impl Microphone {
     /// Opens `name`, or the default input device when `name` is empty.
     pub fn open(name: &str) -> Result<Self, MicrophoneError> {
-        let device = pick_device(name)?;
+        // ALSA prints its own diagnostics on stderr while probing; our error says it in one line.
+        let device = with_stderr_silenced(|| pick_device(name))?;
         let name = device.name().unwrap_or_else(|_| "unnamed".into());
         let open_err = |reason: String| MicrophoneError::Open { name: name.clone(), reason };
-        let config = device.default_input_config().map_err(|e| open_err(e.to_string()))?;
+        let config = with_stderr_silenced(|| device.default_input_config()).map_err(|e| open_err(e.to_string()))?;
         let rate_hz = config.sample_rate().0;
         let channels = usize::from(config.channels()).max(1);
         let (tx, samples) = sync_channel::<Vec<f32>>(64);
-        let stream = build_stream(&device, &config, channels, tx).map_err(open_err)?;
+        let stream = with_stderr_silenced(|| build_stream(&device, &config, channels, tx)).map_err(open_err)?;
         stream.play().map_err(|e| MicrophoneError::Open { name: name.clone(), reason: e.to_string() })?;
         let resampler = (rate_hz != avp_edge::SAMPLE_RATE_HZ)
             .then(|| FftFixedIn::new(rate_hz as usize, avp_edge::SAMPLE_RATE_HZ as usize, 480, 1, 1))
@@ -81,6 +82,24 @@ impl Microphone {
             }
         }
     }
+}
+
+/// Runs `f` with file descriptor 2 pointed at /dev/null.
+fn with_stderr_silenced<T>(f: impl FnOnce() -> T) -> T {
+    use std::os::fd::AsRawFd;
+    let Ok(null) = std::fs::OpenOptions::new().write(true).open("/dev/null") else { return f() };
+    // SAFETY: dup/dup2 on fd 2 and descriptors we own; fd 2 is restored before returning.
+    let saved = unsafe { libc::dup(2) };
+    if saved < 0 {
+        return f();
+    }
+    unsafe { libc::dup2(null.as_raw_fd(), 2) };
+    let out = f();
+    unsafe {
+        libc::dup2(saved, 2);
+        libc::close(saved);
+    }
+    out
 }
 
 fn to_i16(x: f32) -> i16 {
