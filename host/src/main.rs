@@ -2,6 +2,7 @@
 
 use avp_host::commands::features::{run_features, run_onsets, FeaturesArgs, OnsetsArgs};
 use avp_host::commands::listen::{self, ListenArgs};
+use avp_host::commands::{bench, train};
 use avp_host::BadInput;
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -22,6 +23,10 @@ enum Command {
     Onsets(OnsetsArgs),
     /// Live edge stream with statistics, from a serial device or a local microphone.
     Listen(ListenArgs),
+    /// Train a policy on a replay buffer.
+    Train(train::Args),
+    /// Benchmarks (`avp bench policy …`).
+    Bench(bench::Args),
 }
 
 fn main() -> ExitCode {
@@ -50,6 +55,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Features(args) => run_features(&args, &mut out)?,
         Command::Onsets(args) => run_onsets(&args, &mut out)?,
         Command::Listen(args) => listen::run(&args, &mut out)?,
+        Command::Train(args) => train::run(args)?,
+        Command::Bench(args) => bench::run(args)?,
     }
     std::io::Write::flush(&mut out)?;
     Ok(())

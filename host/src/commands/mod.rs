@@ -1,4 +1,6 @@
 //! One module per `avp` subcommand: its clap arguments and its `run`.
 
+pub mod bench;
 pub mod features;
 pub mod listen;
+pub mod train;

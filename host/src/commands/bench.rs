@@ -1,0 +1,94 @@
+//! `avp bench policy`: milliseconds per action chunk at batch 1 and training samples per second.
+//!
+//! ```text
+//! avp bench policy --config cpu|dp3 --fusion NAME [--device cpu|cuda] [--threads N] [--json]
+//! ```
+use avp_models::bench::{bench_policy, BenchOptions};
+use avp_models::{FusionKind, PolicyConfig, Precision};
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    #[command(subcommand)]
+    pub what: What,
+}
+
+#[derive(Debug, clap::Subcommand)]
+pub enum What {
+    /// The diffusion policy: encoders + fusion + all DDIM steps per chunk, and training speed.
+    Policy(PolicyArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct PolicyArgs {
+    /// cpu or dp3.
+    #[arg(long, default_value = "cpu")]
+    pub config: String,
+    #[arg(long, default_value = "hierarchical")]
+    pub fusion: String,
+    /// cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// libtorch intra-op threads.
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Sampling path: reference, f32 or bf16 (default: the fastest for the device).
+    #[arg(long)]
+    pub precision: Option<String>,
+    /// Timed chunks.
+    #[arg(long, default_value_t = 20)]
+    pub iters: usize,
+    /// Training batch for the samples/s figure (0 skips it).
+    #[arg(long, default_value_t = 16)]
+    pub train_batch: usize,
+    #[arg(long, default_value_t = 3)]
+    pub train_steps: usize,
+    /// Skip timing the f32 reference path.
+    #[arg(long)]
+    pub no_reference: bool,
+    /// One JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    match args.what {
+        What::Policy(p) => run_policy(p),
+    }
+}
+
+fn run_policy(args: PolicyArgs) -> anyhow::Result<()> {
+    let fusion: FusionKind = args.fusion.parse()?;
+    let mut opts = BenchOptions::new(PolicyConfig::by_name(&args.config)?, fusion);
+    opts.device = avp_models::policy::parse_device(&args.device)?;
+    opts.threads = args.threads;
+    opts.precision = args
+        .precision
+        .as_deref()
+        .map(str::parse::<Precision>)
+        .transpose()?;
+    opts.iters = args.iters.max(1);
+    opts.train_batch = args.train_batch;
+    opts.train_steps = args.train_steps;
+    opts.compare_reference = !args.no_reference;
+    let r = bench_policy(&opts)?;
+    if args.json {
+        println!("{}", r.to_json());
+        return Ok(());
+    }
+    println!(
+        "policy {} / {} on {} ({} threads, {} parameters, {} path)",
+        r.config, r.fusion, r.device, r.threads, r.parameters, r.precision
+    );
+    println!(
+        "  ms per chunk: median {:.2}, p90 {:.2} ({} chunks, batch 1); CPU time per chunk {:.2} ms",
+        r.ms_per_chunk_median, r.ms_per_chunk_p90, r.chunks_timed, r.cpu_ms_per_chunk_median
+    );
+    if let (Some(m), Some(d)) = (r.reference_ms_per_chunk_median, r.max_abs_diff_vs_reference) {
+        println!("  f32 reference path: median {m:.2} ms; fast path within {d:.2e} of it (normalised units)");
+    }
+    println!(
+        "  training: {:.1} samples/s (batch {})",
+        r.train_samples_per_s, r.train_batch
+    );
+    Ok(())
+}

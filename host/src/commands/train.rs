@@ -1,0 +1,116 @@
+//! `avp train`: train a policy on a replay buffer (and, optionally, pre-train its audio encoder
+//! first, paper Section IV-A).
+//!
+//! ```text
+//! avp train --data pour.zarr --fusion hierarchical --config cpu --out runs/pour \
+//!           [--device cpu|cuda] [--steps N] [--seed S] [--resume]
+//! ```
+//! The trained policy is `OUT/policy/` (what `Policy::load` takes); periodic checkpoints, with the
+//! optimiser state for `--resume`, are under `OUT/checkpoints/`.
+use std::path::PathBuf;
+
+use anyhow::Context;
+use avp_models::train::{self, PretrainOptions, TrainOptions};
+use avp_models::{FusionKind, PolicyConfig};
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Replay buffer (Zarr v2, DP3 layout) to train on.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Fusion: pc_state, concat, maniwav, hierarchical, bbfm_only, imm_only.
+    #[arg(long, default_value = "hierarchical")]
+    pub fusion: String,
+    /// Policy configuration: cpu or dp3 (tiny for smoke runs).
+    #[arg(long, default_value = "cpu")]
+    pub config: String,
+    /// Output folder (policy/ and checkpoints/ go inside).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Optimisation steps in total (a resumed run continues up to this count).
+    #[arg(long, default_value_t = 3000)]
+    pub steps: u64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Continue from the newest checkpoint in --out.
+    #[arg(long)]
+    pub resume: bool,
+    #[arg(long, default_value_t = 64)]
+    pub batch_size: usize,
+    /// Peak learning rate (AdamW, cosine schedule after warm-up).
+    #[arg(long, default_value_t = 1e-4)]
+    pub lr: f64,
+    #[arg(long, default_value_t = 500)]
+    pub warmup_steps: u64,
+    #[arg(long, default_value_t = 500)]
+    pub checkpoint_every: u64,
+    /// Start from pre-trained audio/proprioception encoder weights (safetensors).
+    #[arg(long)]
+    pub audio_pretrained: Option<PathBuf>,
+    /// Pre-train the audio encoder for this many steps first (writes OUT/audio_pretrain.safetensors).
+    #[arg(long, default_value_t = 0)]
+    pub pretrain_audio_steps: u64,
+    /// libtorch intra-op threads (default: libtorch's choice).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let config = PolicyConfig::by_name(&args.config)?;
+    let fusion: FusionKind = args.fusion.parse()?;
+    let device = avp_models::policy::parse_device(&args.device)?;
+    if let Some(n) = args.threads {
+        avp_models::set_num_threads(n);
+    }
+    let mut audio_pretrained = args.audio_pretrained.clone();
+    if args.pretrain_audio_steps > 0 {
+        let out_file = args.out.join("audio_pretrain.safetensors");
+        let (first, last) = train::pretrain_audio(&PretrainOptions {
+            data: args.data.clone(),
+            config: config.clone(),
+            out_file: out_file.clone(),
+            device,
+            steps: args.pretrain_audio_steps,
+            seed: args.seed,
+            batch_size: args.batch_size,
+            progress: !args.quiet,
+        })
+        .context("audio pre-training")?;
+        eprintln!(
+            "audio pre-training: reconstruction loss {first:.4} -> {last:.4}, saved {}",
+            out_file.display()
+        );
+        audio_pretrained = Some(out_file);
+    }
+    let mut opts = TrainOptions::new(&args.data, config, fusion, &args.out);
+    opts.device = device;
+    opts.steps = args.steps;
+    opts.seed = args.seed;
+    opts.resume = args.resume;
+    opts.batch_size = args.batch_size;
+    opts.lr = args.lr;
+    opts.warmup_steps = args.warmup_steps;
+    opts.checkpoint_every = args.checkpoint_every;
+    opts.audio_pretrained = audio_pretrained;
+    opts.progress = !args.quiet;
+    let report =
+        train::train(&opts).with_context(|| format!("training on {}", args.data.display()))?;
+    if let Some(step) = report.resumed_from {
+        eprintln!("resumed from step {step}");
+    }
+    eprintln!(
+        "trained {} steps ({} parameters), final loss {:.5}, {:.1} samples/s; policy in {}",
+        report.steps_done,
+        report.parameters,
+        report.final_loss,
+        report.samples_per_s,
+        report.policy_dir.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,74 @@
+//! The dual-path audio encoder f_a (paper Section IV-A) over a window of log-Mel frames.
+//!
+//! Input: (B, T, M) mel values in dB, already normalised by [`normalise_db`]. The temporal branch
+//! convolves across frames with the mel bands as channels (transients, onsets); the spectral
+//! branch convolves across mel bins with the frames as channels (resonances). Each branch is
+//! pooled by mean and by max over its convolved axis (max keeps sparse events that a mean would
+//! wash out), the four pooled vectors are concatenated and projected to D with a LayerNorm.
+use tch::{nn, nn::Module, Tensor};
+
+use crate::layers;
+
+/// The dB floor of the wire format: q = 0 means −96 dB, each step is 0.5 dB.
+pub const DB_FLOOR: f64 = -96.0;
+/// dB per quantisation step of the wire format.
+pub const DB_STEP: f64 = 0.5;
+
+/// Quantised wire value → dB (what the host receives; [`crate::policy::Observation`] takes dB).
+pub fn dequantise_db(q: u8) -> f32 {
+    (DB_FLOOR + DB_STEP * q as f64) as f32
+}
+
+/// dB → the encoder's input scale: a fixed affine map that sends [−96, 0] dB to [−1, 1]
+/// (fixed, not learnt from data, so no statistics are needed for audio).
+pub fn normalise_db(db: &Tensor) -> Tensor {
+    (db - DB_FLOOR / 2.0) / (-DB_FLOOR / 2.0)
+}
+
+#[derive(Debug)]
+pub struct AudioEncoder {
+    t1: nn::Conv1D,
+    t2: nn::Conv1D,
+    f1: nn::Conv1D,
+    f2: nn::Conv1D,
+    proj: nn::Linear,
+    norm: nn::LayerNorm,
+}
+
+fn strided(p: nn::Path, input: usize, output: usize) -> nn::Conv1D {
+    layers::conv1d(p, input as i64, output as i64, 5, 2, 2)
+}
+
+impl AudioEncoder {
+    pub fn new(p: &nn::Path, frames: usize, mels: usize, channels: usize, d: usize) -> Self {
+        Self {
+            t1: strided(p / "t1", mels, channels),
+            t2: strided(p / "t2", channels, channels),
+            f1: strided(p / "f1", frames, channels),
+            f2: strided(p / "f2", channels, channels),
+            proj: layers::linear(p / "proj", 4 * channels as i64, d as i64),
+            norm: nn::layer_norm(p / "norm", vec![d as i64], Default::default()),
+        }
+    }
+}
+
+impl Module for AudioEncoder {
+    /// (B, T, M) normalised mel → (B, D).
+    fn forward(&self, mel: &Tensor) -> Tensor {
+        let t = self
+            .t2
+            .forward(&self.t1.forward(&mel.transpose(1, 2)).relu())
+            .relu();
+        let f = self.f2.forward(&self.f1.forward(mel).relu()).relu();
+        let pooled = Tensor::cat(
+            &[
+                t.mean_dim(-1, false, None),
+                t.amax(-1, false),
+                f.mean_dim(-1, false, None),
+                f.amax(-1, false),
+            ],
+            -1,
+        );
+        self.norm.forward(&self.proj.forward(&pooled))
+    }
+}

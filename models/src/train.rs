@@ -1,0 +1,830 @@
+//! Training: `avp train` (the diffusion policy, end to end) and the audio-encoder pre-training of
+//! Section IV-A.
+//!
+//! Samples are Diffusion Policy's: every window of H steps that starts at most N_o − 1 steps before
+//! an episode and ends at most N_a − 1 steps after it, padded by repeating the episode's edge
+//! rows; the observation is the window's first N_o steps, the target its H actions. The audio
+//! window of a step is the T frames that end with that step's last wire frame (frames before the
+//! episode repeat its first frame).
+//!
+//! Each optimisation step draws its batch, diffusion steps and noise from a generator seeded by
+//! (seed, step), and checkpoints hold the raw weights, EMA weights and AdamW moments, so a resumed
+//! run continues exactly where the interrupted one was.
+use std::collections::HashMap;
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use tch::{nn, nn::Module, Device, Tensor};
+
+use crate::attention::Mlp2;
+use crate::audio_encoder::{AudioEncoder, DB_FLOOR, DB_STEP};
+use crate::checkpoint::{self, Manifest};
+use crate::config::{FusionKind, PolicyConfig};
+use crate::dataset::{ReplayBuffer, ACTION_DIM, FRAMES_PER_STEP, N_MELS, STATE_DIM};
+use crate::ddim::Ddim;
+use crate::ema;
+use crate::error::{CheckpointError, ModelError};
+use crate::fast_unet::Precision;
+use crate::normaliser::LimitsNormaliser;
+use crate::policy::Policy;
+use crate::policy_net::{parameter_count, ObsTensors, PolicyNet};
+use crate::rng::SplitMix64;
+use crate::state_encoder::StateEncoder;
+
+/// A replay buffer held in memory, ready for sampling.
+#[derive(Debug, Clone)]
+pub struct TrainData {
+    pub n_points: usize,
+    pub point_cloud: Vec<f32>,
+    pub state: Vec<f32>,
+    pub action: Vec<f32>,
+    /// Quantised wire frames, steps × FRAMES_PER_STEP × N_MELS (empty when not loaded).
+    pub audio_mel: Vec<u8>,
+    pub episodes: Vec<Range<usize>>,
+    pub fingerprint: String,
+    pub path: String,
+}
+
+impl TrainData {
+    /// Read the whole store. Audio is read only when `with_audio`.
+    pub fn load(path: &Path, cfg: &PolicyConfig, with_audio: bool) -> Result<Self, ModelError> {
+        let buf = ReplayBuffer::open(path)?;
+        if buf.n_points() != cfg.n_points {
+            return Err(ModelError::BadConfig(format!(
+                "{} has {} points per cloud, configuration `{}` needs {}",
+                path.display(),
+                buf.n_points(),
+                cfg.name,
+                cfg.n_points
+            )));
+        }
+        if cfg.state_dim != STATE_DIM
+            || cfg.action_dim != ACTION_DIM
+            || (with_audio && cfg.n_mels != N_MELS)
+        {
+            return Err(ModelError::BadConfig(
+                "state/action/mel widths differ from the dataset layout".into(),
+            ));
+        }
+        let rows = 0..buf.n_steps();
+        let episodes = (0..buf.n_episodes())
+            .filter_map(|i| buf.episode_range(i))
+            .collect();
+        Ok(Self {
+            n_points: buf.n_points(),
+            point_cloud: buf.read_point_cloud(rows.clone())?,
+            state: buf.read_state(rows.clone())?,
+            action: buf.read_action(rows.clone())?,
+            audio_mel: if with_audio {
+                buf.read_audio_mel(rows)?
+            } else {
+                Vec::new()
+            },
+            episodes,
+            fingerprint: buf.fingerprint(),
+            path: path.display().to_string(),
+        })
+    }
+
+    pub fn n_steps(&self) -> usize {
+        self.state.len() / STATE_DIM
+    }
+}
+
+/// Diffusion Policy's `SequenceSampler` index: (episode, window start relative to the episode).
+#[derive(Debug, Clone)]
+pub struct SequenceSampler {
+    windows: Vec<(usize, isize)>,
+    horizon: usize,
+    n_obs: usize,
+    audio_frames: usize,
+}
+
+impl SequenceSampler {
+    pub fn new(data: &TrainData, cfg: &PolicyConfig) -> Self {
+        let pad_before = cfg.n_obs as isize - 1;
+        let pad_after = cfg.n_action_exec as isize - 1;
+        let mut windows = Vec::new();
+        for (e, ep) in data.episodes.iter().enumerate() {
+            let len = ep.len() as isize;
+            for start in -pad_before..=(len - cfg.horizon as isize + pad_after) {
+                windows.push((e, start));
+            }
+        }
+        Self {
+            windows,
+            horizon: cfg.horizon,
+            n_obs: cfg.n_obs,
+            audio_frames: cfg.audio_frames,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.windows.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.windows.is_empty()
+    }
+
+    /// The dataset row of window position `k` (edge rows repeat).
+    fn row(data: &TrainData, episode: usize, start: isize, k: usize) -> usize {
+        let ep = &data.episodes[episode];
+        let offset = (start + k as isize).clamp(0, ep.len() as isize - 1) as usize;
+        ep.start + offset
+    }
+
+    /// Append the normalised audio window (T × M) of dataset row `row` in `episode` to `out`.
+    fn push_audio(&self, data: &TrainData, episode: usize, row: usize, out: &mut Vec<f32>) {
+        let first = data.episodes[episode].start * FRAMES_PER_STEP;
+        let last = row * FRAMES_PER_STEP + FRAMES_PER_STEP - 1;
+        for j in 0..self.audio_frames {
+            let frame =
+                (last as isize - (self.audio_frames - 1 - j) as isize).max(first as isize) as usize;
+            let q = &data.audio_mel[frame * N_MELS..(frame + 1) * N_MELS];
+            // dB = floor + q·step, then the encoder's fixed affine to [-1, 1] (see audio_encoder).
+            out.extend(q.iter().map(|&q| {
+                ((DB_FLOOR + DB_STEP * q as f64 - DB_FLOOR / 2.0) / (-DB_FLOOR / 2.0)) as f32
+            }));
+        }
+    }
+
+    /// Assemble a batch of windows on the CPU: (observation tensors, normalised actions (B, H, A)).
+    pub fn batch(
+        &self,
+        data: &TrainData,
+        picks: &[usize],
+        state_norm: &LimitsNormaliser,
+        action_norm: &LimitsNormaliser,
+        with_audio: bool,
+    ) -> (ObsTensors, Tensor) {
+        let b = picks.len() as i64;
+        let (n_obs, h) = (self.n_obs, self.horizon);
+        let mut points = Vec::with_capacity(picks.len() * n_obs * data.n_points * 3);
+        let mut state = Vec::with_capacity(picks.len() * n_obs * STATE_DIM);
+        let mut mel = Vec::new();
+        let mut action = Vec::with_capacity(picks.len() * h * ACTION_DIM);
+        for &pick in picks {
+            let (e, start) = self.windows[pick % self.windows.len()];
+            for k in 0..n_obs {
+                let r = Self::row(data, e, start, k);
+                points.extend_from_slice(
+                    &data.point_cloud[r * data.n_points * 3..(r + 1) * data.n_points * 3],
+                );
+                state.extend_from_slice(&data.state[r * STATE_DIM..(r + 1) * STATE_DIM]);
+                if with_audio {
+                    self.push_audio(data, e, r, &mut mel);
+                }
+            }
+            for k in 0..h {
+                let r = Self::row(data, e, start, k);
+                action.extend_from_slice(&data.action[r * ACTION_DIM..(r + 1) * ACTION_DIM]);
+            }
+        }
+        state_norm.normalise_slice(&mut state);
+        action_norm.normalise_slice(&mut action);
+        let n = n_obs as i64;
+        let obs = ObsTensors {
+            mel: with_audio.then(|| {
+                Tensor::from_slice(&mel).view([b, n, self.audio_frames as i64, N_MELS as i64])
+            }),
+            points: Tensor::from_slice(&points).view([b, n, data.n_points as i64, 3]),
+            state: Tensor::from_slice(&state).view([b, n, STATE_DIM as i64]),
+        };
+        (
+            obs,
+            Tensor::from_slice(&action).view([b, h as i64, ACTION_DIM as i64]),
+        )
+    }
+}
+
+/// AdamW (decoupled weight decay) with its moments kept as named tensors so they can be saved.
+pub struct AdamW {
+    pub lr: f64,
+    pub betas: (f64, f64),
+    pub eps: f64,
+    pub weight_decay: f64,
+    names: Vec<String>,
+    params: Vec<Tensor>,
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+    t: u64,
+}
+
+impl AdamW {
+    /// DP3's settings: lr 1e-4, betas (0.95, 0.999), weight decay 1e-6.
+    pub fn new(vs: &nn::VarStore) -> Self {
+        let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let m = vars.iter().map(|(_, p)| p.zeros_like()).collect();
+        let v = vars.iter().map(|(_, p)| p.zeros_like()).collect();
+        let (names, params) = vars.into_iter().unzip();
+        Self {
+            lr: 1e-4,
+            betas: (0.95, 0.999),
+            eps: 1e-8,
+            weight_decay: 1e-6,
+            names,
+            params,
+            m,
+            v,
+            t: 0,
+        }
+    }
+
+    pub fn zero_grad(&mut self) {
+        for p in &mut self.params {
+            p.zero_grad();
+        }
+    }
+
+    /// One update with learning rate `lr`.
+    pub fn step(&mut self, lr: f64) -> Result<(), ModelError> {
+        self.t += 1;
+        let (b1, b2) = self.betas;
+        let bc1 = 1.0 - b1.powi(self.t as i32);
+        let bc2 = 1.0 - b2.powi(self.t as i32);
+        tch::no_grad(|| {
+            for ((p, m), v) in self.params.iter_mut().zip(&mut self.m).zip(&mut self.v) {
+                let g = p.grad();
+                if !g.defined() {
+                    continue;
+                }
+                let _ = m.f_mul_scalar_(b1)?.f_add_(&(&g * (1.0 - b1)))?;
+                let _ = v.f_mul_scalar_(b2)?.f_add_(&(&g * &g * (1.0 - b2)))?;
+                let _ = p.f_mul_scalar_(1.0 - lr * self.weight_decay)?;
+                let update = &*m / ((&*v / bc2).sqrt() + self.eps) * (lr / bc1);
+                let _ = p.f_sub_(&update)?;
+            }
+            Ok::<(), tch::TchError>(())
+        })?;
+        Ok(())
+    }
+
+    /// Moments and step count as named tensors.
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        let mut out = Vec::with_capacity(2 * self.names.len() + 1);
+        for ((n, m), v) in self.names.iter().zip(&self.m).zip(&self.v) {
+            out.push((format!("adam_m/{n}"), m.shallow_clone()));
+            out.push((format!("adam_v/{n}"), v.shallow_clone()));
+        }
+        out.push(("adam_t".into(), Tensor::from_slice(&[self.t as i64])));
+        out
+    }
+
+    pub fn load_state(
+        &mut self,
+        tensors: &HashMap<String, Tensor>,
+        path: &Path,
+    ) -> Result<(), CheckpointError> {
+        let missing = |n: &str| CheckpointError::Mismatch {
+            path: path.to_path_buf(),
+            message: format!("training state lacks `{n}`"),
+        };
+        tch::no_grad(|| {
+            for ((n, m), v) in self.names.iter().zip(&mut self.m).zip(&mut self.v) {
+                let (km, kv) = (format!("adam_m/{n}"), format!("adam_v/{n}"));
+                let sm = tensors.get(&km).ok_or_else(|| missing(&km))?;
+                let sv = tensors.get(&kv).ok_or_else(|| missing(&kv))?;
+                if sm.size() != m.size() || sv.size() != v.size() {
+                    return Err(missing(&km));
+                }
+                m.copy_(sm);
+                v.copy_(sv);
+            }
+            Ok(())
+        })?;
+        let t = tensors.get("adam_t").ok_or_else(|| missing("adam_t"))?;
+        self.t = t.int64_value(&[0]).max(0) as u64;
+        Ok(())
+    }
+}
+
+/// diffusers' cosine schedule with linear warm-up.
+pub fn learning_rate(base: f64, step: u64, warmup: u64, total: u64) -> f64 {
+    if step < warmup {
+        return base * (step + 1) as f64 / warmup.max(1) as f64;
+    }
+    let progress = (step - warmup) as f64 / (total.saturating_sub(warmup)).max(1) as f64;
+    base * 0.5 * (1.0 + (std::f64::consts::PI * progress.min(1.0)).cos())
+}
+
+/// Everything `avp train` takes.
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    pub data: PathBuf,
+    pub config: PolicyConfig,
+    pub fusion: FusionKind,
+    pub out: PathBuf,
+    pub device: Device,
+    pub steps: u64,
+    pub seed: u64,
+    pub resume: bool,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub warmup_steps: u64,
+    pub checkpoint_every: u64,
+    /// Audio (and proprioception) encoder weights from [`pretrain_audio`].
+    pub audio_pretrained: Option<PathBuf>,
+    pub progress: bool,
+    /// Stop (with a checkpoint) after this many steps of this invocation, e.g. to time-box a run;
+    /// `--resume` continues it on the same schedule.
+    pub stop_after: Option<u64>,
+}
+
+impl TrainOptions {
+    /// Defaults for the given data, configuration, fusion and output folder.
+    pub fn new(
+        data: impl Into<PathBuf>,
+        config: PolicyConfig,
+        fusion: FusionKind,
+        out: impl Into<PathBuf>,
+    ) -> Self {
+        Self {
+            data: data.into(),
+            config,
+            fusion,
+            out: out.into(),
+            device: Device::Cpu,
+            steps: 3000,
+            seed: 0,
+            resume: false,
+            batch_size: 64,
+            lr: 1e-4,
+            warmup_steps: 500,
+            checkpoint_every: 500,
+            audio_pretrained: None,
+            progress: true,
+            stop_after: None,
+        }
+    }
+}
+
+/// What a run did.
+#[derive(Debug, Clone)]
+pub struct TrainReport {
+    pub steps_done: u64,
+    pub resumed_from: Option<u64>,
+    pub final_loss: f64,
+    pub samples_per_s: f64,
+    pub policy_dir: PathBuf,
+    pub parameters: i64,
+}
+
+fn progress_bar(total: u64, start: u64, enabled: bool) -> indicatif::ProgressBar {
+    if !enabled {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new(total);
+    let style = indicatif::ProgressStyle::with_template(
+        "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} {msg} ETA {eta}",
+    )
+    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
+    bar.set_style(style);
+    bar.set_position(start);
+    bar
+}
+
+/// Per-step generator: the same (seed, step) always draws the same batch, t and noise.
+fn step_rng(seed: u64, step: u64) -> SplitMix64 {
+    let mut r = SplitMix64::new(seed ^ step.wrapping_mul(0xD1B5_4A32_D192_ED03));
+    r.next_u64();
+    r
+}
+
+/// A training step's random draws.
+struct Draws {
+    picks: Vec<usize>,
+    t: Vec<i64>,
+    noise: Tensor,
+}
+
+fn draws(seed: u64, step: u64, batch: usize, windows: usize, cfg: &PolicyConfig) -> Draws {
+    let mut r = step_rng(seed, step);
+    let picks = (0..batch).map(|_| r.below(windows)).collect();
+    let t = (0..batch)
+        .map(|_| r.below(cfg.train_steps) as i64)
+        .collect();
+    let noise = Tensor::from_slice(&r.normals(batch * cfg.horizon * cfg.action_dim)).view([
+        batch as i64,
+        cfg.horizon as i64,
+        cfg.action_dim as i64,
+    ]);
+    Draws { picks, t, noise }
+}
+
+/// The model being trained: raw weights, EMA weights and optimiser.
+pub struct Trainer {
+    pub cfg: PolicyConfig,
+    pub fusion: FusionKind,
+    pub vs: nn::VarStore,
+    pub net: PolicyNet,
+    pub ema_vs: nn::VarStore,
+    pub ema_net: PolicyNet,
+    pub opt: AdamW,
+    pub ddim: Ddim,
+    pub step: u64,
+}
+
+impl Trainer {
+    pub fn new(
+        cfg: &PolicyConfig,
+        fusion: FusionKind,
+        device: Device,
+        seed: u64,
+    ) -> Result<Self, ModelError> {
+        cfg.validate()?;
+        tch::manual_seed(seed as i64);
+        let vs = nn::VarStore::new(device);
+        let net = PolicyNet::new(&vs.root(), cfg, fusion);
+        let ema_vs = nn::VarStore::new(device);
+        let ema_net = PolicyNet::new(&ema_vs.root(), cfg, fusion);
+        ema::copy(&ema_vs, &vs)?;
+        let opt = AdamW::new(&vs);
+        Ok(Self {
+            cfg: cfg.clone(),
+            fusion,
+            vs,
+            net,
+            ema_vs,
+            ema_net,
+            opt,
+            ddim: Ddim::new(cfg.train_steps, cfg.inference_steps),
+            step: 0,
+        })
+    }
+
+    /// One optimisation step on a prepared batch; returns the loss.
+    pub fn step_on(
+        &mut self,
+        obs: &ObsTensors,
+        action: &Tensor,
+        t: &[i64],
+        noise: &Tensor,
+        lr: f64,
+    ) -> Result<f64, ModelError> {
+        let device = self.vs.device();
+        let obs = obs.to_device(device);
+        let loss = self.net.loss(
+            &obs,
+            &action.to_device(device),
+            &self.ddim,
+            t,
+            &noise.to_device(device),
+        );
+        let value = loss.double_value(&[]);
+        if !value.is_finite() {
+            return Err(ModelError::Training(format!(
+                "loss became {value} at step {}",
+                self.step
+            )));
+        }
+        self.opt.zero_grad();
+        loss.backward();
+        self.opt.step(lr)?;
+        ema::update(&self.ema_vs, &self.vs, self.step)?;
+        self.step += 1;
+        Ok(value)
+    }
+
+    fn train_state(&self) -> Vec<(String, Tensor)> {
+        let mut out: Vec<(String, Tensor)> = self
+            .vs
+            .variables()
+            .into_iter()
+            .map(|(n, t)| (format!("model/{n}"), t))
+            .collect();
+        out.extend(self.opt.state());
+        out
+    }
+
+    /// Restore from a training checkpoint folder.
+    fn restore(&mut self, dir: &Path, manifest: &Manifest) -> Result<(), ModelError> {
+        let weights = dir.join(checkpoint::WEIGHTS_FILE);
+        let ema_tensors = checkpoint::read_tensors(&weights, Some(&manifest.weights_sha256))?;
+        checkpoint::load_into(&self.ema_vs, &ema_tensors, &weights)?;
+        let state_path = dir.join(checkpoint::TRAIN_STATE_FILE);
+        let state = checkpoint::read_tensors(&state_path, None)?;
+        let model: HashMap<String, Tensor> = state
+            .iter()
+            .filter_map(|(k, v)| {
+                k.strip_prefix("model/")
+                    .map(|n| (n.to_string(), v.shallow_clone()))
+            })
+            .collect();
+        checkpoint::load_into(&self.vs, &model, &state_path)?;
+        self.opt.load_state(&state, &state_path)?;
+        self.step = manifest.step;
+        Ok(())
+    }
+
+    /// Load pre-trained `audio.*` and `state.*` encoder weights into both stores.
+    pub fn load_pretrained_encoders(&mut self, path: &Path) -> Result<usize, ModelError> {
+        let tensors = checkpoint::read_tensors(path, None)?;
+        let vars = self.vs.variables();
+        let mut loaded = 0;
+        tch::no_grad(|| {
+            for (name, src) in &tensors {
+                if !(name.starts_with("audio.") || name.starts_with("state.")) {
+                    continue;
+                }
+                let var = vars.get(name).ok_or_else(|| CheckpointError::Mismatch {
+                    path: path.to_path_buf(),
+                    message: format!("`{name}` is not in the policy (a fusion without audio?)"),
+                })?;
+                if var.size() != src.size() {
+                    return Err(CheckpointError::Mismatch {
+                        path: path.to_path_buf(),
+                        message: format!(
+                            "`{name}` has shape {:?}, the policy needs {:?}",
+                            src.size(),
+                            var.size()
+                        ),
+                    });
+                }
+                var.shallow_clone().copy_(src);
+                loaded += 1;
+            }
+            Ok(())
+        })?;
+        if loaded == 0 {
+            return Err(CheckpointError::Mismatch {
+                path: path.to_path_buf(),
+                message: "no audio./state. tensors in the file".into(),
+            }
+            .into());
+        }
+        ema::copy(&self.ema_vs, &self.vs)?;
+        Ok(loaded)
+    }
+}
+
+fn manifest_for(
+    opts: &TrainOptions,
+    data: &TrainData,
+    action: &LimitsNormaliser,
+    state: &LimitsNormaliser,
+    step: u64,
+    params: i64,
+) -> Manifest {
+    let mut m = Manifest::new(&opts.config, opts.fusion, action.clone(), state.clone());
+    m.dataset_fingerprint = data.fingerprint.clone();
+    m.dataset_path = data.path.clone();
+    m.step = step;
+    m.parameters = params;
+    m.audio_pretrained = opts
+        .audio_pretrained
+        .as_ref()
+        .map(|p| p.display().to_string());
+    m
+}
+
+/// Keep only the newest `keep` periodic checkpoints.
+fn prune_checkpoints(out: &Path, keep: usize) {
+    let dir = checkpoint::checkpoints_dir(out);
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return;
+    };
+    let mut steps: Vec<(u64, PathBuf)> = entries
+        .flatten()
+        .filter_map(|e| {
+            let n = e.file_name().to_string_lossy().to_string();
+            n.strip_prefix("step_")
+                .and_then(|s| s.parse().ok())
+                .map(|s| (s, e.path()))
+        })
+        .collect();
+    steps.sort();
+    let excess = steps.len().saturating_sub(keep);
+    for (_, p) in steps.into_iter().take(excess) {
+        let _ = std::fs::remove_dir_all(p);
+    }
+}
+
+/// `avp train`: train a policy on a replay buffer; the result is `OUT/policy/` (EMA weights),
+/// with periodic checkpoints under `OUT/checkpoints/`.
+pub fn train(opts: &TrainOptions) -> Result<TrainReport, ModelError> {
+    let cfg = &opts.config;
+    cfg.validate()?;
+    let with_audio = opts.fusion.uses_audio();
+    let data = TrainData::load(&opts.data, cfg, with_audio)?;
+    let sampler = SequenceSampler::new(&data, cfg);
+    if sampler.is_empty() {
+        return Err(ModelError::Training(format!(
+            "{} has no episode long enough for a window",
+            opts.data.display()
+        )));
+    }
+    let action_norm = LimitsNormaliser::fit(&data.action, ACTION_DIM);
+    let state_norm = LimitsNormaliser::fit(&data.state, STATE_DIM);
+    let mut trainer = Trainer::new(cfg, opts.fusion, opts.device, opts.seed)?;
+    trainer.opt.lr = opts.lr;
+    if let Some(p) = &opts.audio_pretrained {
+        trainer.load_pretrained_encoders(p)?;
+    }
+    let params = parameter_count(&trainer.vs);
+    let mut resumed_from = None;
+    if opts.resume {
+        if let Some(dir) = checkpoint::latest_checkpoint(&opts.out) {
+            let m = checkpoint::read_manifest(&dir)?;
+            if m.config != *cfg || m.fusion != opts.fusion {
+                return Err(ModelError::Training(format!(
+                    "{}: checkpoint is for {} / {}, not {} / {}",
+                    dir.display(),
+                    m.config.name,
+                    m.fusion,
+                    cfg.name,
+                    opts.fusion
+                )));
+            }
+            if m.dataset_fingerprint != data.fingerprint {
+                return Err(ModelError::Training(format!(
+                    "{}: checkpoint was trained on other data ({})",
+                    dir.display(),
+                    m.dataset_path
+                )));
+            }
+            trainer.restore(&dir, &m)?;
+            resumed_from = Some(m.step);
+        }
+    }
+    std::fs::create_dir_all(checkpoint::checkpoints_dir(&opts.out)).map_err(|e| {
+        CheckpointError::Io {
+            path: opts.out.clone(),
+            message: e.to_string(),
+        }
+    })?;
+    let bar = progress_bar(opts.steps, trainer.step, opts.progress);
+    let warmup = opts.warmup_steps.min(opts.steps / 10);
+    let started = Instant::now();
+    let first_step = trainer.step;
+    let mut last_loss = f64::NAN;
+    let budget = opts.stop_after.unwrap_or(u64::MAX);
+    while trainer.step < opts.steps && trainer.step - first_step < budget {
+        let step = trainer.step;
+        let d = draws(opts.seed, step, opts.batch_size, sampler.len(), cfg);
+        let (obs, action) = sampler.batch(&data, &d.picks, &state_norm, &action_norm, with_audio);
+        let lr = learning_rate(opts.lr, step, warmup, opts.steps);
+        last_loss = trainer.step_on(&obs, &action, &d.t, &d.noise, lr)?;
+        bar.set_message(format!("loss {last_loss:.4} lr {lr:.2e}"));
+        bar.inc(1);
+        let done = trainer.step;
+        let last_of_run = done == opts.steps || done - first_step == budget;
+        if done % opts.checkpoint_every.max(1) == 0 || last_of_run {
+            let manifest = manifest_for(opts, &data, &action_norm, &state_norm, done, params);
+            let dir = checkpoint::checkpoints_dir(&opts.out).join(format!("step_{done:08}"));
+            checkpoint::save(
+                &dir,
+                &manifest,
+                &trainer.ema_vs,
+                &[(checkpoint::TRAIN_STATE_FILE, trainer.train_state())],
+            )?;
+            prune_checkpoints(&opts.out, 2);
+        }
+    }
+    bar.finish_and_clear();
+    let elapsed = started.elapsed().as_secs_f64();
+    let trained = trainer.step - first_step;
+    let manifest = manifest_for(opts, &data, &action_norm, &state_norm, trainer.step, params);
+    let policy_dir = opts.out.join("policy");
+    checkpoint::save(&policy_dir, &manifest, &trainer.ema_vs, &[])?;
+    Ok(TrainReport {
+        steps_done: trained,
+        resumed_from,
+        final_loss: last_loss,
+        samples_per_s: if elapsed > 0.0 {
+            (trained as usize * opts.batch_size) as f64 / elapsed
+        } else {
+            0.0
+        },
+        policy_dir,
+        parameters: params,
+    })
+}
+
+/// Load the trained policy of a finished run for evaluation.
+pub fn load_trained(
+    out: &Path,
+    device: Device,
+    precision: Precision,
+) -> Result<Policy, ModelError> {
+    Policy::load_with(out.join("policy"), device, precision)
+}
+
+/// The audio/proprioception auto-encoder of Section IV-A: f_a and f_s encode a step's audio
+/// window and state, a decoder reconstructs both from [x_a ‖ x_s].
+pub struct AudioAutoencoder {
+    pub audio: AudioEncoder,
+    pub state: StateEncoder,
+    pub decoder: Mlp2,
+    frames: usize,
+}
+
+impl AudioAutoencoder {
+    pub fn new(root: &nn::Path, cfg: &PolicyConfig) -> Self {
+        Self {
+            audio: AudioEncoder::new(
+                &(root / "audio"),
+                cfg.audio_frames,
+                cfg.n_mels,
+                cfg.audio_channels,
+                cfg.d,
+            ),
+            state: StateEncoder::new(&(root / "state"), cfg.state_dim, cfg.d),
+            decoder: Mlp2::new(
+                &(root / "decoder"),
+                2 * cfg.d,
+                256,
+                cfg.audio_frames * cfg.n_mels + cfg.state_dim,
+            ),
+            frames: cfg.audio_frames,
+        }
+    }
+
+    /// Reconstruction loss for mel (B, T, M) and state (B, S), both normalised.
+    pub fn loss(&self, mel: &Tensor, state: &Tensor) -> Tensor {
+        let b = mel.size()[0];
+        let code = Tensor::cat(&[self.audio.forward(mel), self.state.forward(state)], -1);
+        let rec = self.decoder.forward(&code);
+        let n_mel = (self.frames * N_MELS) as i64;
+        let mel_rec = rec.narrow(1, 0, n_mel);
+        let state_rec = rec.narrow(1, n_mel, rec.size()[1] - n_mel);
+        mel_rec.mse_loss(&mel.view([b, -1]), tch::Reduction::Mean)
+            + state_rec.mse_loss(state, tch::Reduction::Mean)
+    }
+}
+
+/// Options of the audio pre-training.
+#[derive(Debug, Clone)]
+pub struct PretrainOptions {
+    pub data: PathBuf,
+    pub config: PolicyConfig,
+    pub out_file: PathBuf,
+    pub device: Device,
+    pub steps: u64,
+    pub seed: u64,
+    pub batch_size: usize,
+    pub progress: bool,
+}
+
+/// Pre-train the audio encoder jointly with the proprioception encoder by auto-encoding; writes
+/// their weights (`audio.*`, `state.*`, `decoder.*`) to `out_file` (safetensors) and returns the
+/// first and last losses.
+pub fn pretrain_audio(opts: &PretrainOptions) -> Result<(f64, f64), ModelError> {
+    let cfg = &opts.config;
+    cfg.validate()?;
+    let data = TrainData::load(&opts.data, cfg, true)?;
+    let state_norm = LimitsNormaliser::fit(&data.state, STATE_DIM);
+    let action_norm = LimitsNormaliser::fit(&data.action, ACTION_DIM);
+    let mut one_step = cfg.clone();
+    one_step.n_obs = 1;
+    let sampler = SequenceSampler::new(&data, &one_step);
+    tch::manual_seed(opts.seed as i64);
+    let vs = nn::VarStore::new(opts.device);
+    let ae = AudioAutoencoder::new(&vs.root(), cfg);
+    let mut opt = AdamW::new(&vs);
+    let bar = progress_bar(opts.steps, 0, opts.progress);
+    let (mut first, mut last) = (f64::NAN, f64::NAN);
+    for step in 0..opts.steps {
+        let mut r = step_rng(opts.seed ^ 0xA0D10, step);
+        let picks: Vec<usize> = (0..opts.batch_size)
+            .map(|_| r.below(sampler.len().max(1)))
+            .collect();
+        let (obs, _) = sampler.batch(&data, &picks, &state_norm, &action_norm, true);
+        let b = picks.len() as i64;
+        let mel = obs
+            .mel
+            .as_ref()
+            .map(|m| m.view([b, cfg.audio_frames as i64, N_MELS as i64]))
+            .ok_or_else(|| ModelError::Training("no audio in batch".into()))?;
+        let loss = ae.loss(
+            &mel.to_device(opts.device),
+            &obs.state.view([b, STATE_DIM as i64]).to_device(opts.device),
+        );
+        let value = loss.double_value(&[]);
+        if !value.is_finite() {
+            return Err(ModelError::Training(format!(
+                "pre-training loss became {value} at step {step}"
+            )));
+        }
+        opt.zero_grad();
+        loss.backward();
+        opt.step(1e-3 * learning_rate(1.0, step, opts.steps / 20, opts.steps))?;
+        if step == 0 {
+            first = value;
+        }
+        last = value;
+        bar.set_message(format!("loss {value:.4}"));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    if let Some(parent) = opts.out_file.parent() {
+        std::fs::create_dir_all(parent).map_err(|e| CheckpointError::Io {
+            path: parent.to_path_buf(),
+            message: e.to_string(),
+        })?;
+    }
+    checkpoint::write_weights(&vs, &opts.out_file)?;
+    Ok((first, last))
+}
