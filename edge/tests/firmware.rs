@@ -3,15 +3,21 @@
 
 use avp_edge::firmware::{dsp_config, stream_recording, BoardInfo, Firmware, TX_QUEUE_LEN};
 use avp_edge::{FrontEnd, HOP_LEN, HOP_US};
-use avp_protocol::edge_link::{Config, CostUnit, EdgeMsg, EdgeMsgDecoder, HostMsg, Ping, MAX_WIRE_FRAME};
+use avp_protocol::edge_link::{
+    Config, CostUnit, EdgeMsg, EdgeMsgDecoder, HostMsg, Ping, MAX_WIRE_FRAME,
+};
 
-const INFO: BoardInfo = BoardInfo { board: "test-board", cost_unit: CostUnit::Instructions };
+const INFO: BoardInfo = BoardInfo {
+    board: "test-board",
+    cost_unit: CostUnit::Instructions,
+};
 
 /// A deterministic, non-trivial hop (a chirp with some noise).
 fn hop(j: usize) -> [i16; HOP_LEN] {
     core::array::from_fn(|i| {
         let n = (j * HOP_LEN + i) as f32;
-        let x = (n * 0.01 + n * n * 1e-7).sin() * 8000.0 + ((n as u32).wrapping_mul(2_654_435_761) >> 20) as f32;
+        let x = (n * 0.01 + n * n * 1e-7).sin() * 8000.0
+            + ((n as u32).wrapping_mul(2_654_435_761) >> 20) as f32;
         x as i16
     })
 }
@@ -20,7 +26,9 @@ fn drain(core: &mut Firmware) -> Vec<EdgeMsg> {
     let mut decoder = EdgeMsgDecoder::new();
     let mut out = Vec::new();
     while let Some(frame) = core.pop_tx() {
-        decoder.feed(&frame, |m| out.push(m.expect("the core only sends valid frames")));
+        decoder.feed(&frame, |m| {
+            out.push(m.expect("the core only sends valid frames"))
+        });
     }
     out
 }
@@ -32,7 +40,15 @@ fn send(core: &mut Firmware, msg: &HostMsg, now_us: u64) {
 }
 
 fn frames(msgs: &[EdgeMsg]) -> Vec<&avp_protocol::edge_link::FeatureFrame> {
-    msgs.iter().filter_map(|m| if let EdgeMsg::Frame(f) = m { Some(f) } else { None }).collect()
+    msgs.iter()
+        .filter_map(|m| {
+            if let EdgeMsg::Frame(f) = m {
+                Some(f)
+            } else {
+                None
+            }
+        })
+        .collect()
 }
 
 #[test]
@@ -40,11 +56,20 @@ fn boots_with_a_hello_describing_the_front_end() {
     let mut core = Firmware::new(INFO);
     core.boot(5);
     let msgs = drain(&mut core);
-    let [EdgeMsg::Hello(hello)] = msgs.as_slice() else { panic!("expected one hello, got {msgs:?}") };
+    let [EdgeMsg::Hello(hello)] = msgs.as_slice() else {
+        panic!("expected one hello, got {msgs:?}")
+    };
     assert_eq!(hello.protocol_version, avp_protocol::PROTOCOL_VERSION);
     assert_eq!(hello.board.as_str(), "test-board");
     assert_eq!(hello.dsp, dsp_config());
-    assert_eq!((hello.dsp.sample_rate_hz, hello.dsp.hop_len, hello.dsp.n_mels), (16_000, 160, 64));
+    assert_eq!(
+        (
+            hello.dsp.sample_rate_hz,
+            hello.dsp.hop_len,
+            hello.dsp.n_mels
+        ),
+        (16_000, 160, 64)
+    );
 }
 
 #[test]
@@ -64,7 +89,11 @@ fn frames_carry_the_front_end_output_and_their_first_sample_time() {
     assert_eq!(got.len(), 17, "frame k completes with hop k + 3");
     for (k, (f, e)) in got.iter().zip(&expected).enumerate() {
         assert_eq!(f.seq, k as u32);
-        assert_eq!(f.t_edge_us, t0 + k as u64 * HOP_US, "the time of frame k's first sample");
+        assert_eq!(
+            f.t_edge_us,
+            t0 + k as u64 * HOP_US,
+            "the time of frame k's first sample"
+        );
         assert_eq!(f.mel, e.mel_q);
         assert_eq!((f.onset_strength, f.onset), (e.onset_strength_q, e.onset));
     }
@@ -85,7 +114,11 @@ fn a_full_queue_drops_new_frames_and_counts_them() {
     assert_eq!(seqs, (0..TX_QUEUE_LEN as u32).collect::<Vec<_>>());
     core.audio_hop(&hop(hops), hops as u64 * HOP_US);
     let next = drain(&mut core);
-    assert_eq!(frames(&next)[0].seq, TX_QUEUE_LEN as u32 + 10, "the host sees the gap");
+    assert_eq!(
+        frames(&next)[0].seq,
+        TX_QUEUE_LEN as u32 + 10,
+        "the host sees the gap"
+    );
 }
 
 #[test]
@@ -95,26 +128,47 @@ fn ping_is_answered_ahead_of_queued_frames() {
     for j in 0..8 {
         core.audio_hop(&hop(j), j as u64 * HOP_US);
     }
-    send(&mut core, &HostMsg::Ping(Ping { id: 7, t_host_us: 123 }), 90_000);
+    send(
+        &mut core,
+        &HostMsg::Ping(Ping {
+            id: 7,
+            t_host_us: 123,
+        }),
+        90_000,
+    );
     let msgs = drain(&mut core);
-    let EdgeMsg::Pong(pong) = &msgs[0] else { panic!("pong first, got {:?}", msgs[0]) };
-    assert_eq!((pong.id, pong.t_host_us, pong.t_edge_rx_us), (7, 123, 90_000));
+    let EdgeMsg::Pong(pong) = &msgs[0] else {
+        panic!("pong first, got {:?}", msgs[0])
+    };
+    assert_eq!(
+        (pong.id, pong.t_host_us, pong.t_edge_rx_us),
+        (7, 123, 90_000)
+    );
 }
 
 #[test]
 fn configure_is_acknowledged_with_what_took_effect() {
     let mut core = Firmware::new(INFO);
-    let wanted = Config { heartbeat_interval_ms: 250, onset_threshold: 512, onset_refractory_ms: 95 };
+    let wanted = Config {
+        heartbeat_interval_ms: 250,
+        onset_threshold: 512,
+        onset_refractory_ms: 95,
+    };
     send(&mut core, &HostMsg::Configure(wanted), 0);
     let msgs = drain(&mut core);
-    let [EdgeMsg::ConfigAck(ack)] = msgs.as_slice() else { panic!("{msgs:?}") };
+    let [EdgeMsg::ConfigAck(ack)] = msgs.as_slice() else {
+        panic!("{msgs:?}")
+    };
     assert_eq!(ack.heartbeat_interval_ms, 250);
     assert_eq!(ack.onset_threshold, 512, "2.0 dB is representable");
     assert_eq!(ack.onset_refractory_ms, 100, "rounded up to whole hops");
     core.boot(0);
     drain(&mut core);
     core.tick(250_000);
-    assert!(matches!(drain(&mut core).as_slice(), [EdgeMsg::Heartbeat(_)]), "new heartbeat period");
+    assert!(
+        matches!(drain(&mut core).as_slice(), [EdgeMsg::Heartbeat(_)]),
+        "new heartbeat period"
+    );
 }
 
 #[test]
@@ -138,13 +192,20 @@ fn stop_and_start_streaming_leave_no_gap() {
 #[test]
 fn garbage_from_the_host_is_counted_and_harmless() {
     let mut core = Firmware::new(INFO);
-    let junk: Vec<u8> = (0..2000u32).map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8).collect();
+    let junk: Vec<u8> = (0..2000u32)
+        .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
+        .collect();
     core.receive(&junk, 0);
     assert!(core.counters().host_rx_errors > 0);
     // Hosts lead each command with a delimiter (an empty frame, ignored) for this reason.
     core.receive(&[0], 0);
     send(&mut core, &HostMsg::RequestHello, 0);
-    assert!(drain(&mut core).iter().any(|m| matches!(m, EdgeMsg::Hello(_))), "still answers after garbage");
+    assert!(
+        drain(&mut core)
+            .iter()
+            .any(|m| matches!(m, EdgeMsg::Hello(_))),
+        "still answers after garbage"
+    );
 }
 
 #[test]
@@ -157,8 +218,17 @@ fn heartbeats_report_counters_and_cost() {
     core.hop_cost(300);
     core.tick(1_000_000);
     let msgs = drain(&mut core);
-    let [EdgeMsg::Heartbeat(hb)] = msgs.as_slice() else { panic!("{msgs:?}") };
-    assert_eq!((hb.audio_blocks_dropped, hb.cost_per_hop_mean, hb.cost_per_hop_max), (2, 200, 300));
+    let [EdgeMsg::Heartbeat(hb)] = msgs.as_slice() else {
+        panic!("{msgs:?}")
+    };
+    assert_eq!(
+        (
+            hb.audio_blocks_dropped,
+            hb.cost_per_hop_mean,
+            hb.cost_per_hop_max
+        ),
+        (2, 200, 300)
+    );
     assert_eq!(hb.cost_unit, CostUnit::Instructions);
     core.tick(1_500_000);
     assert!(drain(&mut core).is_empty(), "next heartbeat not due yet");
@@ -173,7 +243,11 @@ fn a_recording_streams_as_a_live_core_would() {
     let mut seqs = Vec::new();
     decoder.feed(&wire, |m| {
         if let Ok(EdgeMsg::Frame(f)) = m {
-            assert_eq!(f.t_edge_us, u64::from(f.seq) * HOP_US, "sample clock from 0");
+            assert_eq!(
+                f.t_edge_us,
+                u64::from(f.seq) * HOP_US,
+                "sample clock from 0"
+            );
             seqs.push(f.seq);
         }
     });

@@ -59,7 +59,10 @@ impl std::str::FromStr for FaultSpec {
     fn from_str(spec: &str) -> Result<Self, Self::Err> {
         let mut out = FaultSpec::default();
         for entry in spec.split(',').map(str::trim).filter(|e| !e.is_empty()) {
-            out.apply(entry).map_err(|reason| FaultSpecError { entry: entry.into(), reason })?;
+            out.apply(entry).map_err(|reason| FaultSpecError {
+                entry: entry.into(),
+                reason,
+            })?;
         }
         Ok(out)
     }
@@ -68,7 +71,11 @@ impl std::str::FromStr for FaultSpec {
 impl FaultSpec {
     /// True when nothing is injected.
     pub fn is_clean(&self) -> bool {
-        *self == FaultSpec { seed: self.seed, ..FaultSpec::default() }
+        *self
+            == FaultSpec {
+                seed: self.seed,
+                ..FaultSpec::default()
+            }
     }
 
     fn apply(&mut self, entry: &str) -> Result<(), String> {
@@ -86,7 +93,12 @@ impl FaultSpec {
             "unplug" => self.unplug = Some(periodic(value)?),
             "drift" => self.drift_ppm = value.parse().map_err(|_| "drift is whole ppm")?,
             "seed" => self.seed = value.parse().map_err(|_| "seed is a whole number")?,
-            _ => return Err("unknown fault (ber, drop, garbage, truncate, stall, unplug, drift, seed)".into()),
+            _ => {
+                return Err(
+                    "unknown fault (ber, drop, garbage, truncate, stall, unplug, drift, seed)"
+                        .into(),
+                )
+            }
         }
         Ok(())
     }
@@ -116,7 +128,10 @@ pub fn duration(v: &str) -> Result<Duration, String> {
 
 fn periodic(v: &str) -> Result<Periodic, String> {
     let (period, length) = v.split_once(':').ok_or("expected PERIOD:LENGTH")?;
-    let p = Periodic { period: duration(period)?, length: duration(length)? };
+    let p = Periodic {
+        period: duration(period)?,
+        length: duration(length)?,
+    };
     if p.length >= p.period {
         return Err("the fault must be shorter than its period".into());
     }
@@ -297,7 +312,10 @@ impl FaultInjector {
         self.report.garbage_bytes += bytes as u64;
         // Garbage not ending in a delimiter runs into the next frame and spoils it.
         self.next_frame_spoiled |= garbage.last() != Some(&0);
-        Some(Chunk { bytes: garbage, intact_seq: None })
+        Some(Chunk {
+            bytes: garbage,
+            intact_seq: None,
+        })
     }
 
     fn emit_frame(&mut self, mut frame: Vec<u8>) -> Chunk {
@@ -314,7 +332,10 @@ impl FaultInjector {
         let seq = self.note_frame(&original, damaged);
         // A flipped or dropped delimiter merges this frame with the next.
         self.next_frame_spoiled |= delimiter_lost;
-        Chunk { bytes: frame, intact_seq: seq.filter(|_| !damaged) }
+        Chunk {
+            bytes: frame,
+            intact_seq: seq.filter(|_| !damaged),
+        }
     }
 
     /// Bit flips and byte drops; returns true if the closing delimiter did not survive.

@@ -9,7 +9,10 @@ use thiserror::Error;
 #[derive(Debug, Error)]
 pub enum AudioFileError {
     #[error("cannot open {path}: {source}")]
-    Open { path: String, source: std::io::Error },
+    Open {
+        path: String,
+        source: std::io::Error,
+    },
     #[error("{path} is not a readable WAV file: {reason}")]
     NotWav { path: String, reason: String },
     #[error("{path} is truncated: its header promises more samples than the file holds")]
@@ -17,7 +20,11 @@ pub enum AudioFileError {
     #[error("{path} holds no audio samples")]
     Empty { path: String },
     #[error("cannot resample {path} from {rate} Hz: {reason}")]
-    Resample { path: String, rate: u32, reason: String },
+    Resample {
+        path: String,
+        rate: u32,
+        reason: String,
+    },
 }
 
 /// Mono samples in [-1, 1) at `rate` Hz.
@@ -40,7 +47,10 @@ fn read_mono(path: &Path, name: &str) -> Result<MonoF64, AudioFileError> {
         source,
     })?;
     let reader = hound::WavReader::new(std::io::BufReader::new(file)).map_err(|e| {
-        AudioFileError::NotWav { path: name.to_owned(), reason: e.to_string() }
+        AudioFileError::NotWav {
+            path: name.to_owned(),
+            reason: e.to_string(),
+        }
     })?;
     let spec = reader.spec();
     let interleaved = read_samples(reader, name)?;
@@ -50,9 +60,14 @@ fn read_mono(path: &Path, name: &str) -> Result<MonoF64, AudioFileError> {
         .map(|frame| frame.iter().sum::<f64>() / channels as f64)
         .collect();
     if samples.is_empty() {
-        return Err(AudioFileError::Empty { path: name.to_owned() });
+        return Err(AudioFileError::Empty {
+            path: name.to_owned(),
+        });
     }
-    Ok(MonoF64 { rate: spec.sample_rate, samples })
+    Ok(MonoF64 {
+        rate: spec.sample_rate,
+        samples,
+    })
 }
 
 /// All samples as f64 in [-1, 1), whatever the stored format.
@@ -65,11 +80,17 @@ fn read_samples<R: std::io::Read>(
     let map_err = |e: hound::Error| match e {
         // hound reports a sample cut short by the end of the file as this I/O error.
         hound::Error::IoError(ref io)
-            if io.kind() == std::io::ErrorKind::UnexpectedEof || io.to_string().contains("enough bytes") =>
+            if io.kind() == std::io::ErrorKind::UnexpectedEof
+                || io.to_string().contains("enough bytes") =>
         {
-            AudioFileError::Truncated { path: name.to_owned() }
+            AudioFileError::Truncated {
+                path: name.to_owned(),
+            }
         }
-        other => AudioFileError::NotWav { path: name.to_owned(), reason: other.to_string() },
+        other => AudioFileError::NotWav {
+            path: name.to_owned(),
+            reason: other.to_string(),
+        },
     };
     let samples: Vec<f64> = match spec.sample_format {
         hound::SampleFormat::Float => reader
@@ -87,7 +108,9 @@ fn read_samples<R: std::io::Read>(
         }
     };
     if samples.len() < expected {
-        return Err(AudioFileError::Truncated { path: name.to_owned() });
+        return Err(AudioFileError::Truncated {
+            path: name.to_owned(),
+        });
     }
     Ok(samples)
 }
@@ -160,7 +183,11 @@ mod tests {
             channels,
             sample_rate: rate,
             bits_per_sample: bits,
-            sample_format: if float { hound::SampleFormat::Float } else { hound::SampleFormat::Int },
+            sample_format: if float {
+                hound::SampleFormat::Float
+            } else {
+                hound::SampleFormat::Int
+            },
         }
     }
 
@@ -191,7 +218,12 @@ mod tests {
         ];
         for (k, s) in cases.into_iter().enumerate() {
             let path = dir.path().join(format!("{k}.wav"));
-            write_wav(&path, s, s.sample_rate as usize, tone(s.sample_rate, 1000.0));
+            write_wav(
+                &path,
+                s,
+                s.sample_rate as usize,
+                tone(s.sample_rate, 1000.0),
+            );
             let pcm = load_pcm16k(&path).unwrap();
             assert_eq!(pcm.len(), 16_000, "{s:?}: one second in, one second out");
             let a = amplitude_at(&pcm[2000..14000], 1000.0);
@@ -203,7 +235,13 @@ mod tests {
     fn stereo_is_downmixed_by_averaging() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("lr.wav");
-        write_wav(&path, spec(16_000, 2, 16, false), 100, |_, c| if c == 0 { 0.5 } else { 0.0 });
+        write_wav(&path, spec(16_000, 2, 16, false), 100, |_, c| {
+            if c == 0 {
+                0.5
+            } else {
+                0.0
+            }
+        });
         let pcm = load_pcm16k(&path).unwrap();
         assert!(pcm.iter().all(|&x| x == 8192), "mean of 0.5 and 0");
     }
@@ -212,19 +250,33 @@ mod tests {
     fn bad_files_get_typed_errors() {
         let dir = tempfile::tempdir().unwrap();
         let missing = dir.path().join("missing.wav");
-        assert!(matches!(load_pcm16k(&missing), Err(AudioFileError::Open { .. })));
+        assert!(matches!(
+            load_pcm16k(&missing),
+            Err(AudioFileError::Open { .. })
+        ));
 
         let text = dir.path().join("text.wav");
         std::fs::write(&text, b"this is not audio").unwrap();
-        assert!(matches!(load_pcm16k(&text), Err(AudioFileError::NotWav { .. })));
+        assert!(matches!(
+            load_pcm16k(&text),
+            Err(AudioFileError::NotWav { .. })
+        ));
 
         let good = dir.path().join("good.wav");
-        write_wav(&good, spec(16_000, 1, 16, false), 16_000, tone(16_000, 440.0));
+        write_wav(
+            &good,
+            spec(16_000, 1, 16, false),
+            16_000,
+            tone(16_000, 440.0),
+        );
         let bytes = std::fs::read(&good).unwrap();
         let cut = dir.path().join("cut.wav");
         std::fs::write(&cut, &bytes[..bytes.len() / 2 + 1]).unwrap();
         let result = load_pcm16k(&cut);
-        assert!(matches!(result, Err(AudioFileError::Truncated { .. })), "{result:?}");
+        assert!(
+            matches!(result, Err(AudioFileError::Truncated { .. })),
+            "{result:?}"
+        );
 
         let header_only = dir.path().join("header.wav");
         std::fs::write(&header_only, &bytes[..30]).unwrap();
@@ -232,6 +284,9 @@ mod tests {
 
         let empty = dir.path().join("empty.wav");
         write_wav(&empty, spec(16_000, 1, 16, false), 0, tone(16_000, 440.0));
-        assert!(matches!(load_pcm16k(&empty), Err(AudioFileError::Empty { .. })));
+        assert!(matches!(
+            load_pcm16k(&empty),
+            Err(AudioFileError::Empty { .. })
+        ));
     }
 }

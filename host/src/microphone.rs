@@ -38,18 +38,45 @@ impl Microphone {
         // ALSA prints its own diagnostics on stderr while probing; our error says it in one line.
         let device = with_stderr_silenced(|| pick_device(name))?;
         let name = device.name().unwrap_or_else(|_| "unnamed".into());
-        let open_err = |reason: String| MicrophoneError::Open { name: name.clone(), reason };
-        let config = with_stderr_silenced(|| device.default_input_config()).map_err(|e| open_err(e.to_string()))?;
+        let open_err = |reason: String| MicrophoneError::Open {
+            name: name.clone(),
+            reason,
+        };
+        let config = with_stderr_silenced(|| device.default_input_config())
+            .map_err(|e| open_err(e.to_string()))?;
         let rate_hz = config.sample_rate().0;
         let channels = usize::from(config.channels()).max(1);
         let (tx, samples) = sync_channel::<Vec<f32>>(64);
-        let stream = with_stderr_silenced(|| build_stream(&device, &config, channels, tx)).map_err(open_err)?;
-        stream.play().map_err(|e| MicrophoneError::Open { name: name.clone(), reason: e.to_string() })?;
+        let stream = with_stderr_silenced(|| build_stream(&device, &config, channels, tx))
+            .map_err(open_err)?;
+        stream.play().map_err(|e| MicrophoneError::Open {
+            name: name.clone(),
+            reason: e.to_string(),
+        })?;
         let resampler = (rate_hz != avp_edge::SAMPLE_RATE_HZ)
-            .then(|| FftFixedIn::new(rate_hz as usize, avp_edge::SAMPLE_RATE_HZ as usize, 480, 1, 1))
+            .then(|| {
+                FftFixedIn::new(
+                    rate_hz as usize,
+                    avp_edge::SAMPLE_RATE_HZ as usize,
+                    480,
+                    1,
+                    1,
+                )
+            })
             .transpose()
-            .map_err(|e| MicrophoneError::Open { name: name.clone(), reason: e.to_string() })?;
-        Ok(Self { _stream: stream, samples, resampler, pending: Vec::new(), out: Vec::new(), name, rate_hz })
+            .map_err(|e| MicrophoneError::Open {
+                name: name.clone(),
+                reason: e.to_string(),
+            })?;
+        Ok(Self {
+            _stream: stream,
+            samples,
+            resampler,
+            pending: Vec::new(),
+            out: Vec::new(),
+            name,
+            rate_hz,
+        })
     }
 
     /// Waits up to `timeout` for audio and returns every complete 160-sample hop so far.
@@ -76,7 +103,10 @@ impl Microphone {
         };
         self.pending.extend(block);
         while self.pending.len() >= resampler.input_frames_next() {
-            let chunk: Vec<f32> = self.pending.drain(..resampler.input_frames_next()).collect();
+            let chunk: Vec<f32> = self
+                .pending
+                .drain(..resampler.input_frames_next())
+                .collect();
             if let Ok(out) = resampler.process(&[chunk], None) {
                 self.out.extend(out[0].iter().map(|&x| to_i16(x)));
             }
@@ -87,7 +117,9 @@ impl Microphone {
 /// Runs `f` with file descriptor 2 pointed at /dev/null.
 fn with_stderr_silenced<T>(f: impl FnOnce() -> T) -> T {
     use std::os::fd::AsRawFd;
-    let Ok(null) = std::fs::OpenOptions::new().write(true).open("/dev/null") else { return f() };
+    let Ok(null) = std::fs::OpenOptions::new().write(true).open("/dev/null") else {
+        return f();
+    };
     // SAFETY: dup/dup2 on fd 2 and descriptors we own; fd 2 is restored before returning.
     let saved = unsafe { libc::dup(2) };
     if saved < 0 {
@@ -109,16 +141,25 @@ fn to_i16(x: f32) -> i16 {
 fn pick_device(name: &str) -> Result<cpal::Device, MicrophoneError> {
     let host = cpal::default_host();
     if name.is_empty() {
-        return host.default_input_device().ok_or(MicrophoneError::NoDefault);
+        return host
+            .default_input_device()
+            .ok_or(MicrophoneError::NoDefault);
     }
-    let devices: Vec<cpal::Device> = host.input_devices().map(|d| d.collect()).unwrap_or_default();
+    let devices: Vec<cpal::Device> = host
+        .input_devices()
+        .map(|d| d.collect())
+        .unwrap_or_default();
     let names: Vec<String> = devices.iter().filter_map(|d| d.name().ok()).collect();
     devices
         .into_iter()
         .find(|d| d.name().is_ok_and(|n| n == name))
         .ok_or_else(|| MicrophoneError::NoSuchDevice {
             name: name.into(),
-            available: if names.is_empty() { "none".into() } else { names.join(", ") },
+            available: if names.is_empty() {
+                "none".into()
+            } else {
+                names.join(", ")
+            },
         })
 }
 

@@ -5,14 +5,22 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 fn avp(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_avp")).args(args).output().expect("running avp")
+    Command::new(env!("CARGO_BIN_EXE_avp"))
+        .args(args)
+        .output()
+        .expect("running avp")
 }
 
 /// Knocks (decaying noise bursts) at `times` in faint noise, written at 44.1 kHz stereo so
 /// the downmix and resampler are on the path.
 fn knocks_wav(path: &Path, times: &[f64]) {
     let rate = 44_100u32;
-    let spec = hound::WavSpec { channels: 2, sample_rate: rate, bits_per_sample: 16, sample_format: hound::SampleFormat::Int };
+    let spec = hound::WavSpec {
+        channels: 2,
+        sample_rate: rate,
+        bits_per_sample: 16,
+        sample_format: hound::SampleFormat::Int,
+    };
     let mut w = hound::WavWriter::create(path, spec).unwrap();
     let mut seed = 12345u32;
     let mut noise = || {
@@ -40,26 +48,52 @@ fn features_csv_has_the_documented_header_and_one_row_per_hop() {
     let wav = dir.path().join("knocks.wav");
     let wire = dir.path().join("wire.bin");
     knocks_wav(&wav, &[1.0, 2.0]);
-    let out = avp(&["features", wav.to_str().unwrap(), "--wire", wire.to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = avp(&[
+        "features",
+        wav.to_str().unwrap(),
+        "--wire",
+        wire.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let csv = String::from_utf8(out.stdout).unwrap();
     let mut lines = csv.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
     assert_eq!(header.len(), 67);
     assert_eq!(&header[..4], &["t", "onset_strength", "onset", "mel_0"]);
     assert_eq!(header[66], "mel_63");
-    let rows: Vec<Vec<f64>> = lines.map(|l| l.split(',').map(|v| v.parse().unwrap()).collect()).collect();
-    assert_eq!(rows.len(), 4 * 16_000 / 160 - 3, "frame k completes with hop k + 3");
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(
+        rows.len(),
+        4 * 16_000 / 160 - 3,
+        "frame k completes with hop k + 3"
+    );
     for (k, row) in rows.iter().enumerate() {
         assert!((row[0] - k as f64 * 0.01).abs() < 1e-9, "t of row {k}");
         for &db in &row[3..] {
             let steps = (db + 96.0) / 0.5;
-            assert!((steps - steps.round()).abs() < 1e-9 && (-96.0..=31.5).contains(&db), "{db} is a wire value");
+            assert!(
+                (steps - steps.round()).abs() < 1e-9 && (-96.0..=31.5).contains(&db),
+                "{db} is a wire value"
+            );
         }
     }
-    assert_eq!(rows.iter().filter(|r| r[2] == 1.0).count(), 2, "two knocks, two onset flags");
+    assert_eq!(
+        rows.iter().filter(|r| r[2] == 1.0).count(),
+        2,
+        "two knocks, two onset flags"
+    );
     let bytes = std::fs::read(&wire).unwrap();
-    assert_eq!(bytes.iter().filter(|&&b| b == 0).count(), rows.len() + 1 + 4, "frames, the hello, a heartbeat per second");
+    assert_eq!(
+        bytes.iter().filter(|&&b| b == 0).count(),
+        rows.len() + 1 + 4,
+        "frames, the hello, a heartbeat per second"
+    );
 }
 
 #[test]
@@ -70,7 +104,11 @@ fn onsets_are_found_where_the_knocks_are() {
     knocks_wav(&wav, &truth);
     let out = avp(&["onsets", wav.to_str().unwrap()]);
     assert!(out.status.success());
-    let found: Vec<f64> = String::from_utf8(out.stdout).unwrap().lines().map(|l| l.parse().unwrap()).collect();
+    let found: Vec<f64> = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| l.parse().unwrap())
+        .collect();
     assert_eq!(found.len(), truth.len(), "{found:?}");
     for (f, t) in found.iter().zip(truth) {
         assert!((f - t).abs() < 0.015, "onset at {f} s, knock at {t} s");
@@ -93,7 +131,12 @@ fn bad_input_is_one_line_and_exit_code_2() {
         vec!["features", missing.to_str().unwrap()],
         vec!["onsets", text.to_str().unwrap()],
         vec!["features", cut.to_str().unwrap()],
-        vec!["features", good.to_str().unwrap(), "--wire", unwritable.to_str().unwrap()],
+        vec![
+            "features",
+            good.to_str().unwrap(),
+            "--wire",
+            unwritable.to_str().unwrap(),
+        ],
         vec!["features"],
         vec!["no-such-command"],
     ] {
@@ -102,7 +145,11 @@ fn bad_input_is_one_line_and_exit_code_2() {
         assert_eq!(out.status.code(), Some(2), "{args:?}: {stderr}");
         assert!(out.stdout.is_empty(), "{args:?} printed to stdout");
         if args.len() > 1 && args[0] != "no-such-command" {
-            assert_eq!(stderr.trim_end().lines().count(), 1, "{args:?}: one line, got {stderr}");
+            assert_eq!(
+                stderr.trim_end().lines().count(),
+                1,
+                "{args:?}: one line, got {stderr}"
+            );
             assert!(stderr.starts_with("avp: "), "{stderr}");
         }
     }

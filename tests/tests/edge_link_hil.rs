@@ -2,11 +2,11 @@
 //! QEMU) behind a pty, the host's `EdgeLink` reading it, checked against `avp features` for
 //! the same audio.
 
+use avp_edge::firmware::{stream_recording, BoardInfo};
 use avp_hil::faults::FaultSpec;
 use avp_hil::mcu::{Bench, BenchOptions, Pace};
 use avp_host::commands::features::frames_from_wire;
 use avp_host::edge_link::{EdgeLink, FrameRecord, LinkOptions, LinkState};
-use avp_edge::firmware::{stream_recording, BoardInfo};
 use avp_protocol::edge_link::CostUnit;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -20,18 +20,33 @@ fn demo_pcm() -> Vec<i16> {
 /// What `avp features` yields for `pcm`, by sequence number.
 fn ground_truth(pcm: &[i16]) -> BTreeMap<u32, FrameRecord> {
     let mut wire = Vec::new();
-    let info = BoardInfo { board: "truth", cost_unit: CostUnit::Cycles };
+    let info = BoardInfo {
+        board: "truth",
+        cost_unit: CostUnit::Cycles,
+    };
     stream_recording(info, pcm, |f| wire.extend_from_slice(f));
-    frames_from_wire(&wire).unwrap().into_iter().map(|f| (f.seq, f)).collect()
+    frames_from_wire(&wire)
+        .unwrap()
+        .into_iter()
+        .map(|f| (f.seq, f))
+        .collect()
 }
 
 /// Same features (timestamps aside: every edge has its own clock).
 fn same_content(a: &FrameRecord, b: &FrameRecord) -> bool {
-    a.seq == b.seq && a.mel_q == b.mel_q && a.onset_strength == b.onset_strength
+    a.seq == b.seq
+        && a.mel_q == b.mel_q
+        && a.onset_strength == b.onset_strength
         && a.onset_us.is_some() == b.onset_us.is_some()
 }
 
-fn options(pcm: Vec<i16>, qemu: bool, faults: FaultSpec, link: Option<PathBuf>, looping: bool) -> BenchOptions {
+fn options(
+    pcm: Vec<i16>,
+    qemu: bool,
+    faults: FaultSpec,
+    link: Option<PathBuf>,
+    looping: bool,
+) -> BenchOptions {
     BenchOptions {
         pcm,
         qemu,
@@ -67,46 +82,82 @@ fn in_process_mcu_on_a_pty_matches_avp_features_with_no_loss() {
     let link = EdgeLink::open(LinkOptions::new(bench.path().to_str().unwrap())).unwrap();
     let last = *truth.keys().last().unwrap();
     let deadline = Instant::now() + Duration::from_secs(30);
-    let got = collect(&link, |s| s.ring.latest().is_some_and(|f| f.frame.seq == last) || Instant::now() > deadline);
+    let got = collect(&link, |s| {
+        s.ring.latest().is_some_and(|f| f.frame.seq == last) || Instant::now() > deadline
+    });
     let state = link.state();
     assert_eq!(got.len(), truth.len(), "every frame arrives");
     assert!(got.iter().all(|f| same_content(f, &truth[&f.seq])));
     assert_eq!(state.counters.seq.lost, 0);
     assert_eq!(state.counters.decode.errors(), 0);
     let clock = state.clock_estimate().expect("pongs arrived");
-    assert!(clock.residual_us < 1_000.0, "clock residual {} µs", clock.residual_us);
+    assert!(
+        clock.residual_us < 1_000.0,
+        "clock residual {} µs",
+        clock.residual_us
+    );
 }
 
 #[test]
 fn qemu_firmware_on_a_pty_matches_avp_features_with_no_loss_at_real_time() {
     let pcm = demo_pcm();
     let truth = ground_truth(&pcm);
-    let bench = Bench::start(options(pcm, true, FaultSpec::default(), None, false))
-        .expect("QEMU and the firmware are installed by `cargo xtask setup` and `cargo xtask firmware`");
+    let bench = Bench::start(options(pcm, true, FaultSpec::default(), None, false)).expect(
+        "QEMU and the firmware are installed by `cargo xtask setup` and `cargo xtask firmware`",
+    );
     let link = EdgeLink::open(LinkOptions::new(bench.path().to_str().unwrap())).unwrap();
     let last = *truth.keys().last().unwrap();
     let deadline = Instant::now() + Duration::from_secs(30);
-    let got = collect(&link, |s| s.ring.latest().is_some_and(|f| f.frame.seq == last) || Instant::now() > deadline);
+    let got = collect(&link, |s| {
+        s.ring.latest().is_some_and(|f| f.frame.seq == last) || Instant::now() > deadline
+    });
     let state = link.state();
-    assert_eq!(state.hello.as_ref().map(|h| h.board.as_str()), Some("mps2-an386"));
+    assert_eq!(
+        state.hello.as_ref().map(|h| h.board.as_str()),
+        Some("mps2-an386")
+    );
     assert_eq!(got.len(), truth.len(), "every frame arrives");
-    let differing: Vec<u32> = got.iter().filter(|f| !same_content(f, &truth[&f.seq])).map(|f| f.seq).collect();
-    assert!(differing.is_empty(), "firmware frames differ from avp features at {differing:?}");
-    assert_eq!((state.counters.seq.lost, state.counters.decode.errors()), (0, 0));
+    let differing: Vec<u32> = got
+        .iter()
+        .filter(|f| !same_content(f, &truth[&f.seq]))
+        .map(|f| f.seq)
+        .collect();
+    assert!(
+        differing.is_empty(),
+        "firmware frames differ from avp features at {differing:?}"
+    );
+    assert_eq!(
+        (state.counters.seq.lost, state.counters.decode.errors()),
+        (0, 0)
+    );
     let clock = state.clock_estimate().expect("pongs arrived");
-    assert!(clock.residual_us < 1_000.0, "clock residual {} µs", clock.residual_us);
+    assert!(
+        clock.residual_us < 1_000.0,
+        "clock residual {} µs",
+        clock.residual_us
+    );
 }
 
 /// The scenario: a 60 s stream under bit errors (1e-4), garbage bursts and five
 /// unplug/replug cycles. Set AVP_FAULT_SECONDS to shorten it while developing.
 #[test]
 fn faults_never_let_a_corrupt_frame_through_and_loss_is_counted_exactly() {
-    let seconds: usize = std::env::var("AVP_FAULT_SECONDS").ok().and_then(|s| s.parse().ok()).unwrap_or(60);
+    let seconds: usize = std::env::var("AVP_FAULT_SECONDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(60);
     let demo = demo_pcm();
-    let pcm: Vec<i16> = demo.iter().copied().cycle().take(seconds * 16_000).collect();
+    let pcm: Vec<i16> = demo
+        .iter()
+        .copied()
+        .cycle()
+        .take(seconds * 16_000)
+        .collect();
     let truth = ground_truth(&pcm);
     let period = seconds as f64 / 5.5; // five unplugs within the stream
-    let spec: FaultSpec = format!("ber=1e-4,garbage=2s:64,unplug={period:.3}s:300ms,seed=11").parse().unwrap();
+    let spec: FaultSpec = format!("ber=1e-4,garbage=2s:64,unplug={period:.3}s:300ms,seed=11")
+        .parse()
+        .unwrap();
     let dir = tempfile::tempdir().unwrap();
     let link_path = dir.path().join("edge");
     let bench = Bench::start(options(pcm, false, spec, Some(link_path.clone()), false)).unwrap();
@@ -118,18 +169,42 @@ fn faults_never_let_a_corrupt_frame_through_and_loss_is_counted_exactly() {
     let report = bench.stop().unwrap();
     let state = link.state();
 
-    let corrupt: Vec<u32> = got.iter().filter(|f| !same_content(f, &truth[&f.seq])).map(|f| f.seq).collect();
+    let corrupt: Vec<u32> = got
+        .iter()
+        .filter(|f| !same_content(f, &truth[&f.seq]))
+        .map(|f| f.seq)
+        .collect();
     assert!(corrupt.is_empty(), "corrupted frames accepted: {corrupt:?}");
     let lost = &report.faults.frames_lost;
     assert_eq!(report.faults.unplugs, 5);
     assert!(report.faults.bits_flipped > 0 && report.faults.garbage_bytes > 0);
     assert!(!lost.is_empty());
     let received: std::collections::BTreeSet<u32> = got.iter().map(|f| f.seq).collect();
-    let expected: std::collections::BTreeSet<u32> = truth.keys().filter(|s| !lost.contains(s)).copied().collect();
-    assert_eq!(received, expected, "every frame that was not damaged arrives (resync at the first good frame)");
-    assert_eq!(state.counters.seq.lost, lost.len() as u64, "the host's loss counter equals what was injected");
+    let expected: std::collections::BTreeSet<u32> = truth
+        .keys()
+        .filter(|s| !lost.contains(s))
+        .copied()
+        .collect();
+    assert_eq!(
+        received, expected,
+        "every frame that was not damaged arrives (resync at the first good frame)"
+    );
+    assert_eq!(
+        state.counters.seq.lost,
+        lost.len() as u64,
+        "the host's loss counter equals what was injected"
+    );
     assert_eq!(state.stats.reconnects, 5);
-    for (replug, reconnect) in report.faults.replug_times_us.iter().zip(&state.stats.reconnect_times_us) {
-        assert!(reconnect >= replug && reconnect - replug < 1_000_000, "resumed {} µs after the replug", reconnect - replug);
+    for (replug, reconnect) in report
+        .faults
+        .replug_times_us
+        .iter()
+        .zip(&state.stats.reconnect_times_us)
+    {
+        assert!(
+            reconnect >= replug && reconnect - replug < 1_000_000,
+            "resumed {} µs after the replug",
+            reconnect - replug
+        );
     }
 }

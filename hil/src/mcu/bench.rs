@@ -92,7 +92,12 @@ impl Bench {
             };
             Box::new(QemuMcu::start(options.pcm.clone(), &qemu)?)
         } else {
-            let mcu = InProcessMcu::new(options.pcm.clone(), options.pace, options.looping, options.faults.drift_ppm);
+            let mcu = InProcessMcu::new(
+                options.pcm.clone(),
+                options.pace,
+                options.looping,
+                options.faults.drift_ppm,
+            );
             Box::new(mcu)
         };
         let pty = Pty::open()?;
@@ -121,7 +126,12 @@ impl Bench {
             .name("hil-bench".into())
             .spawn(move || runner.run(&stop_flag))
             .expect("spawning the bench thread");
-        Ok(Self { path, report, stop, thread: Some(thread) })
+        Ok(Self {
+            path,
+            report,
+            stop,
+            thread: Some(thread),
+        })
     }
 
     /// The device node for the host (the `--link` path if given).
@@ -142,13 +152,19 @@ impl Bench {
     /// Stops the bench and returns its report.
     pub fn stop(mut self) -> Result<BenchReport, BenchError> {
         self.stop.store(true, Ordering::Relaxed);
-        let result = self.thread.take().map_or(Ok(()), |t| t.join().unwrap_or(Ok(())));
+        let result = self
+            .thread
+            .take()
+            .map_or(Ok(()), |t| t.join().unwrap_or(Ok(())));
         result.map(|()| self.report())
     }
 
     /// Waits for the MCU to finish (audio over, everything delivered).
     pub fn wait(mut self) -> Result<BenchReport, BenchError> {
-        let result = self.thread.take().map_or(Ok(()), |t| t.join().unwrap_or(Ok(())));
+        let result = self
+            .thread
+            .take()
+            .map_or(Ok(()), |t| t.join().unwrap_or(Ok(())));
         result.map(|()| self.report())
     }
 }
@@ -256,7 +272,10 @@ impl Runner {
                     point_link(link, pty.path())?;
                 }
                 self.pty = Some(pty);
-                self.injector.report_mut().replug_times_us.push(avp_host::host_time::now_us());
+                self.injector
+                    .report_mut()
+                    .replug_times_us
+                    .push(avp_host::host_time::now_us());
             }
             (_, LinkPhase::Stalled) => self.injector.report_mut().stalls += 1,
             _ => {}

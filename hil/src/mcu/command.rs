@@ -52,7 +52,9 @@ impl McuArgs {
     pub fn options(&self) -> anyhow::Result<BenchOptions> {
         let faults: FaultSpec = self.faults.parse().map_err(BadInput::from_error)?;
         if faults.unplug.is_some() && self.link.is_none() {
-            return Err(BadInput::msg("unplug faults need --link PATH: the pty changes on every replug"));
+            return Err(BadInput::msg(
+                "unplug faults need --link PATH: the pty changes on every replug",
+            ));
         }
         let pcm = load_pcm16k(&self.wav).map_err(BadInput::from_error)?;
         Ok(BenchOptions {
@@ -60,7 +62,11 @@ impl McuArgs {
             qemu: self.qemu,
             firmware: self.firmware.clone().unwrap_or_else(default_firmware),
             icount: self.icount,
-            pace: if self.fast { Pace::Fast } else { Pace::Realtime },
+            pace: if self.fast {
+                Pace::Fast
+            } else {
+                Pace::Realtime
+            },
             looping: self.looping,
             faults,
             link: self.link.clone(),
@@ -72,7 +78,9 @@ impl McuArgs {
 pub fn run(args: &McuArgs, out: &mut impl Write) -> anyhow::Result<()> {
     let options = args.options()?;
     let bench = Bench::start(options).map_err(|e| match e {
-        super::bench::BenchError::Qemu(q @ super::qemu::QemuError::Missing) => BadInput::from_error(q),
+        super::bench::BenchError::Qemu(q @ super::qemu::QemuError::Missing) => {
+            BadInput::from_error(q)
+        }
         other => anyhow::Error::new(other),
     })?;
     writeln!(out, "avp-hil: edge on {}", bench.path().display())?;

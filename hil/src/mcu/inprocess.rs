@@ -27,13 +27,25 @@ pub struct InProcessMcu {
 impl InProcessMcu {
     /// An MCU that will hear `pcm` (16 kHz mono).
     pub fn new(pcm: Vec<i16>, pace: Pace, looping: bool, drift_ppm: i32) -> Self {
-        let info = BoardInfo { board: "hil-inprocess", cost_unit: CostUnit::Cycles };
-        Self { core: Firmware::new(info), pcm, pace, looping, drift_ppm, hops_fed: 0, booted: false }
+        let info = BoardInfo {
+            board: "hil-inprocess",
+            cost_unit: CostUnit::Cycles,
+        };
+        Self {
+            core: Firmware::new(info),
+            pcm,
+            pace,
+            looping,
+            drift_ppm,
+            hops_fed: 0,
+            booted: false,
+        }
     }
 
     /// Edge clock at bench time `t_us`.
     fn edge_us(&self, t_us: u64) -> u64 {
-        EDGE_EPOCH_US + (t_us as i128 + t_us as i128 * i128::from(self.drift_ppm) / 1_000_000) as u64
+        EDGE_EPOCH_US
+            + (t_us as i128 + t_us as i128 * i128::from(self.drift_ppm) / 1_000_000) as u64
     }
 
     fn hops_total(&self) -> u64 {
@@ -67,7 +79,9 @@ impl Mcu for InProcessMcu {
             Pace::Fast => self.hops_fed + FAST_HOPS_PER_TICK as u64,
         };
         while self.hops_fed < due {
-            let Some(hop) = self.hop(self.hops_fed).copied() else { break };
+            let Some(hop) = self.hop(self.hops_fed).copied() else {
+                break;
+            };
             // The sample clock is the edge clock: hop j starts at j × 10 ms.
             let t_first = EDGE_EPOCH_US + self.hops_fed * HOP_US;
             self.core.audio_hop(&hop, t_first);

@@ -18,7 +18,10 @@ pub enum PtyError {
     Create(#[from] nix::Error),
     /// The `--link` symlink could not be made.
     #[error("cannot create the link {path}: {source}")]
-    Link { path: PathBuf, source: std::io::Error },
+    Link {
+        path: PathBuf,
+        source: std::io::Error,
+    },
 }
 
 /// One pty: the bench holds the master; the host opens [`Pty::path`].
@@ -38,10 +41,17 @@ impl Pty {
         cfmakeraw(&mut termios);
         tcsetattr(slave.as_fd(), SetArg::TCSANOW, &termios)?;
         let flags = OFlag::from_bits_truncate(fcntl(master.as_raw_fd(), FcntlArg::F_GETFL)?);
-        fcntl(master.as_raw_fd(), FcntlArg::F_SETFL(flags | OFlag::O_NONBLOCK))?;
+        fcntl(
+            master.as_raw_fd(),
+            FcntlArg::F_SETFL(flags | OFlag::O_NONBLOCK),
+        )?;
         let path = std::fs::read_link(format!("/proc/self/fd/{}", slave.as_raw_fd()))
             .map_err(|_| PtyError::Create(nix::Error::ENOENT))?;
-        Ok(Self { master: File::from(master), _slave: slave, path })
+        Ok(Self {
+            master: File::from(master),
+            _slave: slave,
+            path,
+        })
     }
 
     /// The device node the host opens (`/dev/pts/N`).
@@ -62,10 +72,12 @@ impl Pty {
     pub fn unread(&self) -> usize {
         let mut n: nix::libc::c_int = 0;
         // SAFETY: FIONREAD on our own slave fd writes one int.
-        let rc = unsafe {
-            nix::libc::ioctl(self._slave.as_raw_fd(), nix::libc::FIONREAD, &mut n)
-        };
-        if rc == 0 { n.max(0) as usize } else { 0 }
+        let rc = unsafe { nix::libc::ioctl(self._slave.as_raw_fd(), nix::libc::FIONREAD, &mut n) };
+        if rc == 0 {
+            n.max(0) as usize
+        } else {
+            0
+        }
     }
 
     /// Writes as much of `bytes` as the pty takes now; returns how many (the rest waits: a
@@ -83,7 +95,10 @@ impl Pty {
 pub fn point_link(link: &Path, target: &Path) -> Result<(), PtyError> {
     let tmp = link.with_extension("avp-tmp");
     let _ = std::fs::remove_file(&tmp);
-    let err = |source| PtyError::Link { path: link.to_path_buf(), source };
+    let err = |source| PtyError::Link {
+        path: link.to_path_buf(),
+        source,
+    };
     std::os::unix::fs::symlink(target, &tmp).map_err(err)?;
     std::fs::rename(&tmp, link).map_err(err)
 }

@@ -24,7 +24,9 @@ pub fn default_firmware() -> PathBuf {
 #[derive(Debug, thiserror::Error)]
 pub enum QemuError {
     /// No QEMU on PATH.
-    #[error("qemu-system-arm not found: run `cargo xtask setup` (or `apt-get install qemu-system-arm`)")]
+    #[error(
+        "qemu-system-arm not found: run `cargo xtask setup` (or `apt-get install qemu-system-arm`)"
+    )]
     Missing,
     /// No firmware ELF.
     #[error("firmware {0} not found: build it with `cargo xtask firmware`")]
@@ -70,7 +72,10 @@ impl QemuMcu {
             return Err(QemuError::NoFirmware(options.firmware.clone()));
         }
         let io = |e: std::io::Error| QemuError::Io(e.to_string());
-        let workdir = tempfile::Builder::new().prefix("avp-qemu").tempdir().map_err(io)?;
+        let workdir = tempfile::Builder::new()
+            .prefix("avp-qemu")
+            .tempdir()
+            .map_err(io)?;
         let stream = workdir.path().join("pcm.raw");
         std::fs::write(&stream, b"").map_err(io)?;
         let log = workdir.path().join("firmware.defmt");
@@ -78,15 +83,30 @@ impl QemuMcu {
         let uart_path = read_pty_path(&mut child)?;
         let uart = open_raw(&uart_path).map_err(io)?;
         let stop = Arc::new(AtomicBool::new(false));
-        let feeder =
-            spawn_feeder(stream, pcm, options.pace, options.looping, options.drift_ppm, stop.clone());
-        Ok(Self { child, uart, _workdir: workdir, log, feeder: Some(feeder), stop })
+        let feeder = spawn_feeder(
+            stream,
+            pcm,
+            options.pace,
+            options.looping,
+            options.drift_ppm,
+            stop.clone(),
+        );
+        Ok(Self {
+            child,
+            uart,
+            _workdir: workdir,
+            log,
+            feeder: Some(feeder),
+            stop,
+        })
     }
 }
 
 fn which(program: &str) -> Option<PathBuf> {
     std::env::var_os("PATH").and_then(|paths| {
-        std::env::split_paths(&paths).map(|p| p.join(program)).find(|p| p.is_file())
+        std::env::split_paths(&paths)
+            .map(|p| p.join(program))
+            .find(|p| p.is_file())
     })
 }
 
@@ -97,9 +117,21 @@ fn spawn_qemu(qemu: &Path, o: &QemuOptions, stream: &Path, log: &Path) -> std::i
         o.drift_ppm
     );
     let mut cmd = Command::new(qemu);
-    cmd.args(["-machine", "mps2-an386", "-cpu", "cortex-m4", "-display", "none", "-monitor", "none"])
-        .args(["-serial", "pty"])
-        .args(["-chardev", &format!("file,id=semilog,path={}", log.display())]);
+    cmd.args([
+        "-machine",
+        "mps2-an386",
+        "-cpu",
+        "cortex-m4",
+        "-display",
+        "none",
+        "-monitor",
+        "none",
+    ])
+    .args(["-serial", "pty"])
+    .args([
+        "-chardev",
+        &format!("file,id=semilog,path={}", log.display()),
+    ]);
     if o.icount {
         semihosting.push_str(",arg=icount");
         cmd.args(["-icount", "shift=0,align=off,sleep=off"]);
@@ -131,7 +163,10 @@ fn read_pty_path(child: &mut Child) -> Result<PathBuf, QemuError> {
             }
         });
     }
-    let stdout = child.stdout.take().ok_or_else(|| QemuError::Io("no stdout".into()))?;
+    let stdout = child
+        .stdout
+        .take()
+        .ok_or_else(|| QemuError::Io("no stdout".into()))?;
     let mut lines = BufReader::new(stdout).lines();
     let deadline = Instant::now() + Duration::from_secs(10);
     while Instant::now() < deadline {
@@ -172,10 +207,16 @@ fn spawn_feeder(
     stop: Arc<AtomicBool>,
 ) -> std::thread::JoinHandle<()> {
     std::thread::spawn(move || {
-        let Ok(mut file) = std::fs::OpenOptions::new().append(true).open(&path) else { return };
+        let Ok(mut file) = std::fs::OpenOptions::new().append(true).open(&path) else {
+            return;
+        };
         let bytes: Vec<u8> = pcm.iter().flat_map(|s| s.to_le_bytes()).collect();
         let whole = bytes.len() / (HOP_LEN * 2) * (HOP_LEN * 2);
-        let chunk = if pace == Pace::Realtime { CHUNK_SAMPLES * 2 } else { whole.max(1) };
+        let chunk = if pace == Pace::Realtime {
+            CHUNK_SAMPLES * 2
+        } else {
+            whole.max(1)
+        };
         let rate = 1.0 + f64::from(drift_ppm) * 1e-6;
         let start = Instant::now();
         let mut sent = 0usize;

@@ -28,7 +28,10 @@ pub struct OnsetsArgs {
     pub input: PathBuf,
 }
 
-const OFFLINE_BOARD: BoardInfo = BoardInfo { board: "host-offline", cost_unit: CostUnit::Cycles };
+const OFFLINE_BOARD: BoardInfo = BoardInfo {
+    board: "host-offline",
+    cost_unit: CostUnit::Cycles,
+};
 
 /// The wire bytes for a WAV file.
 pub fn wire_for_file(input: &Path) -> anyhow::Result<Vec<u8>> {

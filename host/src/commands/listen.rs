@@ -1,7 +1,10 @@
 //! `avp listen`: the live edge stream with statistics, from a serial device or from a local
 //! microphone run through the same firmware core in process.
 
-use crate::edge_link::{find_board, ClockEstimate, EdgeEvent, EdgeLink, EdgeSession, LinkError, LinkOptions, SessionCounters};
+use crate::edge_link::{
+    find_board, ClockEstimate, EdgeEvent, EdgeLink, EdgeSession, LinkError, LinkOptions,
+    SessionCounters,
+};
 use crate::host_time;
 use crate::microphone::{Microphone, MicrophoneError};
 use crate::BadInput;
@@ -74,7 +77,11 @@ impl ListenSummary {
             source,
             duration_s: seconds,
             frames,
-            frames_per_s: if seconds > 0.0 { frames as f64 / seconds } else { 0.0 },
+            frames_per_s: if seconds > 0.0 {
+                frames as f64 / seconds
+            } else {
+                0.0
+            },
             lost: counters.seq.lost,
             late: counters.seq.late,
             restarts: counters.seq.restarts,
@@ -101,8 +108,14 @@ impl ListenSummary {
 
     /// The live one-line status.
     pub fn status_line(&self, rate: f64, connected: bool) -> String {
-        let clock = match (self.clock_offset_ms, self.clock_drift_ppm, self.clock_residual_ms) {
-            (Some(o), Some(d), Some(r)) => format!("offset {o:.3} ms drift {d:+.1} ppm residual {r:.3} ms"),
+        let clock = match (
+            self.clock_offset_ms,
+            self.clock_drift_ppm,
+            self.clock_residual_ms,
+        ) {
+            (Some(o), Some(d), Some(r)) => {
+                format!("offset {o:.3} ms drift {d:+.1} ppm residual {r:.3} ms")
+            }
             _ => "clock: waiting for pongs".into(),
         };
         format!(
@@ -120,7 +133,9 @@ impl ListenSummary {
 pub fn run(args: &ListenArgs, out: &mut impl Write) -> anyhow::Result<()> {
     let deadline = match args.duration {
         Some(s) if !(s.is_finite() && s > 0.0) => {
-            return Err(BadInput::msg(format!("--duration must be a positive number of seconds, got {s}")))
+            return Err(BadInput::msg(format!(
+                "--duration must be a positive number of seconds, got {s}"
+            )))
         }
         Some(s) => Some(Instant::now() + Duration::from_secs_f64(s)),
         None => None,
@@ -155,7 +170,10 @@ fn listen_serial(port: &str, deadline: Option<Instant>) -> anyhow::Result<Listen
         std::thread::sleep(Duration::from_millis(200));
         let state = link.state();
         if let Some(edge) = state.version_mismatch {
-            anyhow::bail!(LinkError::Version { edge, host: avp_protocol::PROTOCOL_VERSION });
+            anyhow::bail!(LinkError::Version {
+                edge,
+                host: avp_protocol::PROTOCOL_VERSION
+            });
         }
         let summary = serial_summary(&port, start.elapsed(), &state);
         if last.0.elapsed() >= Duration::from_secs(1) {
@@ -169,9 +187,18 @@ fn listen_serial(port: &str, deadline: Option<Instant>) -> anyhow::Result<Listen
     }
 }
 
-fn serial_summary(port: &str, elapsed: Duration, state: &crate::edge_link::LinkState) -> ListenSummary {
-    let mut summary = ListenSummary::new(port.to_owned(), elapsed, &state.counters, state.stats.frames)
-        .with_clock(state.clock_estimate());
+fn serial_summary(
+    port: &str,
+    elapsed: Duration,
+    state: &crate::edge_link::LinkState,
+) -> ListenSummary {
+    let mut summary = ListenSummary::new(
+        port.to_owned(),
+        elapsed,
+        &state.counters,
+        state.stats.frames,
+    )
+    .with_clock(state.clock_estimate());
     summary.reconnects = state.stats.reconnects;
     summary.edge_frames_dropped = state.heartbeat.as_ref().map(|h| h.frames_dropped);
     summary
@@ -182,8 +209,14 @@ fn listen_microphone(device: &str, deadline: Option<Instant>) -> anyhow::Result<
         MicrophoneError::NoSuchDevice { .. } => BadInput::from_error(e),
         other => anyhow::Error::new(other),
     })?;
-    eprintln!("avp: listening to {} at {} Hz (resampled to 16 kHz)", mic.name, mic.rate_hz);
-    let mut core = Firmware::new(BoardInfo { board: "host-microphone", cost_unit: CostUnit::Cycles });
+    eprintln!(
+        "avp: listening to {} at {} Hz (resampled to 16 kHz)",
+        mic.name, mic.rate_hz
+    );
+    let mut core = Firmware::new(BoardInfo {
+        board: "host-microphone",
+        cost_unit: CostUnit::Cycles,
+    });
     let mut session = EdgeSession::new();
     core.boot(host_time::now_us());
     let (start, mut frames) = (Instant::now(), 0u64);
@@ -195,9 +228,16 @@ fn listen_microphone(device: &str, deadline: Option<Instant>) -> anyhow::Result<
         }
         core.tick(host_time::now_us());
         while let Some(wire) = core.pop_tx() {
-            session.feed(&wire, |e| frames += u64::from(matches!(e, EdgeEvent::Frame(_))));
+            session.feed(&wire, |e| {
+                frames += u64::from(matches!(e, EdgeEvent::Frame(_)))
+            });
         }
-        let summary = ListenSummary::new(mic.name.clone(), start.elapsed(), &session.counters(), frames);
+        let summary = ListenSummary::new(
+            mic.name.clone(),
+            start.elapsed(),
+            &session.counters(),
+            frames,
+        );
         if last.0.elapsed() >= Duration::from_secs(1) {
             let rate = (frames - last.1) as f64 / last.0.elapsed().as_secs_f64();
             eprint!("\r{}", summary.status_line(rate, true));

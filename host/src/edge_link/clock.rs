@@ -66,7 +66,11 @@ impl ClockMap {
     ///
     /// [`Pong::offset_and_rtt`]: avp_protocol::edge_link::Pong::offset_and_rtt
     pub fn add(&mut self, t_host_us: u64, offset_us: i64, rtt_us: u64) {
-        let sample = Sample { t_host_us, offset_us: offset_us as f64, rtt_us };
+        let sample = Sample {
+            t_host_us,
+            offset_us: offset_us as f64,
+            rtt_us,
+        };
         let bucket = t_host_us / BUCKET_US;
         match self.buckets.back_mut() {
             Some(last) if last.t_host_us / BUCKET_US == bucket => {
@@ -104,18 +108,29 @@ fn fit(samples: &VecDeque<Sample>) -> Option<ClockEstimate> {
     let last = samples.back()?;
     let t_ref = last.t_host_us;
     let best_rtt_us = samples.iter().map(|s| s.rtt_us).min().unwrap_or(0);
-    let xs: Vec<f64> = samples.iter().map(|s| s.t_host_us as f64 - t_ref as f64).collect();
+    let xs: Vec<f64> = samples
+        .iter()
+        .map(|s| s.t_host_us as f64 - t_ref as f64)
+        .collect();
     let ys: Vec<f64> = samples.iter().map(|s| s.offset_us).collect();
     let (mx, my) = (mean(&xs), mean(&ys));
     let sxx: f64 = xs.iter().map(|x| (x - mx).powi(2)).sum();
     let long_enough = n >= 3 && last.t_host_us - first.t_host_us >= 2 * BUCKET_US;
     let slope = if long_enough && sxx > 0.0 {
-        xs.iter().zip(&ys).map(|(x, y)| (x - mx) * (y - my)).sum::<f64>() / sxx
+        xs.iter()
+            .zip(&ys)
+            .map(|(x, y)| (x - mx) * (y - my))
+            .sum::<f64>()
+            / sxx
     } else {
         0.0
     };
     let offset_at_ref = my - slope * mx;
-    let residual = (xs.iter().zip(&ys).map(|(x, y)| (y - (offset_at_ref + slope * x)).powi(2)).sum::<f64>()
+    let residual = (xs
+        .iter()
+        .zip(&ys)
+        .map(|(x, y)| (y - (offset_at_ref + slope * x)).powi(2))
+        .sum::<f64>()
         / n as f64)
         .sqrt();
     Some(ClockEstimate {
@@ -141,8 +156,8 @@ mod tests {
         for k in 0..seconds * 5 {
             let t_host = 1_000_000 + k * 200_000;
             let rtt = 200 + (k * 7919 % 5000); // 0.2–5.2 ms, pseudo-random
-            // The edge stamps the ping halfway through the round trip, plus asymmetry noise
-            // that a long round trip allows.
+                                               // The edge stamps the ping halfway through the round trip, plus asymmetry noise
+                                               // that a long round trip allows.
             let true_offset = offset_us + drift_ppm * 1e-6 * t_host as f64;
             let asym = ((k * 104_729) % 1000) as f64 / 1000.0 - 0.5;
             let measured = true_offset + asym * rtt as f64;
@@ -155,7 +170,11 @@ mod tests {
         let mut map = ClockMap::new();
         simulate(&mut map, 123_456.0, 80.0, 40);
         let est = map.estimate().unwrap();
-        assert!((est.drift_ppm - 80.0).abs() < 20.0, "drift {}", est.drift_ppm);
+        assert!(
+            (est.drift_ppm - 80.0).abs() < 20.0,
+            "drift {}",
+            est.drift_ppm
+        );
         for t_host in [30_000_000u64, 40_000_000] {
             let t_edge = (t_host as f64 + 123_456.0 + 80e-6 * t_host as f64) as u64;
             let err = est.to_host_us(t_edge) as i64 - t_host as i64;

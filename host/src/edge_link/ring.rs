@@ -31,7 +31,10 @@ impl Default for FrameRing {
 impl FrameRing {
     /// A ring holding at most `capacity` frames.
     pub fn new(capacity: usize) -> Self {
-        Self { frames: VecDeque::with_capacity(capacity), capacity: capacity.max(1) }
+        Self {
+            frames: VecDeque::with_capacity(capacity),
+            capacity: capacity.max(1),
+        }
     }
 
     /// Adds the newest frame.
@@ -91,7 +94,13 @@ mod tests {
         assert_eq!(ring.len(), WINDOW_FRAMES);
         assert_eq!(ring.latest().unwrap().frame.seq, 249);
         let w = ring.window_until(2_000_000, 10);
-        assert_eq!(w.iter().map(|f| f.frame.seq).collect::<Vec<_>>(), (191..=200).collect::<Vec<_>>());
-        assert!(ring.window_until(0, 10).is_empty(), "nothing that old is kept");
+        assert_eq!(
+            w.iter().map(|f| f.frame.seq).collect::<Vec<_>>(),
+            (191..=200).collect::<Vec<_>>()
+        );
+        assert!(
+            ring.window_until(0, 10).is_empty(),
+            "nothing that old is kept"
+        );
     }
 }

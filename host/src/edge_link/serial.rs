@@ -28,7 +28,9 @@ pub enum LinkError {
     #[error("no hello from {port} within {seconds:.1} s (is it an avp edge?)")]
     NoHello { port: String, seconds: f64 },
     /// The edge speaks another protocol version.
-    #[error("the edge speaks protocol version {edge}, this host speaks {host}: update one of them")]
+    #[error(
+        "the edge speaks protocol version {edge}, this host speaks {host}: update one of them"
+    )]
     Version { edge: u8, host: u8 },
     /// `--port auto` found no board, or several.
     #[error("{0}")]
@@ -141,13 +143,22 @@ impl EdgeLink {
         let thread = std::thread::Builder::new()
             .name("edge-link".into())
             .spawn(move || reader.run(&stop_flag))
-            .map_err(|e| LinkError::Open { port: "thread".into(), reason: e.to_string() })?;
-        Ok(Self { state, stop, thread: Some(thread) })
+            .map_err(|e| LinkError::Open {
+                port: "thread".into(),
+                reason: e.to_string(),
+            })?;
+        Ok(Self {
+            state,
+            stop,
+            thread: Some(thread),
+        })
     }
 
     /// The link's state (hold the guard briefly: the reader thread waits on it).
     pub fn state(&self) -> MutexGuard<'_, LinkState> {
-        self.state.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+        self.state
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
     /// Stops the reader thread.
@@ -192,7 +203,9 @@ impl Reader {
     }
 
     fn lock(&self) -> MutexGuard<'_, LinkState> {
-        self.state.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+        self.state
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
     /// Opens the port, asks for a hello and streaming, and waits for the hello.
@@ -200,7 +213,10 @@ impl Reader {
         let port = serialport::new(&self.options.port, 115_200)
             .timeout(Duration::from_millis(5))
             .open()
-            .map_err(|e| LinkError::Open { port: self.options.port.clone(), reason: e.to_string() })?;
+            .map_err(|e| LinkError::Open {
+                port: self.options.port.clone(),
+                reason: e.to_string(),
+            })?;
         self.port = Some(port);
         self.session.resync();
         self.send(&HostMsg::RequestHello)?;
@@ -212,7 +228,10 @@ impl Reader {
             let got = self.read_once();
             let state = self.lock();
             if let Some(edge) = state.version_mismatch {
-                return Err(LinkError::Version { edge, host: PROTOCOL_VERSION });
+                return Err(LinkError::Version {
+                    edge,
+                    host: PROTOCOL_VERSION,
+                });
             }
             if (!had_hello && state.hello.is_some()) || (had_hello && got > 0) {
                 drop(state);
@@ -253,7 +272,9 @@ impl Reader {
     /// device went away.
     fn read_once(&mut self) -> usize {
         let mut buf = [0u8; 4096];
-        let Some(port) = self.port.as_mut() else { return 0 };
+        let Some(port) = self.port.as_mut() else {
+            return 0;
+        };
         let n = match port.read(&mut buf) {
             Ok(0) => return 0,
             Ok(n) => n,
@@ -282,7 +303,10 @@ impl Reader {
             return;
         }
         self.next_ping = Instant::now() + self.options.ping_interval;
-        let ping = Ping { id: self.next_ping_id, t_host_us: host_time::now_us() };
+        let ping = Ping {
+            id: self.next_ping_id,
+            t_host_us: host_time::now_us(),
+        };
         self.next_ping_id = self.next_ping_id.wrapping_add(1);
         if self.send(&HostMsg::Ping(ping)).is_err() {
             self.disconnected();
@@ -299,7 +323,9 @@ impl Reader {
         let port = self.port.as_mut().ok_or_else(|| {
             LinkError::Write(std::io::Error::from(std::io::ErrorKind::NotConnected))
         })?;
-        port.write_all(&buf[..len]).and_then(|()| port.flush()).map_err(LinkError::Write)
+        port.write_all(&buf[..len])
+            .and_then(|()| port.flush())
+            .map_err(LinkError::Write)
     }
 
     fn disconnected(&mut self) {
