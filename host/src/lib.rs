@@ -5,6 +5,10 @@ pub mod commands;
 pub mod edge_link;
 pub mod host_time;
 pub mod microphone;
+pub mod motion;
+pub mod point_cloud;
+pub mod robot_link;
+pub mod safety;
 
 /// An error caused by what the user typed or gave us (exit code 2), as opposed to a runtime
 /// failure (exit code 1).

@@ -33,6 +33,7 @@
 
 pub mod edge_link;
 pub mod framing;
+pub mod nuc_link;
 pub mod seq;
 
 mod fixed_bytes;

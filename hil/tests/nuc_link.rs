@@ -1,0 +1,203 @@
+//! UDP round trip: the host's `robot_link` against the emulated NUC, with the smoother in the
+//! loop; loss and reordering counters; the NUC's 50 ms watchdog; the resume rule.
+
+use std::thread::sleep;
+use std::time::{Duration, Instant};
+
+use avp_hil::nuc::{EmulatedNuc, FirstOrderRobot, LinkFaults, NucConfig};
+use avp_host::motion::{to_action, Pose, Seconds, Smoother, SmootherConfig, TimedActions};
+use avp_host::robot_link::RobotLink;
+use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
+use nalgebra::{UnitQuaternion, Vector3};
+
+fn home() -> Pose {
+    Pose::new(
+        Vector3::new(0.5, 0.0, 0.3),
+        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
+    )
+}
+
+fn nuc(faults: LinkFaults) -> EmulatedNuc<FirstOrderRobot> {
+    let h = home();
+    let model = FirstOrderRobot::new(h.position, h.orientation, 0.0);
+    EmulatedNuc::spawn(
+        NucConfig {
+            faults,
+            ..NucConfig::default()
+        },
+        model,
+    )
+    .unwrap()
+}
+
+/// Streams smoother setpoints at ~1 kHz for `secs`, towards `goal`; returns the smoother and
+/// when the last setpoint was sent.
+fn stream(link: &mut RobotLink, goal: Vector3<f64>, secs: f64) -> (Smoother, Instant) {
+    let start = Instant::now();
+    let t0 = Seconds(0.0);
+    let mut s = Smoother::new(SmootherConfig::default(), t0, home(), 0.0).unwrap();
+    let a = to_action(&Pose::new(goal, home().orientation), 0.5);
+    s.set_chunk(&TimedActions::uniform(Seconds(0.1), Seconds(0.1), &[a]))
+        .unwrap();
+    let mut next = start;
+    let mut sent = start;
+    while start.elapsed().as_secs_f64() < secs {
+        let sp = s.step(Seconds(start.elapsed().as_secs_f64()));
+        link.send_setpoint(&sp).unwrap();
+        sent = Instant::now();
+        next += Duration::from_millis(1);
+        sleep(next.saturating_duration_since(Instant::now()));
+    }
+    (s, sent)
+}
+
+#[test]
+fn setpoints_move_the_emulated_robot_and_states_come_back() {
+    let nuc = nuc(LinkFaults::default());
+    let mut link = RobotLink::connect(nuc.local_addr()).unwrap();
+    assert_eq!(link.nuc_hello().bridge.as_str(), "hil-emulated");
+    assert_eq!(link.nuc_hello().state_rate_hz, 1000);
+    let first = link
+        .wait_for_state(None, Duration::from_secs(1))
+        .expect("states stream");
+    assert_eq!(first.state.mode, ControllerMode::Holding);
+    let goal = Vector3::new(0.52, 0.01, 0.3);
+    stream(&mut link, goal, 0.6);
+    let last = link
+        .wait_for_state(None, Duration::from_millis(100))
+        .unwrap();
+    let (pose, closure) = last.pose().unwrap();
+    assert!(
+        (pose.position - goal).norm() < 2e-3,
+        "robot at {:?}",
+        pose.position
+    );
+    assert!((closure - 0.5).abs() < 0.05, "closure {closure}");
+    assert_eq!(last.state.mode, ControllerMode::Tracking);
+    assert!(last.state.last_command_seq > 300);
+    let c = link.counters();
+    println!("link counters: {c:?}; nuc: {:?}", nuc.stats());
+    assert!(c.states_received > 300, "{c:?}");
+    assert_eq!(c.decode_errors, 0);
+    assert!(nuc.stats().setpoints_applied > 300);
+    // Age for the watchdog: fresh while streaming.
+    let age = link.state_age(avp_host::host_time::now_us()).unwrap();
+    assert!(age < Duration::from_millis(50), "{age:?}");
+}
+
+#[test]
+fn lost_and_reordered_states_are_counted_and_never_go_backwards() {
+    let nuc = nuc(LinkFaults {
+        drop_every: 10,
+        swap_every: 7,
+        pause: false,
+    });
+    let link = RobotLink::connect(nuc.local_addr()).unwrap();
+    let mut last_seq = 0;
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_millis(400) {
+        if let Some(s) = link.latest() {
+            assert!(
+                s.state.seq >= last_seq,
+                "latest went back from {last_seq} to {}",
+                s.state.seq
+            );
+            last_seq = s.state.seq;
+        }
+        sleep(Duration::from_micros(300));
+    }
+    // Stop the faults and let the last held-back state drain.
+    nuc.set_faults(LinkFaults::default());
+    sleep(Duration::from_millis(20));
+    let (c, n) = (link.counters(), nuc.stats());
+    println!("link counters: {c:?}; nuc: {n:?}");
+    assert!(n.states_dropped > 20 && n.states_reordered > 20, "{n:?}");
+    // A reordered state is first missing (a gap), then late.
+    assert!(
+        c.states_late.abs_diff(n.states_reordered) <= 1,
+        "{c:?} vs {n:?}"
+    );
+    let expected_lost = n.states_dropped + n.states_reordered;
+    assert!(c.states_lost.abs_diff(expected_lost) <= 2, "{c:?} vs {n:?}");
+}
+
+#[test]
+fn nuc_watchdog_holds_50_ms_after_the_last_setpoint_and_refuses_far_resumes() {
+    let nuc = nuc(LinkFaults::default());
+    let mut link = RobotLink::connect(nuc.local_addr()).unwrap();
+    let (s, stopped) = stream(&mut link, Vector3::new(0.51, 0.0, 0.3), 0.15);
+    assert_eq!(
+        link.wait_for_state(None, Duration::from_millis(10))
+            .unwrap()
+            .state
+            .mode,
+        ControllerMode::Tracking
+    );
+    let held = loop {
+        let s = link.latest().unwrap();
+        if s.state.mode == ControllerMode::Holding {
+            break stopped.elapsed();
+        }
+        assert!(
+            stopped.elapsed() < Duration::from_millis(500),
+            "the NUC never held"
+        );
+        sleep(Duration::from_micros(200));
+    };
+    assert!(
+        held >= Duration::from_millis(50),
+        "held after {held:?}: too early"
+    );
+    // Scheduling on a loaded machine adds latency; the rule itself is tested in core.rs.
+    assert!(held < Duration::from_millis(200), "held after {held:?}");
+    assert!(link
+        .latest()
+        .unwrap()
+        .state
+        .errors
+        .contains(ErrorFlags::WATCHDOG));
+    assert_eq!(nuc.stats().watchdog_holds, 1);
+
+    // A setpoint 5 cm away is refused; one at the held pose resumes.
+    let mut far = *s.last_setpoint();
+    far.pose.position.x += 0.05;
+    link.send_setpoint(&far).unwrap();
+    sleep(Duration::from_millis(20));
+    let st = link.latest().unwrap().state;
+    assert_eq!(st.mode, ControllerMode::Holding);
+    assert!(st.errors.contains(ErrorFlags::SETPOINT_REJECTED));
+    link.send_setpoint(s.last_setpoint()).unwrap();
+    sleep(Duration::from_millis(10));
+    assert_eq!(link.latest().unwrap().state.mode, ControllerMode::Tracking);
+}
+
+#[test]
+fn paused_states_make_the_link_stale() {
+    let nuc = nuc(LinkFaults::default());
+    let link = RobotLink::connect(nuc.local_addr()).unwrap();
+    link.wait_for_state(None, Duration::from_secs(1)).unwrap();
+    nuc.set_faults(LinkFaults {
+        pause: true,
+        ..LinkFaults::default()
+    });
+    sleep(Duration::from_millis(120));
+    let age = link.state_age(avp_host::host_time::now_us()).unwrap();
+    assert!(age > Duration::from_millis(100), "{age:?}");
+    nuc.set_faults(LinkFaults::default());
+    sleep(Duration::from_millis(20));
+    assert!(link.state_age(avp_host::host_time::now_us()).unwrap() < Duration::from_millis(20));
+}
+
+#[test]
+fn connect_fails_clearly_without_a_nuc() {
+    let socket = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let addr = socket.local_addr().unwrap();
+    drop(socket);
+    let err = RobotLink::connect_timeout(addr, Duration::from_millis(300))
+        .err()
+        .expect("no NUC");
+    assert!(
+        err.to_string().contains("no answer from the NUC bridge"),
+        "{err}"
+    );
+}

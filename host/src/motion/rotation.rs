@@ -1,0 +1,247 @@
+//! Rotations for the smoother: the 6-D action representation, SO(3) logarithm with a
+//! direction hint at ±π, and the left Jacobian that maps rotation-vector rates to angular
+//! velocity.
+//!
+//! Convention: a rotation vector `φ` perturbs a reference `R_a` in the **base frame**,
+//! `R = exp(φ) · R_a`. Then the base-frame angular velocity is `ω = J_l(φ) · φ̇`, with `J_l` the
+//! left Jacobian of SO(3). Perturbing in the base frame (not the tool frame) keeps the axes of
+//! the per-axis limits fixed in the base frame while the reference moves.
+
+use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+
+/// Below this angle (rad) the Jacobians use their Taylor series.
+const SMALL_ANGLE: f64 = 1e-4;
+
+/// Why a 6-D rotation has no rotation matrix.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum SixDError {
+    /// A component is NaN or infinite.
+    #[error("6-D rotation has a non-finite component")]
+    NonFinite,
+    /// A column is (nearly) zero.
+    #[error("6-D rotation column {column} has norm {norm:.3e}")]
+    ZeroColumn {
+        /// 1 or 2.
+        column: u8,
+        /// Its Euclidean norm.
+        norm: f64,
+    },
+    /// The two columns are (nearly) parallel: `sine` is the sine of the angle between them.
+    #[error("6-D rotation columns are nearly parallel (sin = {sine:.3e})")]
+    Parallel {
+        /// Sine of the angle between the columns.
+        sine: f64,
+    },
+}
+
+/// Rotation from the first two columns of its matrix, by Gram–Schmidt (Zhou et al. 2019):
+/// `c1 = a/|a|`, `c2 = (b − (c1·b) c1)/|…|`, `c3 = c1 × c2`.
+///
+/// Policy outputs are only approximately orthonormal, so this keeps `a`'s direction and fixes
+/// the rest. Columns shorter than `1e-6` or within `1e-6` rad of parallel are an error rather
+/// than an arbitrary rotation: a degenerate action must be refused, not executed.
+pub fn six_d_to_rotation(
+    a: Vector3<f64>,
+    b: Vector3<f64>,
+) -> Result<UnitQuaternion<f64>, SixDError> {
+    if !a.iter().chain(b.iter()).all(|v| v.is_finite()) {
+        return Err(SixDError::NonFinite);
+    }
+    let (na, nb) = (a.norm(), b.norm());
+    if na < 1e-6 {
+        return Err(SixDError::ZeroColumn {
+            column: 1,
+            norm: na,
+        });
+    }
+    if nb < 1e-6 {
+        return Err(SixDError::ZeroColumn {
+            column: 2,
+            norm: nb,
+        });
+    }
+    let c1 = a / na;
+    let ortho = b - c1 * c1.dot(&b);
+    let sine = ortho.norm() / nb;
+    if sine < 1e-6 {
+        return Err(SixDError::Parallel { sine });
+    }
+    let c2 = ortho / ortho.norm();
+    let c3 = c1.cross(&c2);
+    let m = Matrix3::from_columns(&[c1, c2, c3]);
+    Ok(UnitQuaternion::from_rotation_matrix(
+        &Rotation3::from_matrix_unchecked(m),
+    ))
+}
+
+/// The 6-D representation of a rotation: its matrix's first two columns, column-major.
+pub fn rotation_to_six_d(q: &UnitQuaternion<f64>) -> [f64; 6] {
+    let m = q.to_rotation_matrix();
+    let m = m.matrix();
+    [
+        m[(0, 0)],
+        m[(1, 0)],
+        m[(2, 0)],
+        m[(0, 1)],
+        m[(1, 1)],
+        m[(2, 1)],
+    ]
+}
+
+/// `exp(φ)`: the rotation by `|φ|` about `φ/|φ|`.
+pub fn exp(phi: &Vector3<f64>) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_scaled_axis(*phi)
+}
+
+/// `log(q)` with angle in `[0, π]`; at (nearly) `π`, of the two opposite vectors that give the
+/// same rotation, the one closer to `hint`.
+///
+/// Exactly at π `log` has no unique answer, and a smoother that re-anchors every cycle would
+/// see the chosen axis flip sign between cycles and dither. The hint (the previous target's
+/// vector, or the current angular velocity) makes the choice sticky: the motion keeps turning
+/// the way it started. Beyond π by up to `WRAP_BAND` the hinted vector is kept (angle
+/// slightly over π), which is the same rotation reached the way the arm is already going.
+pub fn log_hinted(q: &UnitQuaternion<f64>, hint: &Vector3<f64>) -> Vector3<f64> {
+    /// Half-width (rad) of the band around π where the hint decides.
+    const WRAP_BAND: f64 = 0.05;
+    let phi = q.scaled_axis();
+    let angle = phi.norm();
+    if angle < std::f64::consts::PI - WRAP_BAND || phi.dot(hint) >= 0.0 {
+        return phi;
+    }
+    // The same rotation the other way round: angle 2π − |φ| about −φ̂.
+    phi - phi * (2.0 * std::f64::consts::PI / angle)
+}
+
+/// Skew-symmetric matrix `[v]×` with `[v]× w = v × w`.
+pub fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
+}
+
+/// Left Jacobian of SO(3): `ω = J_l(φ) φ̇` for `R = exp(φ) R_a`.
+///
+/// `J_l = I + (1 − cos θ)/θ² [φ]× + (θ − sin θ)/θ³ [φ]×²`.
+pub fn left_jacobian(phi: &Vector3<f64>) -> Matrix3<f64> {
+    let theta2 = phi.norm_squared();
+    let theta = theta2.sqrt();
+    let (b, c) = if theta < SMALL_ANGLE {
+        (0.5 - theta2 / 24.0, 1.0 / 6.0 - theta2 / 120.0)
+    } else {
+        (
+            (1.0 - theta.cos()) / theta2,
+            (theta - theta.sin()) / (theta2 * theta),
+        )
+    };
+    let k = skew(phi);
+    Matrix3::identity() + k * b + k * k * c
+}
+
+/// Inverse left Jacobian: `φ̇ = J_l⁻¹(φ) ω`. Finite for `|φ| < 2π`.
+///
+/// `J_l⁻¹ = I − ½[φ]× + (1/θ² − cot(θ/2)/(2θ)) [φ]×²`.
+pub fn left_jacobian_inverse(phi: &Vector3<f64>) -> Matrix3<f64> {
+    let theta2 = phi.norm_squared();
+    let theta = theta2.sqrt();
+    let c = if theta < SMALL_ANGLE {
+        1.0 / 12.0 + theta2 / 720.0
+    } else {
+        // cot(θ/2) written as sin θ / (1 − cos θ): no division by tan(π/2) at θ = π.
+        1.0 / theta2 - theta.sin() / (1.0 - theta.cos()) / (2.0 * theta)
+    };
+    let k = skew(phi);
+    Matrix3::identity() - k * 0.5 + k * k * c
+}
+
+/// Base-frame angular velocity that turns `from` into `to` in `dt` seconds at a constant rate:
+/// `log(to · from⁻¹) / dt`.
+pub fn angular_rate(from: &UnitQuaternion<f64>, to: &UnitQuaternion<f64>, dt: f64) -> Vector3<f64> {
+    (to * from.inverse()).scaled_axis() / dt
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::f64::consts::PI;
+
+    fn close(a: &Matrix3<f64>, b: &Matrix3<f64>, tol: f64) -> bool {
+        (a - b).abs().max() < tol
+    }
+
+    #[test]
+    fn six_d_round_trip_and_orthonormalises() {
+        let q = UnitQuaternion::from_euler_angles(0.3, -1.2, 2.9);
+        let v = rotation_to_six_d(&q);
+        let back = six_d_to_rotation(
+            Vector3::new(v[0], v[1], v[2]) * 3.0,
+            Vector3::new(v[3], v[4], v[5]) + Vector3::new(v[0], v[1], v[2]) * 0.2,
+        )
+        .unwrap();
+        assert!(back.angle_to(&q) < 1e-12);
+    }
+
+    #[test]
+    fn degenerate_six_d_is_an_error() {
+        let x = Vector3::x();
+        assert!(matches!(
+            six_d_to_rotation(x, x * 2.0),
+            Err(SixDError::Parallel { .. })
+        ));
+        assert!(matches!(
+            six_d_to_rotation(Vector3::zeros(), x),
+            Err(SixDError::ZeroColumn { column: 1, .. })
+        ));
+        assert_eq!(
+            six_d_to_rotation(Vector3::new(f64::NAN, 0.0, 0.0), x),
+            Err(SixDError::NonFinite)
+        );
+    }
+
+    #[test]
+    fn jacobian_matches_finite_differences() {
+        for phi in [
+            Vector3::new(0.0, 0.0, 0.0),
+            Vector3::new(1e-6, -2e-6, 0.0),
+            Vector3::new(0.4, -0.2, 1.0),
+            Vector3::new(0.0, 3.1, 0.0),
+        ] {
+            let rate = Vector3::new(0.3, -0.7, 0.2);
+            let h = 1e-6;
+            let r1 = exp(&(phi + rate * h));
+            let r0 = exp(&(phi - rate * h));
+            let omega = (r1 * r0.inverse()).scaled_axis() / (2.0 * h);
+            let predicted = left_jacobian(&phi) * rate;
+            assert!((omega - predicted).norm() < 1e-6, "{phi:?}");
+            let inv = left_jacobian_inverse(&phi);
+            assert!(close(
+                &(inv * left_jacobian(&phi)),
+                &Matrix3::identity(),
+                1e-9
+            ));
+        }
+    }
+
+    #[test]
+    fn inverse_jacobian_is_finite_at_pi() {
+        let phi = Vector3::new(0.0, 0.0, PI);
+        let inv = left_jacobian_inverse(&phi);
+        assert!(inv.iter().all(|v| v.is_finite()));
+        assert!(close(
+            &(inv * left_jacobian(&phi)),
+            &Matrix3::identity(),
+            1e-9
+        ));
+    }
+
+    #[test]
+    fn log_hint_picks_the_side_at_pi() {
+        let q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), PI - 0.01);
+        let plain = log_hinted(&q, &Vector3::z());
+        assert!((plain - Vector3::z() * (PI - 0.01)).norm() < 1e-9);
+        let other = log_hinted(&q, &-Vector3::z());
+        assert!((other + Vector3::z() * (PI + 0.01)).norm() < 1e-9);
+        assert!(exp(&other).angle_to(&q) < 1e-9);
+        // Far from π the hint is ignored.
+        let q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 1.0);
+        assert!((log_hinted(&q, &-Vector3::z()) - Vector3::z()).norm() < 1e-9);
+    }
+}

@@ -1,0 +1,457 @@
+//! The host ↔ NUC messages: the README example is what the encoder produces, every message
+//! round-trips, random datagrams never panic the decoder, and the Python codec of `nuc/`
+//! decodes what Rust encodes (and the other way round).
+//!
+//! Regenerate the README blocks with
+//! `cargo test -p avp-protocol --test nuc_link -- --ignored --nocapture`.
+
+use std::path::Path;
+use std::process::Command;
+
+use avp_protocol::encode;
+use avp_protocol::nuc_link::*;
+use proptest::prelude::*;
+
+const README: &str = include_str!("../README.md");
+
+/// The Setpoint of the README's example (§9).
+fn readme_setpoint() -> Setpoint {
+    Setpoint {
+        seq: 1001,
+        t_host_us: 1_000_000,
+        position: [0.45, -0.0365, 0.3],
+        orientation: [1.0, 0.0, 0.0, 0.0],
+        linear_velocity: [0.1, 0.0, 0.0],
+        angular_velocity: [0.0, 0.0, 0.15],
+        gripper: 0.75,
+    }
+}
+
+fn wire<M: serde::Serialize>(msg: &M) -> Vec<u8> {
+    let mut buf = [0u8; MAX_DATAGRAM];
+    let n = encode(msg, &mut buf).unwrap();
+    buf[..n].to_vec()
+}
+
+fn hex_block(name: &str) -> Vec<u8> {
+    let marker = format!("<!-- readme-test: {name} -->");
+    let start = README
+        .find(&marker)
+        .unwrap_or_else(|| panic!("README lacks {marker}"));
+    let mut lines = README[start..].lines().skip(1);
+    assert!(lines.next().is_some_and(|l| l.starts_with("```")));
+    lines
+        .take_while(|l| !l.starts_with("```"))
+        .flat_map(|l| l.split('#').next().unwrap().split_whitespace())
+        .map(|h| u8::from_str_radix(h, 16).unwrap())
+        .collect()
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+#[test]
+fn readme_nuc_example_is_what_the_encoder_produces() {
+    let w = wire(&HostToNuc::Setpoint(readme_setpoint()));
+    assert_eq!(hex_block("nuc-setpoint-wire"), w);
+    let mut body = w.clone();
+    let n = cobs::decode_in_place(&mut body[..w.len() - 1]).unwrap();
+    assert_eq!(hex_block("nuc-setpoint-body"), body[..n]);
+}
+
+#[test]
+fn python_codec_embeds_the_readme_example() {
+    let py = include_str!("../../nuc/avp_nuc_codec.py");
+    let w = hex(&wire(&HostToNuc::Setpoint(readme_setpoint())));
+    // The constant is split over lines in the Python source; compare without layout.
+    let flat: String = py
+        .split("EXAMPLE_SETPOINT_HEX = (")
+        .nth(1)
+        .unwrap()
+        .split(')')
+        .next()
+        .unwrap()
+        .chars()
+        .filter(|c| c.is_ascii_hexdigit())
+        .collect();
+    assert_eq!(flat, w.replace(' ', ""));
+}
+
+#[test]
+#[ignore = "prints the README blocks"]
+fn print_readme_nuc_example() {
+    let w = wire(&HostToNuc::Setpoint(readme_setpoint()));
+    let mut body = w.clone();
+    let n = cobs::decode_in_place(&mut body[..w.len() - 1]).unwrap();
+    println!("body ({n} bytes): {}", hex(&body[..n]));
+    println!("wire ({} bytes): {}", w.len(), hex(&w));
+}
+
+fn state() -> RobotState {
+    RobotState {
+        seq: 70_000,
+        t_nuc_us: 123_456_789,
+        last_command_seq: 69_990,
+        last_command_t_host_us: 987_654_321,
+        position: [0.5, -0.25, 0.125],
+        orientation: [0.0, 1.0, 0.0, 0.0],
+        joint_positions: [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785],
+        gripper: 0.5,
+        errors: ErrorFlags::REFLEX | ErrorFlags::WATCHDOG,
+        mode: ControllerMode::Error,
+    }
+}
+
+fn python() -> Option<&'static str> {
+    let ok = Command::new("python3")
+        .arg("--version")
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !ok {
+        println!("SKIPPED: python3 not on PATH; the Python codec interop test did not run");
+    }
+    ok.then_some("python3")
+}
+
+fn codec_path() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../nuc/avp_nuc_codec.py")
+}
+
+fn py(args: &[&str]) -> String {
+    let out = Command::new("python3")
+        .arg(codec_path())
+        .args(args)
+        .output()
+        .expect("python3 runs");
+    assert!(
+        out.status.success(),
+        "python codec failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+#[test]
+fn rust_bytes_decode_in_the_python_codec_and_back() {
+    if python().is_none() {
+        return;
+    }
+    // Rust → Python: a state and a setpoint, field by field.
+    let s = state();
+    let json: serde_json_lite::Value = serde_json_lite::parse(&py(&[
+        "decode",
+        &hex(&wire(&NucToHost::State(s.clone()))).replace(' ', ""),
+    ]));
+    assert_eq!(json.get("type").as_str(), "State");
+    assert_eq!(json.get("seq").as_u64(), 70_000);
+    assert_eq!(json.get("t_nuc_us").as_u64(), 123_456_789);
+    assert_eq!(json.get("last_command_t_host_us").as_u64(), 987_654_321);
+    assert_eq!(
+        json.get("errors").as_u64(),
+        u64::from((ErrorFlags::REFLEX | ErrorFlags::WATCHDOG).0)
+    );
+    assert_eq!(json.get("mode").as_str(), "Error");
+    assert_eq!(json.get("joint_positions").index(3).as_f64() as f32, -2.356);
+    let sp = readme_setpoint();
+    let json = serde_json_lite::parse(&py(&[
+        "decode",
+        &hex(&wire(&HostToNuc::Setpoint(sp.clone()))).replace(' ', ""),
+        "HostToNuc",
+    ]));
+    assert_eq!(json.get("type").as_str(), "Setpoint");
+    assert_eq!(json.get("position").index(1).as_f64() as f32, -0.0365);
+    assert_eq!(json.get("gripper").as_f64() as f32, 0.75);
+
+    // Python → Rust: the bridge's hello and a state it encodes.
+    let hello = py(&[
+        "encode",
+        r#"{"type": "Hello", "protocol_version": 1, "t_host_us": 42, "bridge": "panda-py", "state_rate_hz": 1000, "watchdog_ms": 50}"#,
+    ]);
+    let mut bytes = parse_hex(hello.trim());
+    let got: NucToHost = decode_datagram(&mut bytes).unwrap();
+    let NucToHost::Hello(h) = got else {
+        panic!("not a hello: {got:?}")
+    };
+    assert_eq!(
+        (
+            h.t_host_us,
+            h.bridge.as_str(),
+            h.state_rate_hz,
+            h.watchdog_ms
+        ),
+        (42, "panda-py", 1000, 50)
+    );
+    let state_json = r#"{"type": "State", "seq": 70000, "t_nuc_us": 123456789, "last_command_seq": 69990,
+        "last_command_t_host_us": 987654321, "position": [0.5, -0.25, 0.125], "orientation": [0.0, 1.0, 0.0, 0.0],
+        "joint_positions": [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785], "gripper": 0.5, "errors": 17, "mode": "Error"}"#;
+    let mut bytes = parse_hex(py(&["encode", state_json]).trim());
+    assert_eq!(
+        decode_datagram::<NucToHost>(&mut bytes).unwrap(),
+        NucToHost::State(state())
+    );
+}
+
+#[test]
+fn python_codec_unit_tests_pass() {
+    if python().is_none() {
+        return;
+    }
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../nuc");
+    let out = Command::new("python3")
+        .arg("test_codec.py")
+        .current_dir(&dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+fn parse_hex(s: &str) -> Vec<u8> {
+    (0..s.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(&s[i..i + 2], 16).unwrap())
+        .collect()
+}
+
+/// A minimal JSON reader for the Python codec's output (avp-protocol has no JSON dependency).
+mod serde_json_lite {
+    #[derive(Debug, Clone, PartialEq)]
+    pub enum Value {
+        Num(f64),
+        Str(String),
+        List(Vec<Value>),
+        Obj(Vec<(String, Value)>),
+        Other,
+    }
+
+    impl Value {
+        pub fn get(&self, key: &str) -> &Value {
+            match self {
+                Value::Obj(kv) => kv
+                    .iter()
+                    .find(|(k, _)| k == key)
+                    .map(|(_, v)| v)
+                    .unwrap_or_else(|| panic!("no {key}")),
+                _ => panic!("not an object"),
+            }
+        }
+        pub fn index(&self, i: usize) -> &Value {
+            match self {
+                Value::List(v) => &v[i],
+                _ => panic!("not a list"),
+            }
+        }
+        pub fn as_f64(&self) -> f64 {
+            match self {
+                Value::Num(n) => *n,
+                _ => panic!("not a number"),
+            }
+        }
+        pub fn as_u64(&self) -> u64 {
+            self.as_f64() as u64
+        }
+        pub fn as_str(&self) -> &str {
+            match self {
+                Value::Str(s) => s,
+                _ => panic!("not a string"),
+            }
+        }
+    }
+
+    pub fn parse(s: &str) -> Value {
+        let mut chars = s.trim().chars().peekable();
+        value(&mut chars)
+    }
+
+    fn skip_ws(c: &mut std::iter::Peekable<std::str::Chars<'_>>) {
+        while c.peek().is_some_and(|ch| ch.is_whitespace()) {
+            c.next();
+        }
+    }
+
+    fn value(c: &mut std::iter::Peekable<std::str::Chars<'_>>) -> Value {
+        skip_ws(c);
+        match c.peek().copied() {
+            Some('{') => {
+                c.next();
+                let mut kv = Vec::new();
+                loop {
+                    skip_ws(c);
+                    if c.peek() == Some(&'}') {
+                        c.next();
+                        break;
+                    }
+                    let Value::Str(k) = value(c) else {
+                        panic!("key")
+                    };
+                    skip_ws(c);
+                    assert_eq!(c.next(), Some(':'));
+                    kv.push((k, value(c)));
+                    skip_ws(c);
+                    if c.peek() == Some(&',') {
+                        c.next();
+                    }
+                }
+                Value::Obj(kv)
+            }
+            Some('[') => {
+                c.next();
+                let mut v = Vec::new();
+                loop {
+                    skip_ws(c);
+                    if c.peek() == Some(&']') {
+                        c.next();
+                        break;
+                    }
+                    v.push(value(c));
+                    skip_ws(c);
+                    if c.peek() == Some(&',') {
+                        c.next();
+                    }
+                }
+                Value::List(v)
+            }
+            Some('"') => {
+                c.next();
+                let s: String = c.by_ref().take_while(|&ch| ch != '"').collect();
+                Value::Str(s)
+            }
+            Some(_) => {
+                let mut s = String::new();
+                while c
+                    .peek()
+                    .is_some_and(|ch| !matches!(ch, ',' | ']' | '}') && !ch.is_whitespace())
+                {
+                    s.push(c.next().unwrap());
+                }
+                s.parse().map(Value::Num).unwrap_or(Value::Other)
+            }
+            None => Value::Other,
+        }
+    }
+}
+
+fn arb_setpoint() -> impl Strategy<Value = Setpoint> {
+    (
+        any::<u32>(),
+        any::<u64>(),
+        any::<[f32; 3]>(),
+        any::<[f32; 4]>(),
+        any::<[f32; 3]>(),
+        any::<[f32; 3]>(),
+        any::<f32>(),
+    )
+        .prop_map(
+            |(
+                seq,
+                t_host_us,
+                position,
+                orientation,
+                linear_velocity,
+                angular_velocity,
+                gripper,
+            )| Setpoint {
+                seq,
+                t_host_us,
+                position,
+                orientation,
+                linear_velocity,
+                angular_velocity,
+                gripper,
+            },
+        )
+}
+
+fn arb_state() -> impl Strategy<Value = RobotState> {
+    (
+        any::<(u32, u64, u32, u64)>(),
+        any::<[f32; 3]>(),
+        any::<[f32; 4]>(),
+        any::<[f32; 7]>(),
+        any::<f32>(),
+        any::<u32>(),
+        0..4u8,
+    )
+        .prop_map(
+            |(
+                (seq, t_nuc_us, last_command_seq, last_command_t_host_us),
+                position,
+                orientation,
+                joint_positions,
+                gripper,
+                errors,
+                mode,
+            )| {
+                RobotState {
+                    seq,
+                    t_nuc_us,
+                    last_command_seq,
+                    last_command_t_host_us,
+                    position,
+                    orientation,
+                    joint_positions,
+                    gripper,
+                    errors: ErrorFlags(errors),
+                    mode: [
+                        ControllerMode::Idle,
+                        ControllerMode::Tracking,
+                        ControllerMode::Holding,
+                        ControllerMode::Error,
+                    ][mode as usize],
+                }
+            },
+        )
+}
+
+/// Bitwise equality, so NaN payloads compare equal to themselves.
+fn same_bits<M: serde::Serialize>(a: &M, b: &M) -> bool {
+    wire(a) == wire(b)
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(512))]
+
+    #[test]
+    fn setpoints_round_trip(sp in arb_setpoint()) {
+        let msg = HostToNuc::Setpoint(sp);
+        let mut w = wire(&msg);
+        prop_assert!(w.len() <= HOST_TO_NUC_MAX_WIRE);
+        let back: HostToNuc = decode_datagram(&mut w).unwrap();
+        prop_assert!(same_bits(&back, &msg));
+    }
+
+    #[test]
+    fn states_round_trip(s in arb_state()) {
+        let msg = NucToHost::State(s);
+        let mut w = wire(&msg);
+        prop_assert!(w.len() <= NUC_TO_HOST_MAX_WIRE);
+        let back: NucToHost = decode_datagram(&mut w).unwrap();
+        prop_assert!(same_bits(&back, &msg));
+    }
+
+    #[test]
+    fn random_datagrams_never_panic(mut bytes in proptest::collection::vec(any::<u8>(), 0..300)) {
+        let mut copy = bytes.clone();
+        let _ = decode_datagram::<HostToNuc>(&mut bytes);
+        let _ = decode_datagram::<NucToHost>(&mut copy);
+    }
+
+    #[test]
+    fn corrupted_states_are_rejected(s in arb_state(), at in any::<prop::sample::Index>(), flip in 1u8..=255) {
+        let mut w = wire(&NucToHost::State(s));
+        let i = at.index(w.len() - 1);
+        w[i] ^= flip;
+        // A flipped byte is caught (COBS, CRC) unless it only turned into another zero-free
+        // encoding of a different frame, which CRC-32C makes vanishingly unlikely.
+        prop_assert!(decode_datagram::<NucToHost>(&mut w).is_err());
+    }
+}
