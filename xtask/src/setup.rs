@@ -151,9 +151,6 @@ fn python_env() -> Result<PathBuf> {
     Ok(venv)
 }
 
-pub fn venv_python() -> Result<PathBuf> {
-    Ok(cache_dir()?.join(VENV_NAME).join("bin/python"))
-}
 
 fn link_libtorch(root: &Path, venv: &Path) -> Result {
     let out = Command::new(venv.join("bin/python"))
