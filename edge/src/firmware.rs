@@ -155,7 +155,9 @@ impl Firmware {
         timer: &mut impl StageTimer,
     ) -> Option<Features> {
         let this_hop = self.hops_seen as usize;
-        self.hop_times[this_hop % HOP_TIMES] = t_first_sample_us;
+        if let Some(slot) = self.hop_times.get_mut(this_hop % HOP_TIMES) {
+            *slot = t_first_sample_us;
+        }
         self.hops_seen = self.hops_seen.wrapping_add(1);
         let features = self.front_end.push_hop_timed(hop, timer)?;
         // The frame started HOP_TIMES - 1 hops before the hop that completed it, which is the
@@ -165,7 +167,7 @@ impl Firmware {
             // Numbers are spent only on frames meant for the host, so a gap is always loss.
             let frame = FeatureFrame {
                 seq: self.next_seq,
-                t_edge_us: self.hop_times[start],
+                t_edge_us: self.hop_times.get(start).copied().unwrap_or(t_first_sample_us),
                 mel: features.mel_q,
                 onset_strength: features.onset_strength_q,
                 onset: features.onset,
