@@ -24,6 +24,9 @@ pub struct FrameRecord {
 }
 
 /// Everything a session can report.
+// Frames are nearly every event; boxing them to shrink the rare ones would allocate on the
+// 100 Hz path for nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq)]
 pub enum EdgeEvent {
     /// The edge introduced itself (at boot or on request).
