@@ -258,13 +258,13 @@ pub fn farthest_point_indices_reference(cloud: &Cloud, k: usize) -> Vec<usize> {
         let c = cloud.point(last);
         let mut best = 0usize;
         let mut best_d = f32::NEG_INFINITY;
-        for i in 0..n {
+        for (i, di) in d.iter_mut().enumerate().take(n) {
             let nd = dist2(cloud.x[i], cloud.y[i], cloud.z[i], c);
-            if nd < d[i] {
-                d[i] = nd;
+            if nd < *di {
+                *di = nd;
             }
-            if d[i] > best_d {
-                best_d = d[i];
+            if *di > best_d {
+                best_d = *di;
                 best = i;
             }
         }
@@ -311,11 +311,11 @@ impl Cell {
     #[inline]
     fn lower_bound(&self, c: [f32; 3]) -> f32 {
         let mut s = 0.0f32;
-        for a in 0..3 {
-            let e = if c[a] < self.lo[a] {
-                self.lo[a] - c[a]
-            } else if c[a] > self.hi[a] {
-                c[a] - self.hi[a]
+        for ((&ca, &lo), &hi) in c.iter().zip(&self.lo).zip(&self.hi) {
+            let e = if ca < lo {
+                lo - ca
+            } else if ca > hi {
+                ca - hi
             } else {
                 0.0
             };

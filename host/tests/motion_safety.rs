@@ -15,10 +15,10 @@ fn feed(sup: &mut Supervisor, now: f64, k: usize, silent: &[Sensor]) {
     if !silent.contains(&Sensor::RobotState) {
         sup.feed(Sensor::RobotState, t);
     }
-    if k % 10 == 0 && !silent.contains(&Sensor::Audio) {
+    if k.is_multiple_of(10) && !silent.contains(&Sensor::Audio) {
         sup.feed(Sensor::Audio, t);
     }
-    if k % 33 == 0 && !silent.contains(&Sensor::PointCloud) {
+    if k.is_multiple_of(33) && !silent.contains(&Sensor::PointCloud) {
         sup.feed(Sensor::PointCloud, t);
     }
 }
