@@ -61,11 +61,8 @@ impl Pty {
 
     /// Bytes the host wrote, if any (never blocks).
     pub fn read_host(&mut self, buf: &mut [u8]) -> usize {
-        match self.master.read(buf) {
-            Ok(n) => n,
-            Err(e) if e.kind() == ErrorKind::WouldBlock => 0,
-            Err(_) => 0,
-        }
+        // WouldBlock (nothing sent) and EIO (no host has the device open) both mean: no bytes.
+        self.master.read(buf).unwrap_or_default()
     }
 
     /// Bytes written that the host has not read yet (they die with the pty on unplug).
@@ -83,10 +80,8 @@ impl Pty {
     /// Writes as much of `bytes` as the pty takes now; returns how many (the rest waits: a
     /// host that does not read fills the pty like a device's buffer).
     pub fn write_host(&mut self, bytes: &[u8]) -> usize {
-        match self.master.write(bytes) {
-            Ok(n) => n,
-            Err(_) => 0,
-        }
+        // WouldBlock (pty full) and a vanished host both mean: nothing taken now.
+        self.master.write(bytes).unwrap_or_default()
     }
 }
 
