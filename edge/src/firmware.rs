@@ -167,7 +167,11 @@ impl Firmware {
             // Numbers are spent only on frames meant for the host, so a gap is always loss.
             let frame = FeatureFrame {
                 seq: self.next_seq,
-                t_edge_us: self.hop_times.get(start).copied().unwrap_or(t_first_sample_us),
+                t_edge_us: self
+                    .hop_times
+                    .get(start)
+                    .copied()
+                    .unwrap_or(t_first_sample_us),
                 mel: features.mel_q,
                 onset_strength: features.onset_strength_q,
                 onset: features.onset,

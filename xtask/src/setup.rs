@@ -151,7 +151,6 @@ fn python_env() -> Result<PathBuf> {
     Ok(venv)
 }
 
-
 fn link_libtorch(root: &Path, venv: &Path) -> Result {
     let out = Command::new(venv.join("bin/python"))
         .args([
