@@ -1,5 +1,36 @@
-//! avp hardware-in-the-loop bench library.
+//! avp hardware-in-the-loop bench library: the simulated pouring and cabinet tasks (physics at
+//! 1 kHz, audio at 16 kHz through the edge front end, a D455-like depth camera through the
+//! host's point-cloud preprocessing, control at 10 Hz), the scripted experts and diagnostic
+//! controllers, and DP3-compatible demonstration datasets.
+//!
+//! The layers, bottom up: [`rng`], [`pose`], [`robot`], [`acoustics`], [`camera`],
+//! [`container`], the tasks ([`pouring`], [`cabinet`] behind [`task::Task`]), the stepping
+//! [`world`], the [`controller`]s ([`expert`], [`blind`], [`audio_only`]), one [`episode`], and
+//! the commands ([`collect`], [`diagnose`], [`render`], [`bench`]).
 
+pub mod acoustics;
+pub mod audio_features;
+pub mod audio_only;
+pub mod bench;
+pub mod blind;
+pub mod cabinet;
+pub mod camera;
+pub mod collect;
+pub mod container;
+pub mod controller;
+pub mod diagnose;
+pub mod episode;
+pub mod error;
+pub mod expert;
 pub mod faults;
 pub mod mcu;
+pub mod motion;
 pub mod nuc;
+pub mod parallel;
+pub mod pose;
+pub mod pouring;
+pub mod render;
+pub mod rng;
+pub mod robot;
+pub mod task;
+pub mod world;

@@ -1,10 +1,18 @@
-//! `avp-hil`: the test bench binary.
+//! `avp-hil`: the test bench binary. Each subcommand lives in its own library module; add one
+//! by adding a variant to `Command` and a line to `dispatch`.
 
-use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
+use avp_hil::error::HilError;
+use avp_hil::{bench, collect, diagnose, render};
+use clap::{Parser, Subcommand};
+
 #[derive(Debug, Parser)]
-#[command(name = "avp-hil", version, about = "The avp test bench")]
+#[command(
+    name = "avp-hil",
+    version,
+    about = "The avp test bench: simulated pouring and cabinet tasks, experts, datasets"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -12,33 +20,72 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Collect demonstrations into a DP3 replay buffer (Zarr v2).
+    Collect(collect::CollectArgs),
+    /// Draw an episode of a store: spectrogram with onsets, air column or door angle, path, cloud.
+    Render(render::RenderArgs),
+    /// Compare the expert with the blind and audio-only controllers (metric tables).
+    Diagnose(diagnose::DiagnoseArgs),
+    /// Measure speed: farthest-point sampling, or collection.
+    Bench(bench::BenchArgs),
     /// The emulated MCU (in process, or the real firmware under QEMU) behind a serial device.
     Mcu(avp_hil::mcu::command::McuArgs),
+}
+
+fn dispatch(command: Command) -> anyhow::Result<()> {
+    match command {
+        Command::Collect(a) => println!("{}", collect::run(&a)?),
+        Command::Render(a) => {
+            for f in render::run(&a)? {
+                println!("{}", f.display());
+            }
+        }
+        Command::Diagnose(a) => print!("{}", diagnose::table(&diagnose::run(&a)?)),
+        Command::Bench(a) => println!("{}", bench::run(&a)?),
+        Command::Mcu(a) => avp_hil::mcu::command::run(&a, &mut std::io::stdout().lock())?,
+    }
+    Ok(())
 }
 
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
         .init();
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
-        Err(e) => {
+        Err(e) if e.kind() == clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand => {
             let _ = e.print();
-            return if e.use_stderr() {
-                ExitCode::from(2)
-            } else {
-                ExitCode::SUCCESS
-            };
+            return ExitCode::from(2);
+        }
+        Err(e) if !e.use_stderr() => {
+            // --help and --version.
+            let _ = e.print();
+            return ExitCode::SUCCESS;
+        }
+        Err(e) => {
+            let text = e.to_string();
+            let first = text.lines().next().unwrap_or("bad usage");
+            eprintln!(
+                "avp-hil: {}",
+                first.strip_prefix("error: ").unwrap_or(first)
+            );
+            return ExitCode::from(2);
         }
     };
-    let result = match cli.command {
-        Command::Mcu(a) => avp_hil::mcu::command::run(&a, &mut std::io::stdout().lock()),
-    };
-    match result {
+    match dispatch(cli.command) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("avp-hil: {e:#}");
-            ExitCode::from(if e.is::<avp_host::BadInput>() { 2 } else { 1 })
+            let host_bad_input = e.is::<avp_host::BadInput>();
+            let code = e
+                .downcast_ref::<HilError>()
+                .map_or(if host_bad_input { 2 } else { 1 }, HilError::exit_code);
+            let msg = e.to_string().replace('\n', " ");
+            eprintln!("avp-hil: {msg}");
+            ExitCode::from(code)
         }
     }
 }

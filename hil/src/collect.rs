@@ -1,0 +1,316 @@
+//! `avp-hil collect`: expert demonstrations in the DP3 replay-buffer layout (Zarr v2, written by
+//! [`avp_models::dataset`]). Episodes run in parallel on all cores and are appended in order.
+//! The store appears at its path only when complete (the writer works in `PATH.partial` and
+//! renames at the end); an interrupted run is continued with `--resume`.
+//!
+//! Beside the zarr arrays, the store keeps one JSON file per episode under `hil/` (the
+//! simulator's view: outcome details and the decisive state over time) for `avp-hil render`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use avp_models::dataset::{Episode, EpisodeMeta, ReplayBuffer, ReplayBufferWriter, Step};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::json;
+
+use crate::container::ContainerId;
+use crate::controller::ControllerKind;
+use crate::diagnose::Stats;
+use crate::episode::{run_episode, EpisodeResult};
+use crate::error::HilError;
+use crate::parallel::{default_threads, episode_seed, ordered_map};
+use crate::task::{Outcome, TaskKind};
+use crate::world::{EpisodeSpec, FRAMES_PER_STEP};
+
+/// Arguments of `avp-hil collect`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CollectArgs {
+    /// Task: pour or cabinet.
+    #[arg(long)]
+    pub task: TaskKind,
+    /// Target container for pouring: i (training cup) … v.
+    #[arg(long, default_value = "i")]
+    pub container: ContainerId,
+    /// Number of episodes (at least 1).
+    #[arg(long)]
+    pub episodes: usize,
+    /// Seed of the run; episode k uses a seed derived from it.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output store (a directory, conventionally PATH.zarr).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Replace an existing store (or an interrupted PATH.partial).
+    #[arg(long)]
+    pub overwrite: bool,
+    /// Continue an interrupted collection from PATH.partial.
+    #[arg(long, conflicts_with = "overwrite")]
+    pub resume: bool,
+    /// Controller that acts: expert (demonstrations), blind or audio-only.
+    #[arg(long, default_value = "expert")]
+    pub controller: ControllerKind,
+    /// Points per cloud.
+    #[arg(long, default_value_t = 1024)]
+    pub points: usize,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+/// What a finished collection reports.
+#[derive(Debug, Clone)]
+pub struct CollectSummary {
+    pub path: PathBuf,
+    pub episodes: usize,
+    pub newly_collected: usize,
+    pub steps: usize,
+    pub seconds: f64,
+    pub metric: Stats,
+    pub failures: usize,
+}
+
+impl std::fmt::Display for CollectSummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let rate = self.newly_collected as f64 / self.seconds.max(1e-9);
+        write!(
+            f,
+            "collected {} episodes ({} steps) in {:.1} s ({:.2} episodes/s) → {}; metric {:.3} ± {:.3} (printed units), {} failed",
+            self.newly_collected,
+            self.steps,
+            self.seconds,
+            rate,
+            self.path.display(),
+            self.metric.mean,
+            self.metric.std,
+            self.failures
+        )
+    }
+}
+
+/// The path where the writer keeps an unfinished store.
+pub fn partial_path(path: &Path) -> PathBuf {
+    let mut s = path.as_os_str().to_owned();
+    s.push(".partial");
+    PathBuf::from(s)
+}
+
+fn looks_like_store(path: &Path) -> bool {
+    path.join(".zgroup").is_file()
+}
+
+/// Checks the arguments and prepares the output location; returns the writer.
+fn open_writer(args: &CollectArgs) -> Result<ReplayBufferWriter, HilError> {
+    if args.episodes == 0 {
+        return Err(HilError::BadInput("--episodes must be at least 1".into()));
+    }
+    if args.points == 0 {
+        return Err(HilError::BadInput("--points must be at least 1".into()));
+    }
+    let out = &args.out;
+    let partial = partial_path(out);
+    if out.exists() {
+        if !args.overwrite {
+            return Err(HilError::BadInput(format!(
+                "{}: already exists (pass --overwrite to replace it)",
+                out.display()
+            )));
+        }
+        if !looks_like_store(out) {
+            return Err(HilError::BadInput(format!(
+                "{}: exists and is not a zarr store; not replacing it",
+                out.display()
+            )));
+        }
+        std::fs::remove_dir_all(out).map_err(|e| HilError::io(out, e))?;
+    }
+    if partial.exists() && args.overwrite {
+        std::fs::remove_dir_all(&partial).map_err(|e| HilError::io(&partial, e))?;
+    }
+    if args.resume {
+        if !partial.exists() {
+            return Err(HilError::BadInput(format!(
+                "{}: nothing to resume",
+                partial.display()
+            )));
+        }
+        return Ok(ReplayBufferWriter::resume(out)?);
+    }
+    if partial.exists() {
+        return Err(HilError::BadInput(format!(
+            "{}: an interrupted collection is there (pass --resume to continue it or --overwrite to start again)",
+            partial.display()
+        )));
+    }
+    let parent = out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    if !parent.is_dir() {
+        return Err(HilError::BadInput(format!(
+            "{}: no such directory",
+            parent.display()
+        )));
+    }
+    ReplayBufferWriter::create(out, args.points)
+        .map_err(|e| HilError::BadInput(format!("{}: cannot write: {e}", out.display())))
+}
+
+/// Checks that a resumed store was collected with the same settings (seeds, task, container).
+fn check_resumed(args: &CollectArgs, done: usize) -> Result<(), HilError> {
+    if done == 0 {
+        return Ok(());
+    }
+    let partial = partial_path(&args.out);
+    let buf = ReplayBuffer::open(&partial)?;
+    let name = container_name(args.task, args.container);
+    for i in 0..done {
+        let m = buf
+            .episode_meta(i)
+            .ok_or_else(|| HilError::Runtime(format!("episode {i}: no metadata")))?;
+        if m.seed != episode_seed(args.seed, i) || m.task != args.task.name() || m.container != name
+        {
+            return Err(HilError::BadInput(format!(
+                "{}: was collected with other settings (episode {i}: task {}, container {}, seed {})",
+                partial.display(),
+                m.task,
+                m.container,
+                m.seed
+            )));
+        }
+    }
+    if buf.n_points() != args.points {
+        return Err(HilError::BadInput(format!(
+            "{}: has {} points per cloud, not {}",
+            partial.display(),
+            buf.n_points(),
+            args.points
+        )));
+    }
+    Ok(())
+}
+
+/// The container name recorded for an episode.
+pub fn container_name(task: TaskKind, c: ContainerId) -> String {
+    match task {
+        TaskKind::Pour => c.dataset_name(),
+        TaskKind::Cabinet => "cabinet".into(),
+    }
+}
+
+/// Converts a recorded episode to the dataset's arrays.
+pub fn to_dataset_episode(r: &EpisodeResult, n_points: usize) -> Result<Episode, HilError> {
+    let mut ep = Episode::new(n_points);
+    let mut cloud = Vec::with_capacity(n_points * 3);
+    let mut mel = Vec::with_capacity(FRAMES_PER_STEP * 64);
+    for s in &r.steps {
+        cloud.clear();
+        cloud.extend(s.point_cloud.iter().flatten());
+        mel.clear();
+        mel.extend(s.audio.mel_q.iter().flatten());
+        let onset: Vec<u8> = s.audio.onset.iter().map(|&b| b as u8).collect();
+        ep.push(&Step {
+            point_cloud: &cloud,
+            state: &s.state,
+            action: &s.action,
+            audio_mel: &mel,
+            onset: &onset,
+            onset_strength: &s.audio.onset_strength,
+        })?;
+    }
+    Ok(ep)
+}
+
+/// The simulator's record of an episode (kept beside the arrays under `hil/`).
+pub fn sidecar(index: usize, r: &EpisodeResult) -> serde_json::Value {
+    let (trace_name, outcome) = match r.outcome {
+        Outcome::Pour(p) => (
+            "air_column_m",
+            json!({"air_column_m": p.air_column_m, "spilled_m3": p.spilled_m3, "spilled": p.spilled, "poured_m3": p.poured_m3}),
+        ),
+        Outcome::Cabinet(c) => (
+            "door_angle_rad",
+            json!({"d_slide_m": c.d_slide_m, "d_disp_m": c.d_disp_m, "theta_rot_rad": c.theta_rot_rad, "latched": c.latched, "score": c.score}),
+        ),
+    };
+    json!({
+        "index": index,
+        "task": r.spec.task.name(),
+        "container": container_name(r.spec.task, r.spec.container),
+        "seed": r.spec.seed,
+        "controller": r.controller.name(),
+        "metric": r.outcome.metric(),
+        "outcome": outcome,
+        "trace_name": trace_name,
+        "trace": r.steps.iter().map(|s| s.trace).collect::<Vec<_>>(),
+    })
+}
+
+/// Path of the sidecar of episode `index` inside a store directory.
+pub fn sidecar_path(store: &Path, index: usize) -> PathBuf {
+    store.join("hil").join(format!("episode_{index:06}.json"))
+}
+
+/// Runs the collection.
+pub fn run(args: &CollectArgs) -> Result<CollectSummary, HilError> {
+    let mut writer = open_writer(args)?;
+    let done = writer.n_episodes();
+    check_resumed(args, done)?;
+    let partial = partial_path(&args.out);
+    std::fs::create_dir_all(partial.join("hil")).map_err(|e| HilError::io(&partial, e))?;
+    let todo = args.episodes.saturating_sub(done);
+    let threads = args.threads.unwrap_or_else(default_threads).max(1);
+    tracing::info!(task = %args.task, container = %args.container, todo, done, threads, "collecting");
+    let bar = ProgressBar::new(args.episodes as u64).with_position(done as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} {msg} [{bar:30}] {pos}/{len} episodes, {elapsed} elapsed, eta {eta}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    bar.set_message(format!(
+        "{} {}",
+        args.task,
+        container_name(args.task, args.container)
+    ));
+    let start = Instant::now();
+    let (mut metrics, mut failures, mut steps) = (Vec::new(), 0usize, 0usize);
+    let simulate = |k: usize| {
+        let i = done + k;
+        let spec = EpisodeSpec {
+            task: args.task,
+            container: args.container,
+            seed: episode_seed(args.seed, i),
+        };
+        run_episode(spec, args.controller, args.points, true)
+    };
+    ordered_map(todo, threads, simulate, |k, r| -> Result<(), HilError> {
+        let i = done + k;
+        let ep = to_dataset_episode(&r, args.points)?;
+        let meta = EpisodeMeta {
+            task: args.task.name().into(),
+            container: container_name(args.task, args.container),
+            seed: r.spec.seed,
+            outcome: r.outcome.metric(),
+        };
+        let side = sidecar_path(&partial, i);
+        std::fs::write(&side, sidecar(i, &r).to_string()).map_err(|e| HilError::io(&side, e))?;
+        writer.append_episode(&ep, &meta)?;
+        metrics.push(r.outcome.metric_printed());
+        failures += r.outcome.failed() as usize;
+        steps += ep.len();
+        bar.inc(1);
+        Ok(())
+    })?;
+    bar.finish_and_clear();
+    let path = writer.finish()?;
+    Ok(CollectSummary {
+        path,
+        episodes: args.episodes,
+        newly_collected: todo,
+        steps,
+        seconds: start.elapsed().as_secs_f64(),
+        metric: Stats::of(&metrics),
+        failures,
+    })
+}

@@ -1,0 +1,102 @@
+//! The 10-D state/action layout of ARCHITECTURE.md: end-effector position (3, m), rotation as
+//! the first two columns of the rotation matrix (6), closure of the gripper or hand in [0, 1].
+
+use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+
+/// Width of a state or action vector.
+pub const POSE_DIM: usize = 10;
+
+/// An end-effector pose with a closure: what a state holds and what an action commands.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pose {
+    /// Position in the robot base frame (m).
+    pub position: Vector3<f64>,
+    /// Orientation of the end effector in the base frame.
+    pub rotation: UnitQuaternion<f64>,
+    /// Gripper or hand closure, 0 open … 1 closed.
+    pub closure: f64,
+}
+
+impl Pose {
+    /// A pose from its parts.
+    pub fn new(position: Vector3<f64>, rotation: UnitQuaternion<f64>, closure: f64) -> Self {
+        Self {
+            position,
+            rotation,
+            closure,
+        }
+    }
+
+    /// The 10-D vector (f32, as stored).
+    pub fn to_vec10(&self) -> [f32; POSE_DIM] {
+        let m = self.rotation.to_rotation_matrix();
+        let m = m.matrix();
+        let p = self.position;
+        [
+            p.x as f32,
+            p.y as f32,
+            p.z as f32,
+            m[(0, 0)] as f32,
+            m[(1, 0)] as f32,
+            m[(2, 0)] as f32,
+            m[(0, 1)] as f32,
+            m[(1, 1)] as f32,
+            m[(2, 1)] as f32,
+            self.closure as f32,
+        ]
+    }
+
+    /// Reads a 10-D vector; the two rotation columns are orthonormalised (Gram–Schmidt, first
+    /// column kept), so a policy's slightly non-orthogonal output still gives a rotation.
+    /// Degenerate columns give the identity rotation; closure is clamped to [0, 1].
+    pub fn from_vec10(v: &[f32; POSE_DIM]) -> Self {
+        let f = |i: usize| v[i] as f64;
+        let position = Vector3::new(f(0), f(1), f(2));
+        let a = Vector3::new(f(3), f(4), f(5));
+        let b = Vector3::new(f(6), f(7), f(8));
+        let rotation = six_d_to_rotation(a, b);
+        Self {
+            position,
+            rotation,
+            closure: f(9).clamp(0.0, 1.0),
+        }
+    }
+}
+
+/// Rotation from its first two columns (Gram–Schmidt).
+pub fn six_d_to_rotation(a: Vector3<f64>, b: Vector3<f64>) -> UnitQuaternion<f64> {
+    let (Some(c1), true) = (
+        a.try_normalize(1e-9),
+        a.iter().chain(b.iter()).all(|x| x.is_finite()),
+    ) else {
+        return UnitQuaternion::identity();
+    };
+    let Some(c2) = (b - c1 * c1.dot(&b)).try_normalize(1e-9) else {
+        return UnitQuaternion::identity();
+    };
+    let c3 = c1.cross(&c2);
+    let m = Matrix3::from_columns(&[c1, c2, c3]);
+    UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(m))
+}
+
+/// The gripper pointing straight down (tool z = −base z), fingers along base y.
+pub fn tool_down() -> UnitQuaternion<f64> {
+    UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip() {
+        let q = UnitQuaternion::from_euler_angles(0.3, -0.2, 1.1);
+        let p = Pose::new(Vector3::new(0.5, -0.1, 0.3), q, 0.7);
+        let back = Pose::from_vec10(&p.to_vec10());
+        assert!((back.position - p.position).norm() < 1e-6);
+        assert!(back.rotation.angle_to(&q) < 1e-5);
+        assert!((back.closure - 0.7).abs() < 1e-6);
+        let bad = Pose::from_vec10(&[0.0; 10]);
+        assert_eq!(bad.rotation, UnitQuaternion::identity());
+    }
+}

@@ -1,0 +1,43 @@
+//! Same seed, same episode: states, actions, clouds, audio frames and outcome are identical;
+//! another seed gives another episode.
+
+use avp_hil::container::ContainerId;
+use avp_hil::controller::ControllerKind;
+use avp_hil::episode::run_episode;
+use avp_hil::task::TaskKind;
+use avp_hil::world::EpisodeSpec;
+
+fn same(task: TaskKind) {
+    let spec = EpisodeSpec {
+        task,
+        container: ContainerId::I,
+        seed: 42,
+    };
+    let a = run_episode(spec, ControllerKind::Expert, 256, true);
+    let b = run_episode(spec, ControllerKind::Expert, 256, true);
+    assert_eq!(a.outcome, b.outcome);
+    assert_eq!(a.steps.len(), b.steps.len());
+    for (x, y) in a.steps.iter().zip(&b.steps) {
+        assert_eq!(x.state, y.state);
+        assert_eq!(x.action, y.action);
+        assert_eq!(x.point_cloud, y.point_cloud);
+        assert_eq!(x.audio, y.audio);
+    }
+    let c = run_episode(
+        EpisodeSpec { seed: 43, ..spec },
+        ControllerKind::Expert,
+        256,
+        false,
+    );
+    assert_ne!(a.outcome, c.outcome);
+}
+
+#[test]
+fn pouring_is_deterministic_for_a_seed() {
+    same(TaskKind::Pour);
+}
+
+#[test]
+fn cabinet_is_deterministic_for_a_seed() {
+    same(TaskKind::Cabinet);
+}
