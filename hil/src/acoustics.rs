@@ -139,7 +139,7 @@ impl Mode {
 
     /// The next sample.
     #[inline]
-    pub fn next(&mut self) -> f32 {
+    pub fn sample(&mut self) -> f32 {
         let (re, im) = (self.re, self.im);
         self.re = self.decay * (re * self.cos - im * self.sin);
         self.im = self.decay * (re * self.sin + im * self.cos);
@@ -176,7 +176,7 @@ impl Bursts {
 
     /// The next sample.
     #[inline]
-    pub fn next(&mut self) -> f32 {
+    pub fn sample(&mut self) -> f32 {
         if self.env < 1e-6 {
             return 0.0;
         }
@@ -211,9 +211,9 @@ impl Room {
 
     /// The next sample.
     #[inline]
-    pub fn next(&mut self) -> f32 {
+    pub fn sample(&mut self) -> f32 {
         let w = self.rng.white();
-        if self.rng.next_u64() % 48_000 == 0 {
+        if self.rng.next_u64().is_multiple_of(48_000) {
             // About one distant knock every 3 s: a distractor for onset detection.
             let a = 0.02 + 0.05 * self.rng.white().abs();
             let f = 300.0 + 1500.0 * self.rng.white().abs();
@@ -221,7 +221,7 @@ impl Room {
         }
         self.hum_phase = (self.hum_phase + TAU * 50.0 / SAMPLE_RATE) % TAU;
         let pink = self.lp.process(w) * 3.0 + 0.3 * w;
-        self.level * (pink + 0.3 * self.hum_phase.sin()) + self.knock.next()
+        self.level * (pink + 0.3 * self.hum_phase.sin()) + self.knock.sample()
     }
 }
 

@@ -515,12 +515,12 @@ impl CabinetSound {
                         .strike((0.6 * creak).min(0.08) * (0.7 + 0.3 * self.rng.white()));
                 }
             }
-            x += self.creak_mode.next();
+            x += self.creak_mode.sample();
             let env = self.scrape_env.process((base_speed * 4.0).min(0.3));
             x += env * self.scrape.process(self.rng.white());
-            x += self.click_hi.next() + self.click_mid.next() + self.click_noise.next();
-            x += self.thud.next() + self.thud_noise.next();
-            *s = x + self.room.next();
+            x += self.click_hi.sample() + self.click_mid.sample() + self.click_noise.sample();
+            x += self.thud.sample() + self.thud_noise.sample();
+            *s = x + self.room.sample();
         }
     }
 }
