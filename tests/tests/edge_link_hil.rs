@@ -208,3 +208,78 @@ fn faults_never_let_a_corrupt_frame_through_and_loss_is_counted_exactly() {
         );
     }
 }
+
+/// Runs `seconds` of the demo through `spec` on the in-process MCU and checks the link's
+/// books against the bench's: nothing corrupt accepted, every undamaged frame delivered,
+/// loss counted exactly. Returns the final link state's clock estimate.
+fn run_faults(spec: &str, seconds: usize) -> Option<avp_host::edge_link::ClockEstimate> {
+    let pcm: Vec<i16> = demo_pcm()
+        .into_iter()
+        .cycle()
+        .take(seconds * 16_000)
+        .collect();
+    let truth = ground_truth(&pcm);
+    let dir = tempfile::tempdir().unwrap();
+    let link_path = dir.path().join("edge");
+    let bench = Bench::start(options(
+        pcm,
+        false,
+        spec.parse().unwrap(),
+        Some(link_path.clone()),
+        false,
+    ))
+    .unwrap();
+    let mut opts = LinkOptions::new(link_path.to_str().unwrap());
+    opts.max_backoff = Duration::from_millis(100);
+    let link = EdgeLink::open(opts).unwrap();
+    let got = collect(&link, |_| bench.is_done());
+    std::thread::sleep(Duration::from_millis(300));
+    let report = bench.stop().unwrap();
+    let state = link.state();
+    assert!(
+        got.iter().all(|f| same_content(f, &truth[&f.seq])),
+        "{spec}: a corrupt frame was accepted"
+    );
+    let lost = &report.faults.frames_lost;
+    let received: std::collections::BTreeSet<u32> = got.iter().map(|f| f.seq).collect();
+    let expected: std::collections::BTreeSet<u32> = truth
+        .keys()
+        .filter(|s| !lost.contains(s))
+        .copied()
+        .collect();
+    assert_eq!(received, expected, "{spec}: undamaged frames all arrive");
+    let edge_dropped = u64::from(state.heartbeat.as_ref().map_or(0, |h| h.frames_dropped));
+    assert_eq!(
+        state.counters.seq.lost,
+        lost.len() as u64 + edge_dropped,
+        "{spec}: loss counted exactly"
+    );
+    state.clock_estimate()
+}
+
+#[test]
+fn each_fault_on_its_own_is_survived_and_accounted_for() {
+    for spec in [
+        "drop=2e-3,seed=3",
+        "truncate=0.05,seed=4",
+        "stall=3s:400ms",
+        "garbage=500ms:200,seed=5",
+    ] {
+        run_faults(spec, 5);
+    }
+}
+
+#[test]
+fn edge_clock_drift_is_measured() {
+    let clock = run_faults("drift=300", 10).expect("pongs arrived");
+    assert!(
+        (clock.drift_ppm - 300.0).abs() < 60.0,
+        "drift estimate {} ppm for 300 injected",
+        clock.drift_ppm
+    );
+    assert!(
+        clock.residual_us < 1_000.0,
+        "residual {} µs",
+        clock.residual_us
+    );
+}
