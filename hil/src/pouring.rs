@@ -481,7 +481,11 @@ impl PourSound {
                 + 0.015 * self.broadband.process(w);
             let table = 0.03 * m * self.broadband.process(self.rng.white());
             *s = self.gain
-                * (a * stream + table + self.splash.sample() + self.table.sample() + self.wall.sample())
+                * (a * stream
+                    + table
+                    + self.splash.sample()
+                    + self.table.sample()
+                    + self.wall.sample())
                 + self.room.sample();
         }
     }
