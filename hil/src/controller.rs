@@ -9,7 +9,7 @@ use crate::task::{Privileged, TaskKind};
 use crate::world::Observation;
 
 /// A controller. `privileged` is the simulator's true state: only experts may read it.
-pub trait Controller: Send {
+pub trait Controller {
     /// A short name for reports.
     fn name(&self) -> &'static str;
     /// The target for the next control step.

@@ -27,6 +27,8 @@ pub mod mcu;
 pub mod motion;
 pub mod nuc;
 pub mod parallel;
+pub mod policy_controller;
+pub mod policy_eval;
 pub mod pose;
 pub mod pouring;
 pub mod render;

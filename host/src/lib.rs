@@ -8,6 +8,7 @@ pub mod microphone;
 pub mod motion;
 pub mod point_cloud;
 pub mod robot_link;
+pub mod run;
 pub mod safety;
 
 /// An error caused by what the user typed or gave us (exit code 2), as opposed to a runtime

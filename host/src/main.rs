@@ -2,7 +2,7 @@
 
 use avp_host::commands::features::{run_features, run_onsets, FeaturesArgs, OnsetsArgs};
 use avp_host::commands::listen::{self, ListenArgs};
-use avp_host::commands::{bench, train};
+use avp_host::commands::{bench, record, run as run_cmd, train};
 use avp_host::BadInput;
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -27,6 +27,10 @@ enum Command {
     Train(train::Args),
     /// Benchmarks (`avp bench policy …`).
     Bench(bench::Args),
+    /// Run a policy on the robot (`--config robot.toml`), or draw a run log (`--plot`).
+    Run(run_cmd::Args),
+    /// Record kinesthetic demonstrations into a replay buffer (`--config robot.toml`).
+    Record(record::Args),
 }
 
 fn main() -> ExitCode {
@@ -61,6 +65,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Listen(args) => listen::run(&args, &mut out)?,
         Command::Train(args) => train::run(args)?,
         Command::Bench(args) => bench::run(args)?,
+        Command::Run(args) => run_cmd::run(args)?,
+        Command::Record(args) => record::run(args)?,
     }
     std::io::Write::flush(&mut out)?;
     Ok(())

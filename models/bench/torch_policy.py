@@ -310,22 +310,25 @@ def main():
     st = torch.randn(1, s["n_obs"], s["state_dim"])
     noise = torch.randn(1, s["horizon"], s["action_dim"])
     times = []
+    cpu = []  # process CPU time (all threads), as `avp bench` reports it: robust to a busy machine
     with torch.inference_mode():
         z = policy.encode(mel, pts, st)
         for i in range(args.iters + 2):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             if args.unet_step:
                 policy.unet(noise, torch.tensor([50]), z)
             else:
                 sample(policy, mel, pts, st, noise)
             if i >= 2:
                 times.append((time.perf_counter() - t0) * 1e3)
+                cpu.append((time.process_time() - c0) * 1e3)
     times.sort()
+    cpu.sort()
     med = times[len(times) // 2]
     p90 = times[min(len(times) - 1, int(math.ceil(0.9 * len(times))) - 1)]
     out = dict(impl="pytorch-eager-fp32", torch=torch.__version__, config=args.config, fusion=args.fusion,
                threads=args.threads, params=count(policy), ms_median=med, ms_p90=p90,
-               what="unet_step" if args.unet_step else "chunk")
+               cpu_ms_median=cpu[len(cpu) // 2], what="unet_step" if args.unet_step else "chunk")
     print(json.dumps(out) if args.json else out)
 
 

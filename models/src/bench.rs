@@ -9,7 +9,7 @@ use tch::{nn, Device, Kind, Tensor};
 use crate::checkpoint::Manifest;
 use crate::config::{FusionKind, PolicyConfig};
 use crate::error::ModelError;
-use crate::fast_unet::Precision;
+use crate::fast_unet::{Engine, Precision};
 use crate::normaliser::LimitsNormaliser;
 use crate::policy::{Observation, Policy};
 use crate::policy_net::{parameter_count, ObsTensors, PolicyNet};
@@ -24,10 +24,14 @@ pub struct BenchOptions {
     pub threads: Option<usize>,
     /// Sampling path (None: the fastest for the device).
     pub precision: Option<Precision>,
+    /// Engine of a fast path (None: the faster for the configuration and device).
+    pub engine: Option<Engine>,
     /// Timed chunks (after two warm-up chunks).
     pub iters: usize,
     /// Also time the f32 reference path and report the fast path's deviation from it.
     pub compare_reference: bool,
+    /// Also time each stage of a native U-Net step (see [`BenchReport::unet_stages`]).
+    pub profile: bool,
     /// Training batch size and timed optimisation steps (0 steps: skip training).
     pub train_batch: usize,
     pub train_steps: usize,
@@ -41,8 +45,10 @@ impl BenchOptions {
             device: Device::Cpu,
             threads: None,
             precision: None,
+            engine: None,
             iters: 20,
             compare_reference: true,
+            profile: false,
             train_batch: 16,
             train_steps: 3,
         }
@@ -56,6 +62,8 @@ pub struct BenchReport {
     pub device: String,
     pub threads: i32,
     pub precision: String,
+    /// `native` or `libtorch` (absent on the reference path).
+    pub engine: Option<String>,
     pub parameters: i64,
     pub chunks_timed: usize,
     pub ms_per_chunk_median: f64,
@@ -63,12 +71,25 @@ pub struct BenchReport {
     /// Process CPU time (all threads) per chunk, median: on a machine shared with other work this
     /// tracks what the wall time would be when idle (exactly so with one thread).
     pub cpu_ms_per_chunk_median: f64,
+    /// Encoders + fusion alone (observation tensors → z), median ms: the rest of a chunk is the
+    /// U-Net's DDIM steps.
+    pub encode_ms_median: f64,
+    /// Native engine with `profile`: each stage of one U-Net step on one thread with its weights
+    /// hot in cache (median µs), in order; empty otherwise.
+    pub unet_stages: Vec<StageTime>,
     /// The f32 reference path (the plain U-Net forward) on the same inputs.
     pub reference_ms_per_chunk_median: Option<f64>,
     /// Largest |fast − reference| over the chunk, normalised action units, same noise.
     pub max_abs_diff_vs_reference: Option<f64>,
     pub train_batch: usize,
     pub train_samples_per_s: f64,
+}
+
+/// One stage of a native U-Net step.
+#[derive(Debug, Clone, Serialize)]
+pub struct StageTime {
+    pub stage: String,
+    pub us: f64,
 }
 
 impl BenchReport {
@@ -132,10 +153,40 @@ fn time_chunks(
     Ok((wall, cpu))
 }
 
+/// Median ms of the encoders + fusion alone.
+fn time_encode(policy: &Policy, obs: &Observation, iters: usize) -> Result<f64, ModelError> {
+    let inputs = policy.observation_tensors(obs)?;
+    let mut ms: Vec<f64> = (0..iters.max(1) + 1)
+        .map(|_| {
+            let start = Instant::now();
+            let _ = policy.encode(&inputs);
+            start.elapsed().as_secs_f64() * 1e3
+        })
+        .skip(1)
+        .collect();
+    Ok(percentiles(&mut ms).0)
+}
+
+/// Per-stage µs of one native U-Net step (empty on other engines).
+fn profile_stages(policy: &Policy, obs: &Observation) -> Result<Vec<StageTime>, ModelError> {
+    let Some(unet) = policy.native_unet() else {
+        return Ok(Vec::new());
+    };
+    let inputs = policy.observation_tensors(obs)?;
+    let z = Vec::<f32>::try_from(&policy.encode(&inputs).flatten(0, -1))?;
+    let noise = Vec::<f32>::try_from(&policy.noise(0).flatten(0, -1))?;
+    Ok(unet
+        .profile_stages(&z, &noise, 50)?
+        .into_iter()
+        .map(|(stage, us)| StageTime { stage, us })
+        .collect())
+}
+
 fn max_deviation(
     policy: &mut Policy,
     obs: &Observation,
     fast: Precision,
+    engine: Engine,
 ) -> Result<f64, ModelError> {
     let inputs = policy.observation_tensors(obs)?;
     let mut worst: f64 = 0.0;
@@ -143,7 +194,7 @@ fn max_deviation(
         let noise = policy.noise(seed);
         policy.set_precision(Precision::Reference);
         let reference = policy.sample_normalised(&inputs, &noise);
-        policy.set_precision(fast);
+        policy.set_engine(fast, engine)?;
         let x = policy.sample_normalised(&inputs, &noise);
         worst = worst.max((x - reference).abs().max().double_value(&[]));
     }
@@ -187,7 +238,7 @@ fn train_throughput(opts: &BenchOptions) -> Result<f64, ModelError> {
 pub fn bench_policy(opts: &BenchOptions) -> Result<BenchReport, ModelError> {
     opts.config.validate()?;
     if let Some(n) = opts.threads {
-        tch::set_num_threads(n as i32);
+        crate::set_num_threads(n);
     }
     tch::manual_seed(0);
     let cfg = &opts.config;
@@ -203,18 +254,29 @@ pub fn bench_policy(opts: &BenchOptions) -> Result<BenchReport, ModelError> {
     };
     let manifest = Manifest::new(cfg, opts.fusion, unit(cfg.action_dim), unit(cfg.state_dim));
     let mut policy = Policy::from_parts(vs, net, manifest, precision);
+    if let Some(engine) = opts.engine {
+        policy.set_engine(precision, engine)?;
+    }
+    let engine = policy.engine();
     let obs = random_observation(&policy);
     let (mut wall, mut cpu) = time_chunks(&policy, &obs, opts.iters)?;
     let (median, p90) = percentiles(&mut wall);
     let (cpu_median, _) = percentiles(&mut cpu);
-    let (reference, deviation) = if opts.compare_reference && precision != Precision::Reference {
-        let deviation = max_deviation(&mut policy, &obs, precision)?;
-        policy.set_precision(Precision::Reference);
-        let (m, _) = percentiles(&mut time_chunks(&policy, &obs, opts.iters.div_ceil(2).max(1))?.0);
-        policy.set_precision(precision);
-        (Some(m), Some(deviation))
+    let encode_ms_median = time_encode(&policy, &obs, opts.iters)?;
+    let unet_stages = if opts.profile {
+        profile_stages(&policy, &obs)?
     } else {
-        (None, None)
+        Vec::new()
+    };
+    let (reference, deviation) = match engine.filter(|_| opts.compare_reference) {
+        Some(engine) => {
+            let deviation = max_deviation(&mut policy, &obs, precision, engine)?;
+            policy.set_precision(Precision::Reference);
+            let (m, _) =
+                percentiles(&mut time_chunks(&policy, &obs, opts.iters.div_ceil(2).max(1))?.0);
+            (Some(m), Some(deviation))
+        }
+        None => (None, None),
     };
     drop(policy);
     let train_samples_per_s = train_throughput(opts)?;
@@ -224,11 +286,14 @@ pub fn bench_policy(opts: &BenchOptions) -> Result<BenchReport, ModelError> {
         device: format!("{:?}", opts.device),
         threads: tch::get_num_threads(),
         precision: precision.name().into(),
+        engine: engine.map(|e| e.name().into()),
         parameters,
         chunks_timed: opts.iters,
         ms_per_chunk_median: median,
         ms_per_chunk_p90: p90,
         cpu_ms_per_chunk_median: cpu_median,
+        encode_ms_median,
+        unet_stages,
         reference_ms_per_chunk_median: reference,
         max_abs_diff_vs_reference: deviation,
         train_batch: opts.train_batch,

@@ -152,6 +152,20 @@ impl PolicyConfig {
         Self::reference("dp3", vec![512, 1024, 2048])
     }
 
+    /// A compact configuration for CPU training and a committable checkpoint (< 1 M parameters,
+    /// under 2 MiB as f16): the reference observation and action shapes (N = 1024 points,
+    /// T = 100 × 64 mels, N_o = 2, H = 16, N_a = 8, 10-D state and action) with D = 32, 32-channel
+    /// audio branches, a 32-wide step embedding and a two-level U-Net [48, 96].
+    pub fn small() -> Self {
+        Self {
+            name: "small".into(),
+            d: 32,
+            audio_channels: 32,
+            step_embed: 32,
+            ..Self::reference("small", vec![48, 96])
+        }
+    }
+
     /// A tiny configuration for tests: same structure, small widths, few points, short horizon.
     pub fn tiny() -> Self {
         Self {
@@ -176,16 +190,17 @@ impl PolicyConfig {
         }
     }
 
-    /// `cpu`, `dp3` or `tiny`.
+    /// `cpu`, `dp3`, `small` or `tiny`.
     pub fn by_name(name: &str) -> Result<Self, ModelError> {
         match name {
             "cpu" => Ok(Self::cpu()),
             "dp3" => Ok(Self::dp3()),
+            "small" => Ok(Self::small()),
             "tiny" => Ok(Self::tiny()),
             other => Err(ModelError::UnknownName {
                 what: "config",
                 name: other.to_string(),
-                known: "cpu, dp3, tiny".into(),
+                known: "cpu, dp3, small, tiny".into(),
             }),
         }
     }

@@ -69,6 +69,56 @@ impl Precision {
     }
 }
 
+/// Which implementation runs a fast (non-reference) [`Precision`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Engine {
+    /// [`FastUnet`]: libtorch operators on precomputed FiLM and pre-packed GEMM weights (any
+    /// device: the CUDA path, and the CPU fallback where the native kernels do not apply).
+    Libtorch,
+    /// [`crate::native::NativeUnet`]: hand-written CPU kernels with no per-operator dispatch
+    /// (the fastest for small networks on an AVX-512 CPU, where dispatch dominates).
+    Native,
+}
+
+impl std::str::FromStr for Engine {
+    type Err = crate::error::ModelError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "libtorch" => Ok(Self::Libtorch),
+            "native" => Ok(Self::Native),
+            _ => Err(crate::error::ModelError::UnknownName {
+                what: "engine",
+                name: s.into(),
+                known: "libtorch, native".into(),
+            }),
+        }
+    }
+}
+
+impl Engine {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Libtorch => "libtorch",
+            Self::Native => "native",
+        }
+    }
+
+    /// The faster engine for `cfg` on `device`: native on an AVX-512 CPU when it supports the
+    /// widths (multiples of 16), libtorch otherwise. Measured on the 2-core AMX box, bf16, batch
+    /// 1, 1 thread: `cpu` chunk 20 ms native vs 52 ms libtorch, `dp3` 500–550 ms vs 825 ms (the
+    /// native kernels stream the same bf16 bytes as oneDNN's AMX GEMMs, without the operator
+    /// calls around them).
+    pub fn default_for(device: Device, cfg: &crate::config::PolicyConfig) -> Self {
+        use crate::native::NativeUnet;
+        if NativeUnet::supports(cfg, device) && NativeUnet::has_vector_kernels() {
+            Self::Native
+        } else {
+            Self::Libtorch
+        }
+    }
+}
+
 /// Whether this CPU has AMX-BF16 or AVX512-BF16 (without them bf16 GEMMs are emulated and slow).
 pub fn cpu_has_bf16_matmul() -> bool {
     #[cfg(target_arch = "x86_64")]

@@ -18,6 +18,7 @@ pub mod error;
 pub mod fast_unet;
 pub mod fusion;
 pub mod layers;
+pub mod native;
 pub mod normaliser;
 pub mod point_encoder;
 pub mod policy;
@@ -29,10 +30,12 @@ pub mod unet;
 
 pub use config::{FusionKind, PolicyConfig};
 pub use error::{CheckpointError, ModelError, ObservationError};
-pub use fast_unet::Precision;
+pub use fast_unet::{Engine, Precision};
 pub use policy::{ActionChunk, Observation, Policy};
 
-/// Set libtorch's intra-op thread count (the host calls this once at start-up).
+/// Set the inference and training thread count (the host calls this once at start-up):
+/// libtorch's intra-op threads, which the native engine ([`native`]) also reads as its own
+/// thread count per chunk.
 pub fn set_num_threads(n: usize) {
     tch::set_num_threads(n.max(1) as i32);
 }

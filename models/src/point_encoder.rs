@@ -8,10 +8,10 @@ const WIDTHS: [i64; 4] = [3, 64, 128, 256];
 
 #[derive(Debug)]
 pub struct PointEncoder {
-    lin: Vec<nn::Linear>,
-    ln: Vec<nn::LayerNorm>,
-    proj: nn::Linear,
-    proj_norm: nn::LayerNorm,
+    pub(crate) lin: Vec<nn::Linear>,
+    pub(crate) ln: Vec<nn::LayerNorm>,
+    pub(crate) proj: nn::Linear,
+    pub(crate) proj_norm: nn::LayerNorm,
 }
 
 impl PointEncoder {

@@ -17,14 +17,15 @@
 //! ```
 use std::path::Path;
 
-use tch::{nn::VarStore, Device, Kind, Tensor};
+use tch::{nn::Module, nn::VarStore, Device, Kind, Tensor};
 
 use crate::audio_encoder::normalise_db;
 use crate::checkpoint::{self, Manifest, WEIGHTS_FILE};
 use crate::config::{FusionKind, PolicyConfig};
 use crate::ddim::Ddim;
 use crate::error::{ModelError, ObservationError};
-use crate::fast_unet::{FastUnet, Precision};
+use crate::fast_unet::{Engine, FastUnet, Precision};
+use crate::native::{NativePointEncoder, NativeUnet};
 use crate::policy_net::{ObsTensors, PolicyNet};
 use crate::rng::SplitMix64;
 
@@ -134,6 +135,50 @@ fn check_values(
     }
 }
 
+/// How a policy samples its action chunks.
+enum Sampler {
+    Reference,
+    Libtorch(Box<FastUnet>),
+    Native(Box<NativeParts>),
+}
+
+/// The native engine: the U-Net and the point encoder (the other encoders and the fusion are
+/// small libtorch calls that run on one thread).
+struct NativeParts {
+    unet: NativeUnet,
+    points: NativePointEncoder,
+}
+
+/// The native engine's threads: as many as libtorch is set to use
+/// ([`crate::set_num_threads`]), which the engine then leaves to its own threads.
+fn native_threads() -> usize {
+    tch::get_num_threads().max(1) as usize
+}
+
+/// Runs libtorch on one intra-op thread until dropped. On the native engine what is left to
+/// libtorch (audio and state encoders, fusion: ~0.8 ms of small operators) gains nothing from
+/// OpenMP, whose workers would then spin for milliseconds against the native threads on a
+/// 2-core machine (measured: 2.0 → 4.0 ms per chunk and twice the CPU time).
+struct OneLibtorchThread(i32);
+
+impl OneLibtorchThread {
+    fn new() -> Self {
+        let before = tch::get_num_threads();
+        if before != 1 {
+            tch::set_num_threads(1);
+        }
+        Self(before)
+    }
+}
+
+impl Drop for OneLibtorchThread {
+    fn drop(&mut self) {
+        if self.0 != 1 {
+            tch::set_num_threads(self.0);
+        }
+    }
+}
+
 /// A loaded policy, ready to act.
 pub struct Policy {
     vs: VarStore,
@@ -141,7 +186,7 @@ pub struct Policy {
     manifest: Manifest,
     ddim: Ddim,
     device: Device,
-    fast: Option<FastUnet>,
+    sampler: Sampler,
 }
 
 impl std::fmt::Debug for Policy {
@@ -150,6 +195,7 @@ impl std::fmt::Debug for Policy {
             .field("config", &self.manifest.config.name)
             .field("fusion", &self.manifest.fusion)
             .field("precision", &self.precision())
+            .field("engine", &self.engine())
             .finish()
     }
 }
@@ -197,25 +243,66 @@ impl Policy {
             manifest,
             ddim,
             device,
-            fast: None,
+            sampler: Sampler::Reference,
         };
         policy.set_precision(precision);
         policy
     }
 
-    /// Switch the sampling path (rebuilds the packed weights).
+    /// Switch the sampling path (rebuilds the packed weights) on the faster engine for this
+    /// configuration and device ([`Engine::default_for`]).
     pub fn set_precision(&mut self, precision: Precision) {
-        self.fast = match precision {
-            Precision::Reference => None,
-            p => Some(FastUnet::new(&self.net.unet, &self.ddim, p)),
+        let engine = Engine::default_for(self.device, self.config());
+        if self.set_engine(precision, engine).is_err() {
+            // Only the native engine can refuse (unsupported widths); libtorch runs anything.
+            self.sampler = Sampler::Libtorch(Box::new(FastUnet::new(
+                &self.net.unet,
+                &self.ddim,
+                precision,
+            )));
+        }
+    }
+
+    /// Switch the sampling path on a given engine (`precision` Reference ignores `engine`).
+    /// Errors when the native engine cannot run this configuration or device.
+    pub fn set_engine(&mut self, precision: Precision, engine: Engine) -> Result<(), ModelError> {
+        self.sampler = match (precision, engine) {
+            (Precision::Reference, _) => Sampler::Reference,
+            (p, Engine::Libtorch) => {
+                Sampler::Libtorch(Box::new(FastUnet::new(&self.net.unet, &self.ddim, p)))
+            }
+            (p, Engine::Native) => {
+                if !NativeUnet::supports(self.config(), self.device) {
+                    return Err(ModelError::BadConfig(format!(
+                        "the native engine cannot run config `{}` on {:?}",
+                        self.config().name,
+                        self.device
+                    )));
+                }
+                Sampler::Native(Box::new(NativeParts {
+                    unet: NativeUnet::new(&self.net.unet, self.config(), &self.ddim, p)?,
+                    points: NativePointEncoder::new(&self.net.point)?,
+                }))
+            }
         };
+        Ok(())
     }
 
     pub fn precision(&self) -> Precision {
-        self.fast
-            .as_ref()
-            .map(|f| f.precision())
-            .unwrap_or(Precision::Reference)
+        match &self.sampler {
+            Sampler::Reference => Precision::Reference,
+            Sampler::Libtorch(f) => f.precision(),
+            Sampler::Native(n) => n.unet.precision(),
+        }
+    }
+
+    /// The engine of a fast precision (None on the reference path).
+    pub fn engine(&self) -> Option<Engine> {
+        match &self.sampler {
+            Sampler::Reference => None,
+            Sampler::Libtorch(_) => Some(Engine::Libtorch),
+            Sampler::Native(_) => Some(Engine::Native),
+        }
     }
 
     pub fn manifest(&self) -> &Manifest {
@@ -292,13 +379,43 @@ impl Policy {
 
     /// Normalised action chunk (1, H, A) from normalised inputs and given noise.
     pub fn sample_normalised(&self, obs: &ObsTensors, noise: &Tensor) -> Tensor {
-        tch::no_grad(|| {
-            let z = self.net.encode(obs);
-            match &self.fast {
-                Some(fast) => fast.sample(&z, noise),
-                None => self.net.sample_reference(&z, noise, &self.ddim),
-            }
+        let z = self.encode(obs);
+        tch::no_grad(|| match &self.sampler {
+            Sampler::Reference => self.net.sample_reference(&z, noise, &self.ddim),
+            Sampler::Libtorch(fast) => fast.sample(&z, noise),
+            // It can only fail on a tensor conversion, which the reference forward then covers.
+            Sampler::Native(native) => native
+                .unet
+                .sample_tensor(&z, noise, native_threads())
+                .unwrap_or_else(|_| self.net.sample_reference(&z, noise, &self.ddim)),
         })
+    }
+
+    /// The fused latent z_t (B, fused_dim) of normalised inputs, through this policy's engine
+    /// (the native engine brings its own point encoder; the same function up to summation
+    /// order).
+    pub fn encode(&self, obs: &ObsTensors) -> Tensor {
+        tch::no_grad(|| match &self.sampler {
+            Sampler::Native(native) => {
+                let threads = native_threads();
+                let _one = OneLibtorchThread::new();
+                self.net.encode_with(obs, |points| {
+                    native
+                        .points
+                        .forward(points, threads)
+                        .unwrap_or_else(|_| self.net.point.forward(points))
+                })
+            }
+            _ => self.net.encode(obs),
+        })
+    }
+
+    /// The native U-Net, when this policy samples on the native engine (for profiling).
+    pub fn native_unet(&self) -> Option<&NativeUnet> {
+        match &self.sampler {
+            Sampler::Native(native) => Some(&native.unet),
+            _ => None,
+        }
     }
 
     /// The fused latent z_t (for analysis, e.g. mutual-information estimates).

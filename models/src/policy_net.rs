@@ -68,10 +68,20 @@ impl PolicyNet {
 
     /// The per-step encoder outputs x_a, x_p, x_s, each (B, N_o, D).
     pub fn encode_modalities(&self, obs: &ObsTensors) -> (Tensor, Tensor, Tensor) {
+        self.encode_modalities_with(obs, |points| self.point.forward(points))
+    }
+
+    /// As [`encode_modalities`](Self::encode_modalities) with the point encoder given: `point`
+    /// maps (B·N_o, N, 3) points to (B·N_o, D) (the native inference path brings its own).
+    pub fn encode_modalities_with(
+        &self,
+        obs: &ObsTensors,
+        point: impl FnOnce(&Tensor) -> Tensor,
+    ) -> (Tensor, Tensor, Tensor) {
         let size = obs.state.size();
         let (b, n) = (size[0], size[1]);
         let per_step = |x: Tensor| x.view([b, n, -1]);
-        let p = per_step(self.point.forward(&obs.points.flatten(0, 1)));
+        let p = per_step(point(&obs.points.flatten(0, 1)));
         let s = per_step(self.state.forward(&obs.state.flatten(0, 1)));
         let a = match (&self.audio, &obs.mel) {
             (Some(enc), Some(mel)) => per_step(enc.forward(&mel.flatten(0, 1))),
@@ -84,6 +94,13 @@ impl PolicyNet {
     /// The fused latent z_t (B, fused_dim).
     pub fn encode(&self, obs: &ObsTensors) -> Tensor {
         let (a, p, s) = self.encode_modalities(obs);
+        self.fusion.forward(&a, &p, &s)
+    }
+
+    /// As [`encode`](Self::encode) with the point encoder given (see
+    /// [`encode_modalities_with`](Self::encode_modalities_with)).
+    pub fn encode_with(&self, obs: &ObsTensors, point: impl FnOnce(&Tensor) -> Tensor) -> Tensor {
+        let (a, p, s) = self.encode_modalities_with(obs, point);
         self.fusion.forward(&a, &p, &s)
     }
 

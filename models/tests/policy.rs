@@ -4,13 +4,14 @@ use avp_models::checkpoint::{self, MANIFEST_FILE, WEIGHTS_FILE};
 use avp_models::config::{FusionKind, PolicyConfig};
 use avp_models::dataset::{Episode, EpisodeMeta, ReplayBufferWriter, Step};
 use avp_models::ddim::Ddim;
+use avp_models::native::{Bf16Rule, NativePointEncoder, NativeUnet};
 use avp_models::normaliser::LimitsNormaliser;
 use avp_models::policy::{Observation, Policy};
 use avp_models::policy_net::{parameter_count, ObsTensors, PolicyNet};
 use avp_models::train::{self, SequenceSampler, TrainData, TrainOptions, Trainer};
-use avp_models::{CheckpointError, ModelError, ObservationError, Precision};
+use avp_models::{CheckpointError, Engine, ModelError, ObservationError, Precision};
 use std::path::Path;
-use tch::{nn, Device, Kind, Tensor};
+use tch::{nn, nn::Module, Device, Kind, Tensor};
 
 /// One libtorch thread per test: the test runner already runs one test per core, and OpenMP
 /// threads spinning against each other on a shared 2-core machine cost 10× in wall time.
@@ -541,47 +542,158 @@ fn bad_observations_are_typed_errors() {
     assert!(avp_models::policy::parse_device("tpu").is_err());
 }
 
-/// The fast sampling paths against the f32 reference on the same noise, for the `cpu`
-/// configuration (random weights: every layer contributes).
-#[test]
-fn fast_paths_match_the_reference() {
-    init();
-    tch::manual_seed(5);
-    // Widths that put layers on all three paths: native f32 (64-channel level), bf16 GEMM
-    // (1024→64, 327 k weights) and bf16 GEMM with the split activation (512→512, 1.3 M weights).
-    let mut cfg = PolicyConfig::cpu();
-    cfg.down_dims = vec![64, 512];
-    let vs = nn::VarStore::new(Device::Cpu);
-    let net = PolicyNet::new(&vs.root(), &cfg, FusionKind::Hierarchical);
+/// Largest |fast − reference| over 2 seeds' chunks (normalised units, same noise) for a fast
+/// `precision` on `engine`.
+fn max_diff_vs_reference(
+    policy: &mut Policy,
+    obs: &ObsTensors,
+    precision: Precision,
+    engine: Engine,
+) -> f64 {
+    (0..2)
+        .map(|seed| {
+            let noise = policy.noise(seed);
+            policy.set_precision(Precision::Reference);
+            let reference = policy.sample_normalised(obs, &noise);
+            policy.set_engine(precision, engine).unwrap();
+            assert_eq!(policy.engine(), Some(engine));
+            (policy.sample_normalised(obs, &noise) - reference)
+                .abs()
+                .max()
+                .double_value(&[])
+        })
+        .fold(0.0, f64::max)
+}
+
+fn unit_manifest(cfg: &PolicyConfig, fusion: FusionKind) -> checkpoint::Manifest {
     let norm = LimitsNormaliser {
         min: vec![-1.0; 10],
         max: vec![1.0; 10],
     };
-    let manifest = checkpoint::Manifest::new(&cfg, FusionKind::Hierarchical, norm.clone(), norm);
+    checkpoint::Manifest::new(cfg, fusion, norm.clone(), norm)
+}
+
+/// The fast sampling paths against the f32 reference on the same noise, for the `cpu`
+/// configuration (random weights: every layer contributes), on both engines.
+#[test]
+fn fast_paths_match_the_reference() {
+    init();
+    tch::manual_seed(5);
+    // Widths that put layers on all three libtorch paths: native f32 (64-channel level), bf16
+    // GEMM (1024→64, 327 k weights) and bf16 GEMM with the split activation (512→512, 1.3 M
+    // weights).
+    let mut cfg = PolicyConfig::cpu();
+    cfg.down_dims = vec![64, 512];
+    let vs = nn::VarStore::new(Device::Cpu);
+    let net = PolicyNet::new(&vs.root(), &cfg, FusionKind::Hierarchical);
+    let manifest = unit_manifest(&cfg, FusionKind::Hierarchical);
     let mut policy = Policy::from_parts(vs, net, manifest, Precision::Reference);
     let obs = policy
         .observation_tensors(&observation(&policy, 2.0))
         .unwrap();
-    let mut max_diff = |p: Precision| {
-        policy.set_precision(p);
-        (0..2)
-            .map(|seed| {
-                let noise = policy.noise(seed);
-                policy.set_precision(Precision::Reference);
-                let reference = policy.sample_normalised(&obs, &noise);
-                policy.set_precision(p);
-                (policy.sample_normalised(&obs, &noise) - reference)
-                    .abs()
-                    .max()
-                    .double_value(&[])
-            })
-            .fold(0.0, f64::max)
-    };
-    let f32_diff = max_diff(Precision::F32);
-    assert!(f32_diff < 1e-4, "f32 fast path differs by {f32_diff}");
-    let bf16_diff = max_diff(Precision::Bf16);
-    println!("fast f32: {f32_diff:.2e}, bf16: {bf16_diff:.2e} (normalised units)");
-    assert!(bf16_diff <= 1e-2, "bf16 fast path differs by {bf16_diff}");
+    for engine in [Engine::Libtorch, Engine::Native] {
+        let f32_diff = max_diff_vs_reference(&mut policy, &obs, Precision::F32, engine);
+        assert!(
+            f32_diff < 1e-4,
+            "{engine:?} f32 fast path differs by {f32_diff}"
+        );
+        let bf16_diff = max_diff_vs_reference(&mut policy, &obs, Precision::Bf16, engine);
+        println!("{engine:?} fast f32: {f32_diff:.2e}, bf16: {bf16_diff:.2e} (normalised units)");
+        assert!(
+            bf16_diff <= 1e-2,
+            "{engine:?} bf16 fast path differs by {bf16_diff}"
+        );
+    }
+    // Policy::load / from_parts pick the native engine on an AVX-512 CPU for this width.
+    policy.set_precision(Precision::fastest_for(Device::Cpu));
+    assert_eq!(
+        policy.engine(),
+        Some(Engine::default_for(Device::Cpu, &cfg))
+    );
+}
+
+/// The native engine (U-Net and point encoder) against the reference for every fusion variant
+/// at the tiny configuration: f32 to summation order, bf16 within 1e-2 (with every convolution
+/// in bf16, so that the bf16 kernels run), on 1 and 2 threads.
+#[test]
+fn native_engine_matches_the_reference_for_every_fusion() {
+    init();
+    let cfg = PolicyConfig::tiny();
+    let ddim = Ddim::new(cfg.train_steps, cfg.inference_steps);
+    for (i, fusion) in FusionKind::ALL.into_iter().enumerate() {
+        tch::manual_seed(10 + i as i64);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = PolicyNet::new(&vs.root(), &cfg, fusion);
+        let mut policy =
+            Policy::from_parts(vs, net, unit_manifest(&cfg, fusion), Precision::Reference);
+        let obs = policy
+            .observation_tensors(&observation(&policy, i as f32))
+            .unwrap();
+        let f32_diff = max_diff_vs_reference(&mut policy, &obs, Precision::F32, Engine::Native);
+        assert!(
+            f32_diff < 1e-4,
+            "{fusion}: native f32 differs by {f32_diff}"
+        );
+        let bf16_diff = max_diff_vs_reference(&mut policy, &obs, Precision::Bf16, Engine::Native);
+        assert!(
+            bf16_diff <= 1e-2,
+            "{fusion}: native bf16 differs by {bf16_diff}"
+        );
+        let net = policy.net();
+        let z = tch::no_grad(|| net.encode(&obs));
+        let noise = policy.noise(3);
+        let reference = tch::no_grad(|| net.sample_reference(&z, &noise, &ddim));
+        let mut all_bf16 = 0.0f64;
+        for precision in [Precision::F32, Precision::Bf16] {
+            let unet =
+                NativeUnet::with_rule(&net.unet, &cfg, &ddim, precision, Bf16Rule::all()).unwrap();
+            for threads in [1, 2] {
+                let x = unet.sample_tensor(&z, &noise, threads).unwrap();
+                let d = (x - &reference).abs().max().double_value(&[]);
+                let tol = if precision == Precision::F32 {
+                    1e-4
+                } else {
+                    1e-2
+                };
+                assert!(
+                    d <= tol,
+                    "{fusion}: {precision:?} on {threads} threads: {d}"
+                );
+                if precision == Precision::Bf16 {
+                    all_bf16 = all_bf16.max(d);
+                }
+            }
+        }
+        let points = obs.points.flatten(0, 1);
+        let native_points = NativePointEncoder::new(&net.point).unwrap();
+        let p_ref = tch::no_grad(|| net.point.forward(&points));
+        for threads in [1, 2] {
+            let p = native_points.forward(&points, threads).unwrap();
+            let d = (p - &p_ref).abs().max().double_value(&[]);
+            assert!(d < 1e-4, "{fusion}: native point encoder differs by {d}");
+        }
+        println!(
+            "{fusion}: native f32 {f32_diff:.1e}, bf16 {bf16_diff:.1e}, all-bf16 {all_bf16:.1e}"
+        );
+    }
+}
+
+/// The full `cpu` configuration on the native engine, as `avp bench policy` runs it.
+#[test]
+fn native_engine_matches_the_reference_on_the_cpu_config() {
+    init();
+    tch::manual_seed(7);
+    let cfg = PolicyConfig::cpu();
+    let vs = nn::VarStore::new(Device::Cpu);
+    let net = PolicyNet::new(&vs.root(), &cfg, FusionKind::Hierarchical);
+    let manifest = unit_manifest(&cfg, FusionKind::Hierarchical);
+    let mut policy = Policy::from_parts(vs, net, manifest, Precision::Reference);
+    let obs = policy
+        .observation_tensors(&observation(&policy, 1.0))
+        .unwrap();
+    let bf16_diff = max_diff_vs_reference(&mut policy, &obs, Precision::Bf16, Engine::Native);
+    println!("cpu config, native bf16: {bf16_diff:.2e} (normalised units)");
+    assert!(bf16_diff <= 1e-2, "native bf16 differs by {bf16_diff}");
 }
 
 #[test]

@@ -1,10 +1,12 @@
 //! `avp bench policy`: milliseconds per action chunk at batch 1 and training samples per second.
 //!
 //! ```text
-//! avp bench policy --config cpu|dp3 --fusion NAME [--device cpu|cuda] [--threads N] [--json]
+//! avp bench policy --config cpu|dp3 --fusion NAME [--device cpu|cuda] [--threads N]
+//!                  [--precision reference|f32|bf16] [--engine native|libtorch] [--profile]
+//!                  [--json]
 //! ```
 use avp_models::bench::{bench_policy, BenchOptions};
-use avp_models::{FusionKind, PolicyConfig, Precision};
+use avp_models::{Engine, FusionKind, PolicyConfig, Precision};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -34,6 +36,9 @@ pub struct PolicyArgs {
     /// Sampling path: reference, f32 or bf16 (default: the fastest for the device).
     #[arg(long)]
     pub precision: Option<String>,
+    /// Engine of a fast path: native or libtorch (default: the faster for the configuration).
+    #[arg(long)]
+    pub engine: Option<String>,
     /// Timed chunks.
     #[arg(long, default_value_t = 20)]
     pub iters: usize,
@@ -42,6 +47,9 @@ pub struct PolicyArgs {
     pub train_batch: usize,
     #[arg(long, default_value_t = 3)]
     pub train_steps: usize,
+    /// Also time each stage of one native U-Net step.
+    #[arg(long)]
+    pub profile: bool,
     /// Skip timing the f32 reference path.
     #[arg(long)]
     pub no_reference: bool,
@@ -66,23 +74,45 @@ fn run_policy(args: PolicyArgs) -> anyhow::Result<()> {
         .as_deref()
         .map(str::parse::<Precision>)
         .transpose()?;
+    opts.engine = args
+        .engine
+        .as_deref()
+        .map(str::parse::<Engine>)
+        .transpose()?;
     opts.iters = args.iters.max(1);
     opts.train_batch = args.train_batch;
     opts.train_steps = args.train_steps;
     opts.compare_reference = !args.no_reference;
+    opts.profile = args.profile;
     let r = bench_policy(&opts)?;
     if args.json {
         println!("{}", r.to_json());
         return Ok(());
     }
+    let engine = r
+        .engine
+        .as_deref()
+        .map(|e| format!(", {e} engine"))
+        .unwrap_or_default();
     println!(
-        "policy {} / {} on {} ({} threads, {} parameters, {} path)",
+        "policy {} / {} on {} ({} threads, {} parameters, {} path{engine})",
         r.config, r.fusion, r.device, r.threads, r.parameters, r.precision
     );
     println!(
         "  ms per chunk: median {:.2}, p90 {:.2} ({} chunks, batch 1); CPU time per chunk {:.2} ms",
         r.ms_per_chunk_median, r.ms_per_chunk_p90, r.chunks_timed, r.cpu_ms_per_chunk_median
     );
+    println!(
+        "  encoders + fusion: median {:.2} ms; the rest is the U-Net's DDIM steps",
+        r.encode_ms_median
+    );
+    if !r.unet_stages.is_empty() {
+        let total: f64 = r.unet_stages.iter().map(|s| s.us).sum();
+        println!("  one U-Net step, 1 thread, weights hot: {total:.0} µs");
+        for s in &r.unet_stages {
+            println!("    {:<24} {:>8.1} µs", s.stage, s.us);
+        }
+    }
     if let (Some(m), Some(d)) = (r.reference_ms_per_chunk_median, r.max_abs_diff_vs_reference) {
         println!("  f32 reference path: median {m:.2} ms; fast path within {d:.2e} of it (normalised units)");
     }

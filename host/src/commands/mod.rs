@@ -3,4 +3,6 @@
 pub mod bench;
 pub mod features;
 pub mod listen;
+pub mod record;
+pub mod run;
 pub mod train;

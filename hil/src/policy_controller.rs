@@ -1,0 +1,300 @@
+//! A learned policy ([`avp_models::policy::Policy`]) as a [`Controller`]: the fast experimental
+//! path for closed-loop evaluation of a checkpoint in the simulator ([`crate::policy_eval`]).
+//!
+//! Each control step it keeps the observation (the 10-D measured state, the point cloud and the
+//! ten wire frames of the step) and, every `replan_every` steps or when its plan runs out, asks
+//! the policy for a chunk from the last N_o steps, oldest first: the state and cloud of each step,
+//! and for each step the audio window of the T wire frames that end with that step's last frame,
+//! dequantised to dB ([`avp_models::audio_encoder::dequantise_db`]). Until the episode has N_o
+//! steps (T frames) its first step (frame) is repeated, exactly as training pads its windows
+//! (`avp_models::train::SequenceSampler`). The chunk's executed actions, from index N_o − 1 (the
+//! newest observation's step), are the targets of this and the next steps, 100 ms apart
+//! (receding horizon: at most N_a of them before the next chunk).
+//!
+//! How it differs from the host's controller (`avp run`, and the later `avp-hil eval` built on
+//! it): it sets the world's end-effector target directly at 10 Hz — no Ruckig smoothing, no
+//! workspace governor or safety supervisor, no edge or NUC wire — and the world waits for the
+//! policy, so inference time costs nothing in simulated time. It is a building block for quick
+//! experiments, not the deployment path.
+//!
+//! The policy never says it is done, so the controller decides ([`DoneRule`]): for pouring, once
+//! the source cup has been tilted past [`POURED_TILT`] and the commanded target is upright again
+//! (below [`UPRIGHT_TILT`]) and still for [`STILL_STEPS`] steps; for the cabinet, after it has
+//! moved and then stayed still for [`CABINET_STILL_STEPS`] steps. Otherwise the episode's time
+//! limit ([`crate::episode::max_duration_s`]) ends it.
+
+use std::time::Instant;
+
+use avp_models::audio_encoder::dequantise_db;
+use avp_models::policy::{Observation as PolicyObservation, ObservationShape, Policy};
+use avp_models::ModelError;
+
+use crate::controller::Controller;
+use crate::pose::{Pose, POSE_DIM};
+use crate::pouring::tilt_of;
+use crate::task::{Privileged, TaskKind};
+use crate::world::{Observation, FRAMES_PER_STEP};
+
+/// A pour has happened once the commanded tilt exceeded this (rad); the onset tilt of the
+/// fullest source cup is about 42°.
+pub const POURED_TILT: f64 = 25.0 * std::f64::consts::PI / 180.0;
+/// The commanded source cup counts as upright below this tilt (rad).
+pub const UPRIGHT_TILT: f64 = 5.0 * std::f64::consts::PI / 180.0;
+/// Steps the target must stay within [`STILL_M`] / [`STILL_RAD`] to count as still (pouring).
+pub const STILL_STEPS: usize = 5;
+/// Steps of stillness that end a cabinet episode (the expert dwells up to 8 steps mid-task).
+pub const CABINET_STILL_STEPS: usize = 20;
+/// Translation per step below which the target is still (m).
+pub const STILL_M: f64 = 0.002;
+/// Rotation per step below which the target is still (rad).
+pub const STILL_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
+
+/// When a policy episode counts as finished.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DoneRule {
+    /// Poured, upright again and still.
+    Pour,
+    /// Moved, then still for [`CABINET_STILL_STEPS`].
+    Cabinet,
+    /// Never: the episode runs to its time limit.
+    TimeLimit,
+}
+
+impl DoneRule {
+    /// The rule for a task.
+    pub fn for_task(task: TaskKind) -> Self {
+        match task {
+            TaskKind::Pour => DoneRule::Pour,
+            TaskKind::Cabinet => DoneRule::Cabinet,
+        }
+    }
+}
+
+/// Settings of a [`PolicyController`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PolicySettings {
+    /// Steps between chunks (1 = re-plan every step; at most N_a).
+    pub replan_every: usize,
+    /// Seed of the diffusion noise; chunk k of the episode uses a seed derived from it.
+    pub seed: u64,
+    /// When the episode ends.
+    pub done_rule: DoneRule,
+    /// Stop after this many control steps (besides the task's own time limit).
+    pub max_steps: Option<usize>,
+}
+
+/// What the controller did in an episode.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PolicyStats {
+    /// Chunks sampled.
+    pub chunks: usize,
+    /// Wall time spent in the policy (s).
+    pub inference_s: f64,
+    /// The first inference error, after which the controller held its last target and stopped.
+    pub error: Option<String>,
+}
+
+/// One observation step as the policy sees it.
+struct Step {
+    state: [f32; POSE_DIM],
+    cloud: Vec<f32>,
+}
+
+/// A learned policy driving the simulated robot (see the module documentation).
+pub struct PolicyController<'p> {
+    policy: &'p Policy,
+    shape: ObservationShape,
+    settings: PolicySettings,
+    steps: Vec<Step>,
+    /// Every wire frame of the episode, oldest first.
+    frames: Vec<[u8; avp_edge::N_MELS]>,
+    /// Targets still to run from the current chunk, next first (reversed for `pop`).
+    plan: Vec<[f32; POSE_DIM]>,
+    since_plan: usize,
+    last_target: Option<Pose>,
+    poured: bool,
+    moved_m: f64,
+    still: usize,
+    done: bool,
+    stats: PolicyStats,
+}
+
+impl<'p> PolicyController<'p> {
+    /// A controller for one episode. Errors when the policy's observation shapes are not what
+    /// the simulator produces (10-D state, 64 mels, audio windows of whole wire frames).
+    pub fn new(policy: &'p Policy, settings: PolicySettings) -> Result<Self, ModelError> {
+        let shape = policy.observation_shape();
+        let c = policy.config();
+        if shape.state_dim != POSE_DIM || c.action_dim != POSE_DIM {
+            return Err(ModelError::BadConfig(format!(
+                "policy has state/action widths {}/{}, the simulator's are {POSE_DIM}",
+                shape.state_dim, c.action_dim
+            )));
+        }
+        if shape.uses_audio && shape.n_mels != avp_edge::N_MELS {
+            return Err(ModelError::BadConfig(format!(
+                "policy takes {} mels, the wire carries {}",
+                shape.n_mels,
+                avp_edge::N_MELS
+            )));
+        }
+        Ok(Self {
+            policy,
+            shape,
+            settings: PolicySettings {
+                replan_every: settings.replan_every.clamp(1, c.n_action_exec.max(1)),
+                ..settings
+            },
+            steps: Vec::new(),
+            frames: Vec::new(),
+            plan: Vec::new(),
+            since_plan: 0,
+            last_target: None,
+            poured: false,
+            moved_m: 0.0,
+            still: 0,
+            done: false,
+            stats: PolicyStats::default(),
+        })
+    }
+
+    /// What the controller did so far.
+    pub fn stats(&self) -> &PolicyStats {
+        &self.stats
+    }
+
+    /// Appends a simulator observation to the history (what [`Controller::act`] does first).
+    pub fn push(&mut self, obs: &Observation) {
+        self.steps.push(Step {
+            state: obs.state,
+            cloud: obs.point_cloud.iter().flatten().copied().collect(),
+        });
+        self.frames.extend_from_slice(&obs.audio.mel_q);
+    }
+
+    /// The policy's observation for the newest step of the history (None before the first).
+    pub fn policy_observation(&self) -> Option<PolicyObservation> {
+        let s = self.shape;
+        let newest = self.steps.len().checked_sub(1)?;
+        let mut obs = PolicyObservation {
+            mel_db: Vec::with_capacity(if s.uses_audio { s.mel_len() } else { 0 }),
+            point_cloud: Vec::with_capacity(s.points_len()),
+            state: Vec::with_capacity(s.state_len()),
+        };
+        for k in 0..s.n_obs {
+            let j = (newest + k + 1).saturating_sub(s.n_obs);
+            let step = &self.steps[j];
+            obs.state.extend_from_slice(&step.state);
+            obs.point_cloud.extend_from_slice(&step.cloud);
+            if s.uses_audio {
+                let last = (j + 1) * FRAMES_PER_STEP - 1;
+                for f in 0..s.audio_frames {
+                    let frame = (last + f + 1).saturating_sub(s.audio_frames);
+                    obs.mel_db
+                        .extend(self.frames[frame].iter().map(|&q| dequantise_db(q)));
+                }
+            }
+        }
+        Some(obs)
+    }
+
+    /// Samples a chunk and makes its executed actions the plan.
+    fn replan(&mut self) -> Result<(), ModelError> {
+        let Some(obs) = self.policy_observation() else {
+            return Ok(());
+        };
+        let seed = crate::parallel::episode_seed(self.settings.seed, self.steps.len());
+        let t = Instant::now();
+        let chunk = self.policy.act(&obs, seed)?;
+        self.stats.inference_s += t.elapsed().as_secs_f64();
+        self.stats.chunks += 1;
+        let take = self.settings.replan_every.min(chunk.n_exec);
+        self.plan = chunk
+            .executed()
+            .take(take)
+            .filter_map(|a| <[f32; POSE_DIM]>::try_from(a).ok())
+            .collect();
+        self.plan.reverse();
+        self.since_plan = 0;
+        Ok(())
+    }
+
+    /// Updates the done rule with the new target.
+    fn watch(&mut self, target: &Pose) {
+        if let Some(prev) = self.last_target {
+            let dp = (target.position - prev.position).norm();
+            let dr = target.rotation.angle_to(&prev.rotation);
+            self.moved_m += dp;
+            let still = dp < STILL_M && dr < STILL_RAD;
+            self.still = if still { self.still + 1 } else { 0 };
+        }
+        let tilt = tilt_of(&target.rotation);
+        match self.settings.done_rule {
+            DoneRule::Pour => {
+                self.poured |= tilt > POURED_TILT;
+                if self.poured && tilt < UPRIGHT_TILT && self.still >= STILL_STEPS {
+                    self.done = true;
+                }
+            }
+            DoneRule::Cabinet => {
+                if self.moved_m > 0.05 && self.still >= CABINET_STILL_STEPS {
+                    self.done = true;
+                }
+            }
+            DoneRule::TimeLimit => {}
+        }
+        self.last_target = Some(*target);
+    }
+}
+
+impl Controller for PolicyController<'_> {
+    fn name(&self) -> &'static str {
+        "policy"
+    }
+
+    fn act(&mut self, obs: &Observation, _privileged: &Privileged) -> Pose {
+        self.push(obs);
+        let hold = self
+            .last_target
+            .unwrap_or_else(|| Pose::from_vec10(&obs.state));
+        if self.done {
+            return hold;
+        }
+        let expected = self.shape.n_points;
+        if obs.point_cloud.len() != expected {
+            self.stats.error = Some(format!(
+                "the simulator's clouds have {} points, the policy takes {expected}",
+                obs.point_cloud.len()
+            ));
+            self.done = true;
+            return hold;
+        }
+        if self.plan.is_empty() || self.since_plan >= self.settings.replan_every {
+            if let Err(e) = self.replan() {
+                tracing::warn!(error = %e, step = obs.step, "policy failed; holding");
+                self.stats.error = Some(e.to_string());
+                self.done = true;
+                return hold;
+            }
+        }
+        let Some(action) = self.plan.pop() else {
+            self.done = true;
+            return hold;
+        };
+        self.since_plan += 1;
+        let target = Pose::from_vec10(&action);
+        self.watch(&target);
+        if self
+            .settings
+            .max_steps
+            .is_some_and(|m| self.steps.len() >= m)
+        {
+            self.done = true;
+        }
+        target
+    }
+
+    fn done(&self) -> bool {
+        self.done
+    }
+}

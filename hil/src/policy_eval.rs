@@ -1,0 +1,691 @@
+//! Closed-loop evaluation of learned policies in the simulator (`avp-hil policy eval`), and a
+//! half-precision export of a checkpoint (`avp-hil policy export-f16`) small enough to commit.
+//!
+//! Each episode runs a [`PolicyController`] on a fresh [`World`] through
+//! [`crate::episode::run_loop`]; episode `i` of a run seeded `S` uses the same seed as
+//! `avp-hil collect`/`diagnose` with `--seed S`, so a policy, the expert and the diagnostic
+//! controllers are compared on the same episodes (and a training store collected with seed `S`
+//! is evaluated on exactly its own episodes: use another seed for held-out ones).
+//!
+//! This is the fast experimental path (targets set at 10 Hz directly, no Ruckig, no safety, no
+//! wire; see [`crate::policy_controller`]); `avp-hil eval` is to run the host's real controller.
+//! [`run_policy_episode`] and [`evaluate`] are the building blocks to call from elsewhere.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use avp_models::checkpoint::{self, MANIFEST_FILE, WEIGHTS_FILE};
+use avp_models::policy::{parse_device, Policy};
+use avp_models::ModelError;
+use serde_json::json;
+
+use crate::container::ContainerId;
+use crate::controller::ControllerKind;
+use crate::diagnose::{self, parse_containers, Row, Stats};
+use crate::episode::{run_loop, StepRecord};
+use crate::error::HilError;
+use crate::parallel::{default_threads, episode_seed, ordered_map};
+use crate::policy_controller::{DoneRule, PolicyController, PolicySettings, PolicyStats};
+use crate::task::{Outcome, TaskKind};
+use crate::world::{EpisodeSpec, World};
+
+/// A model error as the bench reports it (bad input: exit code 2).
+pub fn model_error(e: ModelError) -> HilError {
+    if e.is_bad_input() {
+        HilError::BadInput(e.to_string())
+    } else {
+        HilError::Runtime(e.to_string())
+    }
+}
+
+/// One episode of a policy.
+#[derive(Debug, Clone)]
+pub struct PolicyEpisode {
+    pub spec: EpisodeSpec,
+    pub outcome: Outcome,
+    /// Control steps run.
+    pub n_steps: usize,
+    pub stats: PolicyStats,
+    /// The steps, when recorded.
+    pub steps: Vec<StepRecord>,
+}
+
+/// The controller settings for an episode: diffusion noise seeded from the episode's seed.
+pub fn settings_for(spec: &EpisodeSpec, replan_every: usize) -> PolicySettings {
+    PolicySettings {
+        replan_every,
+        seed: spec.seed ^ 0x005E_ED0F_D1FF,
+        done_rule: DoneRule::for_task(spec.task),
+        max_steps: None,
+    }
+}
+
+/// Runs `policy` for one episode (clouds of the policy's N points); `record` keeps every step.
+pub fn run_policy_episode(
+    policy: &Policy,
+    spec: EpisodeSpec,
+    settings: PolicySettings,
+    record: bool,
+) -> Result<PolicyEpisode, ModelError> {
+    let mut controller = PolicyController::new(policy, settings)?;
+    let mut world = World::new(spec, policy.config().n_points);
+    let (steps, n_steps) = run_loop(&mut world, &mut controller, record);
+    Ok(PolicyEpisode {
+        spec,
+        outcome: world.outcome(),
+        n_steps,
+        stats: controller.stats().clone(),
+        steps,
+    })
+}
+
+/// Loads a checkpoint folder (or a training output folder with `policy/` inside).
+pub fn load_policy(path: &Path, device: &str) -> Result<Policy, HilError> {
+    let device = parse_device(device).map_err(model_error)?;
+    Policy::load(path, device).map_err(|e| match model_error(e) {
+        HilError::BadInput(m) => HilError::BadInput(format!("{}: {m}", path.display())),
+        HilError::Runtime(m) => HilError::Runtime(format!("{}: {m}", path.display())),
+        other => other,
+    })
+}
+
+/// Runs `episodes` episodes (seeds as `collect`/`diagnose` with `seed`) of the checkpoint at
+/// `path` on `threads` threads, each with its own copy of the policy; results in episode order.
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate(
+    path: &Path,
+    device: &str,
+    task: TaskKind,
+    container: ContainerId,
+    episodes: usize,
+    seed: u64,
+    replan_every: usize,
+    threads: usize,
+) -> Result<Vec<PolicyEpisode>, HilError> {
+    let first = load_policy(path, device)?;
+    let pool = Mutex::new(vec![first]);
+    let run = |i: usize| -> Result<PolicyEpisode, HilError> {
+        let spare = pool
+            .lock()
+            .map_err(|_| HilError::Runtime("policy pool poisoned".into()))?
+            .pop();
+        let policy = match spare {
+            Some(p) => p,
+            None => load_policy(path, device)?,
+        };
+        let spec = EpisodeSpec {
+            task,
+            container,
+            seed: episode_seed(seed, i),
+        };
+        let result = run_policy_episode(&policy, spec, settings_for(&spec, replan_every), false)
+            .map_err(model_error);
+        if let Ok(mut p) = pool.lock() {
+            p.push(policy);
+        }
+        result
+    };
+    let mut out = Vec::with_capacity(episodes);
+    ordered_map(episodes, threads, run, |i, r| -> Result<(), HilError> {
+        let e = r?;
+        tracing::info!(
+            episode = i,
+            metric = e.outcome.metric_printed(),
+            steps = e.n_steps,
+            "policy episode"
+        );
+        out.push(e);
+        Ok(())
+    })?;
+    Ok(out)
+}
+
+/// One row of the table: a named controller (a checkpoint or a scripted one) on one container.
+#[derive(Debug, Clone)]
+pub struct PolicyRow {
+    pub name: String,
+    /// The metrics, as `avp-hil diagnose` computes them (its `controller` field is not used).
+    pub row: Row,
+    /// Control steps per episode.
+    pub steps: Stats,
+    /// Mean wall time per chunk (ms); NaN for scripted controllers.
+    pub ms_per_chunk: f64,
+    /// Episodes whose policy failed (and held still).
+    pub errors: usize,
+}
+
+/// Summarises policy episodes.
+pub fn summarise(
+    name: &str,
+    task: TaskKind,
+    container: ContainerId,
+    eps: &[PolicyEpisode],
+) -> PolicyRow {
+    let outcomes: Vec<Outcome> = eps.iter().map(|e| e.outcome).collect();
+    let c = (task == TaskKind::Pour).then_some(container);
+    let chunks: usize = eps.iter().map(|e| e.stats.chunks).sum();
+    let secs: f64 = eps.iter().map(|e| e.stats.inference_s).sum();
+    PolicyRow {
+        name: name.to_string(),
+        row: diagnose::summarise(task, c, ControllerKind::Expert, &outcomes),
+        steps: Stats::of(&eps.iter().map(|e| e.n_steps as f64).collect::<Vec<_>>()),
+        ms_per_chunk: if chunks > 0 {
+            1e3 * secs / chunks as f64
+        } else {
+            f64::NAN
+        },
+        errors: eps.iter().filter(|e| e.stats.error.is_some()).count(),
+    }
+}
+
+/// The table as Markdown.
+pub fn table(rows: &[PolicyRow]) -> String {
+    let mut s = String::new();
+    let pm = |st: &Stats| format!("{:.2} ± {:.2}", st.mean, st.std);
+    let ms = |x: f64| {
+        if x.is_finite() {
+            format!("{x:.0}")
+        } else {
+            "-".into()
+        }
+    };
+    if rows.iter().any(|r| r.row.task == TaskKind::Pour) {
+        let _ = writeln!(s, "| container | controller | air column (cm) | spills | spilled (mL) | poured (mL) | steps | ms/chunk | errors | n |");
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
+        for r in rows.iter().filter(|r| r.row.task == TaskKind::Pour) {
+            let c = r.row.container.map_or("-", |c| c.numeral());
+            let _ = writeln!(
+                s,
+                "| {c} | {} | {} | {} | {} | {} | {:.0} | {} | {} | {} |",
+                r.name,
+                pm(&r.row.metric),
+                r.row.failures,
+                pm(&r.row.extra1),
+                pm(&r.row.extra2),
+                r.steps.mean,
+                ms(r.ms_per_chunk),
+                r.errors,
+                r.row.metric.n
+            );
+        }
+    }
+    if rows.iter().any(|r| r.row.task == TaskKind::Cabinet) {
+        if !s.is_empty() {
+            s.push('\n');
+        }
+        let _ = writeln!(s, "| controller | S | unlatched | d_slide (cm) | d_disp (cm) | θ_rot (deg) | steps | ms/chunk | errors | n |");
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
+        for r in rows.iter().filter(|r| r.row.task == TaskKind::Cabinet) {
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} | {} | {:.0} | {} | {} | {} |",
+                r.name,
+                pm(&r.row.metric),
+                r.row.failures,
+                pm(&r.row.extra1),
+                pm(&r.row.extra2),
+                pm(&r.row.extra3),
+                r.steps.mean,
+                ms(r.ms_per_chunk),
+                r.errors,
+                r.row.metric.n
+            );
+        }
+    }
+    s
+}
+
+/// `avp-hil policy …`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct PolicyArgs {
+    #[command(subcommand)]
+    pub command: PolicyCommand,
+}
+
+/// The subcommands of `avp-hil policy`.
+#[derive(Debug, Clone, clap::Subcommand)]
+pub enum PolicyCommand {
+    /// Run checkpoints in closed loop (10 Hz targets, no Ruckig) and print the metric table.
+    Eval(EvalArgs),
+    /// Write a checkpoint's weights as f16 (half the size; loads into the f32 network).
+    ExportF16(ExportArgs),
+}
+
+/// Arguments of `avp-hil policy eval`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct EvalArgs {
+    /// Checkpoint folders (or training output folders), comma-separated; one row each.
+    #[arg(long, required = true, value_delimiter = ',')]
+    pub policy: Vec<PathBuf>,
+    /// Task: pour or cabinet.
+    #[arg(long, default_value = "pour")]
+    pub task: TaskKind,
+    /// Target containers for pouring (comma-separated, e.g. i,ii or all).
+    #[arg(long, default_value = "i", value_delimiter = ',')]
+    pub container: Vec<String>,
+    /// Episodes per checkpoint and container.
+    #[arg(long, default_value_t = 20)]
+    pub episodes: usize,
+    /// Seed of the run: the same episodes as `avp-hil collect`/`diagnose` with this seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Steps between chunks (1 = re-plan every step, up to N_a).
+    #[arg(long, default_value_t = 1)]
+    pub replan_every: usize,
+    /// Scripted controllers to run on the same episodes (comma-separated, e.g. expert,blind).
+    #[arg(long, value_delimiter = ',')]
+    pub baselines: Vec<ControllerKind>,
+    /// cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Episodes in parallel, each with its own copy of the policy (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// libtorch intra-op threads per process.
+    #[arg(long, default_value_t = 1)]
+    pub torch_threads: usize,
+    /// Also write every episode's outcome as JSON lines here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// Arguments of `avp-hil policy export-f16`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ExportArgs {
+    /// Checkpoint folder (or training output folder) to convert.
+    #[arg(long)]
+    pub policy: PathBuf,
+    /// Output checkpoint folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Replace an existing output folder.
+    #[arg(long)]
+    pub overwrite: bool,
+}
+
+/// Runs `avp-hil policy …` and returns what to print.
+pub fn run(args: &PolicyArgs) -> Result<String, HilError> {
+    match &args.command {
+        PolicyCommand::Eval(a) => Ok(table(&run_eval(a)?)),
+        PolicyCommand::ExportF16(a) => {
+            let r = export_f16(&a.policy, &a.out, a.overwrite)?;
+            Ok(format!(
+                "wrote {} ({} bytes of weights, {} tensors); first chunk differs from the f32 checkpoint by at most {:.2e} (robot units)\n",
+                a.out.display(),
+                r.bytes,
+                r.tensors,
+                r.max_deviation
+            ))
+        }
+    }
+}
+
+/// A row's name for a checkpoint path: its folder name (`policy/` skipped).
+fn policy_name(path: &Path) -> String {
+    let p = if path.file_name().is_some_and(|n| n == "policy") {
+        path.parent().unwrap_or(path)
+    } else {
+        path
+    };
+    p.file_name().map_or_else(
+        || p.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    )
+}
+
+/// Runs `avp-hil policy eval`: the baselines, then every checkpoint, per container.
+pub fn run_eval(args: &EvalArgs) -> Result<Vec<PolicyRow>, HilError> {
+    if args.episodes == 0 {
+        return Err(HilError::BadInput("--episodes must be at least 1".into()));
+    }
+    if args.replan_every == 0 {
+        return Err(HilError::BadInput(
+            "--replan-every must be at least 1".into(),
+        ));
+    }
+    let containers = match args.task {
+        TaskKind::Pour => parse_containers(&args.container)?,
+        TaskKind::Cabinet => vec![ContainerId::I],
+    };
+    avp_models::set_num_threads(args.torch_threads);
+    let threads = args.threads.unwrap_or_else(default_threads).max(1);
+    // Fail on a bad checkpoint before any episode runs.
+    for p in &args.policy {
+        load_policy(p, &args.device)?;
+    }
+    let mut json_lines = String::new();
+    let mut rows = Vec::new();
+    for &c in &containers {
+        for &k in &args.baselines {
+            let os = diagnose::outcomes((args.task, c), k, args.episodes, args.seed, threads);
+            let eps: Vec<PolicyEpisode> = os
+                .iter()
+                .enumerate()
+                .map(|(i, &outcome)| PolicyEpisode {
+                    spec: EpisodeSpec {
+                        task: args.task,
+                        container: c,
+                        seed: episode_seed(args.seed, i),
+                    },
+                    outcome,
+                    n_steps: 0,
+                    stats: PolicyStats::default(),
+                    steps: Vec::new(),
+                })
+                .collect();
+            let mut row = summarise(k.name(), args.task, c, &eps);
+            row.steps = Stats::of(&[]);
+            push_json(&mut json_lines, k.name(), &eps);
+            rows.push(row);
+        }
+        for p in &args.policy {
+            let t = Instant::now();
+            let eps = evaluate(
+                p,
+                &args.device,
+                args.task,
+                c,
+                args.episodes,
+                args.seed,
+                args.replan_every,
+                threads,
+            )?;
+            let name = policy_name(p);
+            let row = summarise(&name, args.task, c, &eps);
+            tracing::info!(policy = %name, container = %c, mean = row.row.metric.mean, seconds = t.elapsed().as_secs_f64(), "evaluated");
+            push_json(&mut json_lines, &name, &eps);
+            rows.push(row);
+        }
+    }
+    if let Some(path) = &args.json {
+        std::fs::write(path, json_lines).map_err(|e| HilError::io(path, e))?;
+    }
+    Ok(rows)
+}
+
+fn push_json(out: &mut String, name: &str, eps: &[PolicyEpisode]) {
+    for (i, e) in eps.iter().enumerate() {
+        let mut v = json!({
+            "controller": name,
+            "task": e.spec.task.name(),
+            "container": e.spec.container.numeral(),
+            "episode": i,
+            "seed": e.spec.seed,
+            "metric": e.outcome.metric_printed(),
+            "failed": e.outcome.failed(),
+            "steps": e.n_steps,
+            "chunks": e.stats.chunks,
+            "inference_s": e.stats.inference_s,
+            "error": e.stats.error,
+        });
+        if let Outcome::Pour(p) = e.outcome {
+            v["spilled_ml"] = json!(p.spilled_m3 * 1e6);
+            v["poured_ml"] = json!(p.poured_m3 * 1e6);
+        }
+        out.push_str(&v.to_string());
+        out.push('\n');
+    }
+}
+
+/// What [`export_f16`] wrote.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExportReport {
+    pub bytes: u64,
+    pub tensors: usize,
+    /// Largest difference of the first chunk of a simulated pouring episode between the f32 and
+    /// the f16 checkpoint (same noise), in robot units.
+    pub max_deviation: f64,
+}
+
+/// The checkpoint folder inside `path` (a training output folder holds it as `policy/`).
+fn checkpoint_dir(path: &Path) -> PathBuf {
+    if !path.join(MANIFEST_FILE).is_file() && path.join("policy").join(MANIFEST_FILE).is_file() {
+        path.join("policy")
+    } else {
+        path.to_path_buf()
+    }
+}
+
+/// Writes the checkpoint at `src` to `dst` with f16 weights (the loader copies them into the
+/// f32 network) and a manifest whose sha256 matches; then loads both and compares their first
+/// chunk on a simulated pouring observation.
+pub fn export_f16(src: &Path, dst: &Path, overwrite: bool) -> Result<ExportReport, HilError> {
+    let src = checkpoint_dir(src);
+    let cerr = |e: avp_models::CheckpointError| model_error(e.into());
+    let mut manifest = checkpoint::read_manifest(&src).map_err(cerr)?;
+    let weights = src.join(WEIGHTS_FILE);
+    let tensors =
+        checkpoint::read_tensors(&weights, Some(&manifest.weights_sha256)).map_err(cerr)?;
+    if dst.exists() {
+        if !overwrite {
+            return Err(HilError::BadInput(format!(
+                "{}: already exists (pass --overwrite to replace it)",
+                dst.display()
+            )));
+        }
+        if !dst.join(MANIFEST_FILE).is_file() {
+            return Err(HilError::BadInput(format!(
+                "{}: exists and is not a checkpoint; not replacing it",
+                dst.display()
+            )));
+        }
+    }
+    std::fs::create_dir_all(dst).map_err(|e| HilError::io(dst, e))?;
+    let mut names: Vec<&String> = tensors.keys().collect();
+    names.sort();
+    let half: Vec<(String, tch::Tensor)> = names
+        .iter()
+        .map(|n| ((*n).clone(), tensors[*n].to_kind(tch::Kind::Half)))
+        .collect();
+    let out_weights = dst.join(WEIGHTS_FILE);
+    checkpoint::write_tensors(&half, &out_weights).map_err(cerr)?;
+    manifest.weights_sha256 = checkpoint::sha256_file(&out_weights).map_err(cerr)?;
+    let text =
+        serde_json::to_string_pretty(&manifest).map_err(|e| HilError::Runtime(e.to_string()))?;
+    let mpath = dst.join(MANIFEST_FILE);
+    std::fs::write(&mpath, text).map_err(|e| HilError::io(&mpath, e))?;
+    let bytes = std::fs::metadata(&out_weights)
+        .map_err(|e| HilError::io(&out_weights, e))?
+        .len();
+    let a = load_policy(&src, "cpu")?;
+    let b = load_policy(dst, "cpu")?;
+    let max_deviation = first_chunk_deviation(&a, &b).map_err(model_error)?;
+    Ok(ExportReport {
+        bytes,
+        tensors: half.len(),
+        max_deviation,
+    })
+}
+
+/// Largest difference between two policies' first chunks of a pouring episode (seed 0, cup i).
+pub fn first_chunk_deviation(a: &Policy, b: &Policy) -> Result<f64, ModelError> {
+    let spec = EpisodeSpec {
+        task: TaskKind::Pour,
+        container: ContainerId::I,
+        seed: 0,
+    };
+    let mut world = World::new(spec, a.config().n_points);
+    let obs = world.observe(0);
+    let mut ctl = PolicyController::new(a, settings_for(&spec, 1))?;
+    ctl.push(&obs);
+    let o = ctl
+        .policy_observation()
+        .ok_or_else(|| ModelError::BadConfig("no observation".into()))?;
+    let (ca, cb) = (a.act(&o, 7)?, b.act(&o, 7)?);
+    Ok(ca
+        .actions
+        .iter()
+        .zip(&cb.actions)
+        .map(|(x, y)| (x - y).abs() as f64)
+        .fold(0.0, f64::max))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use avp_models::audio_encoder::normalise_db;
+    use avp_models::checkpoint::Manifest;
+    use avp_models::normaliser::LimitsNormaliser;
+    use avp_models::policy_net::PolicyNet;
+    use avp_models::train::{SequenceSampler, TrainData};
+    use avp_models::{FusionKind, PolicyConfig};
+
+    use crate::controller::Controller;
+    use crate::expert::PourExpert;
+    use crate::world::{Observation, CONTROL_HZ};
+
+    fn pour_spec(seed: u64) -> EpisodeSpec {
+        EpisodeSpec {
+            task: TaskKind::Pour,
+            container: ContainerId::I,
+            seed,
+        }
+    }
+
+    /// `n` expert steps of a pouring episode: the observations and the expert's actions.
+    fn expert_steps(
+        spec: EpisodeSpec,
+        n_points: usize,
+        n: usize,
+    ) -> (Vec<Observation>, Vec<[f32; 10]>) {
+        let mut world = World::new(spec, n_points);
+        let mut expert = PourExpert::new(spec.seed);
+        let (mut obs, mut actions) = (Vec::new(), Vec::new());
+        for k in 0..n {
+            let o = world.observe(k);
+            let a = expert.act(&o, &world.privileged());
+            world.set_target(a);
+            world.step(1.0 / CONTROL_HZ as f64);
+            obs.push(o);
+            actions.push(a.to_vec10());
+        }
+        (obs, actions)
+    }
+
+    /// An untrained tiny checkpoint whose normalisers span the first expert steps (so its random
+    /// actions stay near the start pose).
+    fn tiny_checkpoint(dir: &Path, fusion: FusionKind) -> PolicyConfig {
+        let cfg = PolicyConfig::tiny();
+        let (_, actions) = expert_steps(pour_spec(5), cfg.n_points, 20);
+        let flat: Vec<f32> = actions.iter().flatten().copied().collect();
+        let norm = LimitsNormaliser::fit(&flat, 10);
+        tch::manual_seed(3);
+        let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+        let _net = PolicyNet::new(&vs.root(), &cfg, fusion);
+        let manifest = Manifest::new(&cfg, fusion, norm.clone(), norm);
+        checkpoint::save(dir, &manifest, &vs, &[]).unwrap();
+        cfg
+    }
+
+    #[test]
+    fn untrained_tiny_policy_runs_a_pouring_episode_and_exports_to_f16() {
+        avp_models::set_num_threads(1);
+        let dir = tempfile::tempdir().unwrap();
+        let ckpt = dir.path().join("tiny");
+        tiny_checkpoint(&ckpt, FusionKind::Hierarchical);
+        let policy = load_policy(&ckpt, "cpu").unwrap();
+        let spec = pour_spec(11);
+        let mut settings = settings_for(&spec, 2);
+        settings.max_steps = Some(12);
+        let ep = run_policy_episode(&policy, spec, settings, true).unwrap();
+        assert_eq!(ep.n_steps, 12);
+        assert_eq!(ep.stats.chunks, 6, "re-plans every 2 steps");
+        assert!(ep.stats.error.is_none(), "{:?}", ep.stats.error);
+        assert!(ep.outcome.metric().is_finite());
+        let lo = &policy.manifest().action_normaliser.min;
+        let hi = &policy.manifest().action_normaliser.max;
+        for s in &ep.steps {
+            for i in 0..3 {
+                let a = f64::from(s.action[i]);
+                assert!(a >= lo[i] - 1e-4 && a <= hi[i] + 1e-4);
+            }
+        }
+        // The same episode again is the same episode (seeded noise).
+        let again = run_policy_episode(&policy, spec, settings, true).unwrap();
+        assert_eq!(
+            again.steps.last().unwrap().action,
+            ep.steps.last().unwrap().action
+        );
+
+        let half = dir.path().join("half");
+        let r = export_f16(&ckpt, &half, false).unwrap();
+        let full = std::fs::metadata(ckpt.join(WEIGHTS_FILE)).unwrap().len();
+        assert!(r.bytes < full * 6 / 10, "{} vs {full} bytes", r.bytes);
+        assert!(r.max_deviation < 5e-3, "{}", r.max_deviation);
+        assert!(
+            export_f16(&ckpt, &half, false).is_err(),
+            "refuses to overwrite"
+        );
+
+        let rows = run_eval(&EvalArgs {
+            policy: vec![half.clone()],
+            task: TaskKind::Pour,
+            container: vec!["i".into()],
+            episodes: 1,
+            seed: 3,
+            replan_every: 8,
+            baselines: vec![],
+            device: "cpu".into(),
+            threads: Some(1),
+            torch_threads: 1,
+            json: None,
+        });
+        let rows = rows.unwrap();
+        assert_eq!(rows.len(), 1);
+        assert!(table(&rows).contains("| i | half |"));
+    }
+
+    /// The controller's observation window equals what training samples for the same step.
+    #[test]
+    fn observation_history_matches_the_training_sampler() {
+        let cfg = PolicyConfig::tiny();
+        let dir = tempfile::tempdir().unwrap();
+        tiny_checkpoint(dir.path(), FusionKind::Hierarchical);
+        let policy = load_policy(dir.path(), "cpu").unwrap();
+        let n = 12;
+        let (obs, actions) = expert_steps(pour_spec(21), cfg.n_points, n);
+        let data = TrainData {
+            n_points: cfg.n_points,
+            point_cloud: obs
+                .iter()
+                .flat_map(|o| o.point_cloud.iter().flatten().copied())
+                .collect(),
+            state: obs.iter().flat_map(|o| o.state).collect(),
+            action: actions.iter().flatten().copied().collect(),
+            audio_mel: obs
+                .iter()
+                .flat_map(|o| o.audio.mel_q.iter().flatten().copied())
+                .collect(),
+            episodes: std::iter::once(0..n).collect(),
+            fingerprint: String::new(),
+            path: String::new(),
+        };
+        let sampler = SequenceSampler::new(&data, &cfg);
+        let m = policy.manifest();
+        let mut ctl = PolicyController::new(&policy, settings_for(&pour_spec(21), 1)).unwrap();
+        // Window `k` starts at step k − (N_o − 1): its newest observation is step k.
+        for (k, o) in obs.iter().enumerate().take(sampler.len()) {
+            ctl.push(o);
+            let mine = ctl.policy_observation().unwrap();
+            let (want, _) =
+                sampler.batch(&data, &[k], &m.state_normaliser, &m.action_normaliser, true);
+            let mel = normalise_db(&tch::Tensor::from_slice(&mine.mel_db));
+            let want_mel = want.mel.unwrap().flatten(0, -1);
+            assert!(
+                mel.allclose(&want_mel, 1e-6, 1e-6, false),
+                "audio window of step {k}"
+            );
+            let pts = tch::Tensor::from_slice(&mine.point_cloud);
+            assert!(pts.equal(&want.points.flatten(0, -1)), "clouds of step {k}");
+            let st = m
+                .state_normaliser
+                .normalise(&tch::Tensor::from_slice(&mine.state).view([1, 2, 10]));
+            assert!(
+                st.allclose(&want.state, 1e-6, 1e-6, false),
+                "states of step {k}"
+            );
+        }
+    }
+}

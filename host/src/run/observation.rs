@@ -1,0 +1,398 @@
+//! Sensor histories on the host time base, and the policy's observation built from them.
+//!
+//! Every sample carries the host time it was measured at: audio frames the host time of their
+//! first sample (the edge clock mapped by [`crate::edge_link::ClockMap`]), point clouds their
+//! capture time, robot states their arrival time. An observation for time `t` has N_o steps at
+//! `t − (N_o − 1 − k) · 100 ms`, oldest first, and for each step `s`:
+//!
+//! - **audio**: the last T frames (T = the policy's window, 100 in the reference
+//!   configurations) whose host time is ≤ `s`, in dB as dequantised on the wire. Lost frames
+//!   are not invented: the window then reaches a little further back. When fewer than T frames
+//!   are held (the first second of a run), the window is padded at its start by repeating its
+//!   oldest frame, as Diffusion Policy pads the start of an episode by repeating the first
+//!   observation; when no frame at all is ≤ `s` but one is ≤ `t`, the whole window is that
+//!   oldest frame.
+//! - **point cloud**: the newest cloud at or before `s` (else the oldest held, if it is at or
+//!   before `t`).
+//! - **robot state**: the newest state at or before `s` (same fallback), as the 10-D layout of
+//!   ARCHITECTURE.md: position, the first two columns of the rotation matrix, closure.
+
+use std::collections::VecDeque;
+
+use avp_models::policy::Observation;
+use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
+
+use crate::edge_link::TimedFrame;
+use crate::motion::{to_action, Action, Pose, Seconds, CONTROL_PERIOD};
+
+/// A preprocessed point cloud: N points, robot base frame, metres.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TimedCloud {
+    /// Host time of the capture.
+    pub t: Seconds,
+    /// The points.
+    pub points: Vec<[f32; 3]>,
+}
+
+/// A robot state as the controller uses it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TimedState {
+    /// Host time of the measurement (arrival of the NUC's datagram).
+    pub t: Seconds,
+    /// Measured end-effector pose, base frame.
+    pub pose: Pose,
+    /// Measured closure, 0 … 1.
+    pub closure: f64,
+    /// The NUC's error flags.
+    pub errors: ErrorFlags,
+    /// The NUC's controller mode.
+    pub mode: ControllerMode,
+}
+
+impl TimedState {
+    /// The 10-D state vector.
+    pub fn vector(&self) -> Action {
+        to_action(&self.pose, self.closure)
+    }
+}
+
+/// One sensor sample, stamped on the host time base.
+// Passed by value at ~100 Hz; boxing the audio frame would allocate for each one.
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug, Clone, PartialEq)]
+pub enum Sample {
+    /// A feature frame from the edge.
+    Audio(TimedFrame),
+    /// A preprocessed point cloud.
+    Cloud(TimedCloud),
+    /// A robot state.
+    Robot(TimedState),
+}
+
+impl Sample {
+    /// Host time of the measurement.
+    pub fn t(&self) -> Seconds {
+        match self {
+            Sample::Audio(f) => Seconds::from_us(f.t_host_us),
+            Sample::Cloud(c) => c.t,
+            Sample::Robot(s) => s.t,
+        }
+    }
+}
+
+/// What an observation is made of (the policy's [`avp_models::policy::ObservationShape`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ObservationLayout {
+    /// Observation steps N_o.
+    pub n_obs: usize,
+    /// Audio frames per window T.
+    pub audio_frames: usize,
+    /// Mel bands M.
+    pub n_mels: usize,
+    /// Points per cloud N.
+    pub n_points: usize,
+    /// Whether the policy reads audio at all.
+    pub uses_audio: bool,
+    /// Time between observation steps (100 ms).
+    pub step: Seconds,
+}
+
+impl ObservationLayout {
+    /// The layout of a policy's observations.
+    pub fn of(shape: &avp_models::policy::ObservationShape) -> Self {
+        Self {
+            n_obs: shape.n_obs,
+            audio_frames: shape.audio_frames,
+            n_mels: shape.n_mels,
+            n_points: shape.n_points,
+            uses_audio: shape.uses_audio,
+            step: CONTROL_PERIOD,
+        }
+    }
+
+    /// The host times of the N_o steps of an observation at `t`, oldest first.
+    pub fn step_times(&self, t: Seconds) -> Vec<Seconds> {
+        (0..self.n_obs)
+            .map(|k| Seconds(t.0 - (self.n_obs - 1 - k) as f64 * self.step.0))
+            .collect()
+    }
+}
+
+/// Which modality an observation is still missing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum NotReady {
+    /// No audio frame at or before the observation time.
+    #[error("no audio frame yet")]
+    Audio,
+    /// No point cloud at or before the observation time.
+    #[error("no point cloud yet")]
+    PointCloud,
+    /// No robot state at or before the observation time.
+    #[error("no robot state yet")]
+    RobotState,
+    /// A cloud has a different number of points than the policy reads.
+    #[error("a point cloud has the wrong number of points")]
+    CloudSize,
+}
+
+/// Recent samples of every sensor, each sorted by host time.
+#[derive(Debug, Clone)]
+pub struct History {
+    layout: ObservationLayout,
+    audio: VecDeque<TimedFrame>,
+    clouds: VecDeque<TimedCloud>,
+    states: VecDeque<TimedState>,
+}
+
+/// Clouds kept: a few control steps' worth.
+const CLOUDS_KEPT: usize = 16;
+/// Robot states kept: 2 s at 1 kHz, far more than N_o steps reach back.
+const STATES_KEPT: usize = 2000;
+
+impl History {
+    /// Empty histories for `layout`.
+    pub fn new(layout: ObservationLayout) -> Self {
+        Self {
+            layout,
+            audio: VecDeque::new(),
+            clouds: VecDeque::new(),
+            states: VecDeque::new(),
+        }
+    }
+
+    /// The layout.
+    pub fn layout(&self) -> &ObservationLayout {
+        &self.layout
+    }
+
+    /// Audio frames kept: the oldest step's window plus a second of slack for late arrivals.
+    fn audio_kept(&self) -> usize {
+        let per_step = (self.layout.step.0 / 0.01).round() as usize;
+        self.layout.audio_frames + (self.layout.n_obs.saturating_sub(1) + 10) * per_step
+    }
+
+    /// Adds a sample.
+    pub fn push(&mut self, sample: Sample) {
+        match sample {
+            Sample::Audio(f) => {
+                let cap = self.audio_kept();
+                insert_sorted(&mut self.audio, f, |f| f.t_host_us as f64, cap);
+            }
+            Sample::Cloud(c) => insert_sorted(&mut self.clouds, c, |c| c.t.0, CLOUDS_KEPT),
+            Sample::Robot(s) => insert_sorted(&mut self.states, s, |s| s.t.0, STATES_KEPT),
+        }
+    }
+
+    /// The newest frame's host time.
+    pub fn newest_audio(&self) -> Option<Seconds> {
+        self.audio.back().map(|f| Seconds::from_us(f.t_host_us))
+    }
+
+    /// The newest robot state.
+    pub fn newest_state(&self) -> Option<&TimedState> {
+        self.states.back()
+    }
+
+    /// The newest cloud.
+    pub fn newest_cloud(&self) -> Option<&TimedCloud> {
+        self.clouds.back()
+    }
+
+    /// Frames with host time in `(from, to]`, oldest first.
+    pub fn frames_between(&self, from: Seconds, to: Seconds) -> Vec<&TimedFrame> {
+        let (a, b) = (from.as_us(), to.as_us());
+        let start = self.audio.partition_point(|f| f.t_host_us <= a);
+        let end = self.audio.partition_point(|f| f.t_host_us <= b);
+        self.audio.range(start..end.max(start)).collect()
+    }
+
+    /// The frames of the audio window for step time `s` (see the module doc), oldest first,
+    /// exactly T of them; `fallback_until` is the newest step's time.
+    pub fn audio_window(&self, s: Seconds, fallback_until: Seconds) -> Option<Vec<&TimedFrame>> {
+        let n = self.layout.audio_frames;
+        let end = self.audio.partition_point(|f| f.t_host_us <= s.as_us());
+        let held: Vec<&TimedFrame> = self.audio.range(end.saturating_sub(n)..end).collect();
+        let oldest = match held.first() {
+            Some(f) => *f,
+            None => self
+                .audio
+                .front()
+                .filter(|f| f.t_host_us <= fallback_until.as_us())?,
+        };
+        let mut window = vec![oldest; n - held.len()];
+        window.extend(held);
+        Some(window)
+    }
+
+    /// The window's mel values, T × M dB.
+    pub fn audio_window_db(&self, s: Seconds, fallback_until: Seconds) -> Option<Vec<f32>> {
+        let m = self.layout.n_mels;
+        let window = self.audio_window(s, fallback_until)?;
+        let mut out = Vec::with_capacity(window.len() * m);
+        for f in window {
+            out.extend(f.frame.mel_db.iter().take(m));
+        }
+        Some(out)
+    }
+
+    /// The newest cloud at or before `s` (else the oldest, if at or before `fallback_until`).
+    pub fn cloud_at(&self, s: Seconds, fallback_until: Seconds) -> Option<&TimedCloud> {
+        at_or_before(&self.clouds, s, fallback_until, |c| c.t)
+    }
+
+    /// The newest state at or before `s` (else the oldest, if at or before `fallback_until`).
+    pub fn state_at(&self, s: Seconds, fallback_until: Seconds) -> Option<&TimedState> {
+        at_or_before(&self.states, s, fallback_until, |c| c.t)
+    }
+
+    /// The observation for time `t` (see the module doc).
+    pub fn observation(&self, t: Seconds) -> Result<Observation, NotReady> {
+        let l = &self.layout;
+        let mut obs = Observation {
+            mel_db: Vec::with_capacity(if l.uses_audio {
+                l.n_obs * l.audio_frames * l.n_mels
+            } else {
+                0
+            }),
+            point_cloud: Vec::with_capacity(l.n_obs * l.n_points * 3),
+            state: Vec::with_capacity(l.n_obs * 10),
+        };
+        for s in l.step_times(t) {
+            if l.uses_audio {
+                obs.mel_db
+                    .extend(self.audio_window_db(s, t).ok_or(NotReady::Audio)?);
+            }
+            let cloud = self.cloud_at(s, t).ok_or(NotReady::PointCloud)?;
+            if cloud.points.len() != l.n_points {
+                return Err(NotReady::CloudSize);
+            }
+            obs.point_cloud.extend(cloud.points.iter().flatten());
+            let state = self.state_at(s, t).ok_or(NotReady::RobotState)?;
+            obs.state.extend(state.vector());
+        }
+        Ok(obs)
+    }
+}
+
+/// Inserts keeping the queue sorted by `key` (samples nearly always arrive in order, so this
+/// is a push at the back), then drops the oldest beyond `cap`.
+fn insert_sorted<T>(q: &mut VecDeque<T>, item: T, key: impl Fn(&T) -> f64, cap: usize) {
+    let k = key(&item);
+    if q.back().is_none_or(|last| key(last) <= k) {
+        q.push_back(item);
+    } else {
+        let at = q.partition_point(|x| key(x) <= k);
+        q.insert(at, item);
+    }
+    while q.len() > cap.max(1) {
+        q.pop_front();
+    }
+}
+
+fn at_or_before<T>(
+    q: &VecDeque<T>,
+    s: Seconds,
+    fallback_until: Seconds,
+    t: impl Fn(&T) -> Seconds,
+) -> Option<&T> {
+    let end = q.partition_point(|x| t(x).0 <= s.0);
+    match end {
+        0 => q.front().filter(|x| t(x).0 <= fallback_until.0),
+        n => q.get(n - 1),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::edge_link::FrameRecord;
+    use nalgebra::{UnitQuaternion, Vector3};
+
+    fn layout() -> ObservationLayout {
+        ObservationLayout {
+            n_obs: 2,
+            audio_frames: 100,
+            n_mels: 64,
+            n_points: 2,
+            uses_audio: true,
+            step: CONTROL_PERIOD,
+        }
+    }
+
+    fn frame(seq: u32, t_us: u64) -> TimedFrame {
+        TimedFrame {
+            t_host_us: t_us,
+            frame: FrameRecord {
+                seq,
+                t_edge_us: 0,
+                mel_q: [0; 64],
+                mel_db: [seq as f32; 64],
+                onset_strength: 0.0,
+                onset_us: None,
+            },
+        }
+    }
+
+    fn state(t: f64, x: f64) -> TimedState {
+        TimedState {
+            t: Seconds(t),
+            pose: Pose::new(Vector3::new(x, 0.0, 0.3), UnitQuaternion::identity()),
+            closure: 0.5,
+            errors: ErrorFlags::NONE,
+            mode: ControllerMode::Tracking,
+        }
+    }
+
+    #[test]
+    fn windows_pad_by_repeating_the_oldest_frame() {
+        let mut h = History::new(layout());
+        for seq in 0..30 {
+            h.push(Sample::Audio(frame(
+                seq,
+                1_000_000 + u64::from(seq) * 10_000,
+            )));
+        }
+        let w = h.audio_window(Seconds(1.2), Seconds(1.3)).unwrap();
+        assert_eq!(w.len(), 100);
+        assert!(w[..79].iter().all(|f| f.frame.seq == 0));
+        assert_eq!(w.last().unwrap().frame.seq, 20);
+        // A step before every frame takes the oldest frame throughout, if the newest step has
+        // audio; otherwise it is not ready.
+        let w = h.audio_window(Seconds(0.5), Seconds(1.3)).unwrap();
+        assert!(w.iter().all(|f| f.frame.seq == 0));
+        assert!(h.audio_window(Seconds(0.5), Seconds(0.6)).is_none());
+    }
+
+    #[test]
+    fn the_observation_is_oldest_step_first() {
+        let mut h = History::new(layout());
+        for seq in 0..300 {
+            h.push(Sample::Audio(frame(seq, u64::from(seq) * 10_000)));
+        }
+        for k in 0..30 {
+            h.push(Sample::Cloud(TimedCloud {
+                t: Seconds(k as f64 * 0.1),
+                points: vec![[k as f32; 3]; 2],
+            }));
+        }
+        // Out of order on purpose: the history sorts.
+        h.push(Sample::Robot(state(2.05, 0.6)));
+        h.push(Sample::Robot(state(1.95, 0.5)));
+        let obs = h.observation(Seconds(2.05)).unwrap();
+        assert_eq!(obs.mel_db.len(), 2 * 100 * 64);
+        assert_eq!(
+            obs.mel_db[100 * 64 - 1],
+            195.0,
+            "step 1.95 s ends at frame 195"
+        );
+        assert_eq!(*obs.mel_db.last().unwrap(), 205.0);
+        assert_eq!(&obs.point_cloud[..6], &[19.0; 6]);
+        assert_eq!(&obs.point_cloud[6..], &[20.0; 6]);
+        assert_eq!(obs.state[0], 0.5);
+        assert_eq!(obs.state[10], 0.6);
+        assert_eq!(&obs.state[3..10], &[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.5]);
+        let mut empty = History::new(layout());
+        empty.push(Sample::Robot(state(0.0, 0.5)));
+        assert_eq!(empty.observation(Seconds(1.0)), Err(NotReady::Audio));
+    }
+}

@@ -1,0 +1,196 @@
+//! Real parts for the `avp run` / `avp record` tests: a tiny policy checkpoint saved to a
+//! temporary folder, the bench's emulated MCU on a pty, the emulated NUC over UDP, a point
+//! cloud server on the simulator's stream, a small replay buffer, and config files.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use avp_hil::faults::FaultSpec;
+use avp_hil::mcu::{Bench, BenchOptions, Pace};
+use avp_hil::nuc::{EmulatedNuc, FirstOrderRobot, NucConfig};
+use avp_host::host_time;
+use avp_host::run::cloud_stream::{spawn_server, StreamCloud};
+use avp_models::checkpoint::{self, Manifest};
+use avp_models::config::{FusionKind, PolicyConfig};
+use avp_models::dataset::{Episode, EpisodeMeta, ReplayBufferWriter, Step};
+use avp_models::normaliser::LimitsNormaliser;
+use avp_models::policy_net::PolicyNet;
+use nalgebra::{UnitQuaternion, Vector3};
+
+/// Where the robot starts: inside the default workspace, gripper open, identity orientation.
+pub const START: [f64; 3] = [0.5, 0.0, 0.3];
+
+/// One libtorch thread: tests run in parallel on a shared 2-core machine.
+pub fn init() {
+    avp_models::set_num_threads(1);
+}
+
+/// A tiny hierarchical policy (the models tests' configuration) with random weights whose
+/// normalisers keep every action plausible: positions within a 10 cm box around [`START`],
+/// the identity rotation (±1e-3), closure 0 … 1. Saved under `dir/policy`.
+pub fn tiny_policy(dir: &Path) -> PathBuf {
+    tch::manual_seed(3);
+    let cfg = PolicyConfig::tiny();
+    let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+    let net = PolicyNet::new(&vs.root(), &cfg, FusionKind::Hierarchical);
+    let _ = net;
+    let centre = [
+        START[0], START[1], START[2], 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.5,
+    ];
+    let half = [0.05, 0.05, 0.05, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 0.5];
+    let norm = LimitsNormaliser {
+        min: centre.iter().zip(half).map(|(c, h)| c - h).collect(),
+        max: centre.iter().zip(half).map(|(c, h)| c + h).collect(),
+    };
+    let manifest = Manifest::new(&cfg, FusionKind::Hierarchical, norm.clone(), norm);
+    let out = dir.join("policy");
+    checkpoint::save(&out, &manifest, &vs, &[]).expect("checkpoint saved");
+    out
+}
+
+/// The emulated MCU on a pty, playing a click every 50 ms over noise, looping, in real time.
+pub fn bench() -> Bench {
+    let mut pcm = vec![0i16; 16_000];
+    let mut seed = 1u32;
+    for (i, s) in pcm.iter_mut().enumerate() {
+        seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+        let noise = ((seed >> 16) as i16) / 64;
+        *s = if i % 800 < 40 {
+            noise.saturating_mul(40)
+        } else {
+            noise
+        };
+    }
+    Bench::start(BenchOptions {
+        pcm,
+        qemu: false,
+        firmware: PathBuf::new(),
+        icount: false,
+        pace: Pace::Realtime,
+        looping: true,
+        faults: FaultSpec::default(),
+        link: None,
+    })
+    .expect("bench starts")
+}
+
+/// The emulated NUC with a first-order arm at [`START`].
+pub fn nuc() -> EmulatedNuc<FirstOrderRobot> {
+    let robot = FirstOrderRobot::new(Vector3::from(START), UnitQuaternion::identity(), 0.0);
+    EmulatedNuc::spawn(NucConfig::default(), robot).expect("NUC binds")
+}
+
+/// A simulator stand-in: serves `n` points on the table in front of the robot at 30 Hz on
+/// the cloud stream until dropped.
+pub struct CloudServer {
+    pub addr: std::net::SocketAddr,
+    stop: Arc<AtomicBool>,
+    feeder: Option<JoinHandle<()>>,
+}
+
+impl CloudServer {
+    pub fn start(n: usize) -> Self {
+        let (tx, rx) = mpsc::channel();
+        let (addr, _server) = spawn_server("127.0.0.1:0", rx).expect("cloud server binds");
+        let stop = Arc::new(AtomicBool::new(false));
+        let flag = stop.clone();
+        let feeder = std::thread::spawn(move || {
+            let mut k = 0u32;
+            while !flag.load(Ordering::Relaxed) {
+                let points = (0..n)
+                    .map(|i| {
+                        let a = i as f32 / n as f32 * std::f32::consts::TAU + k as f32 * 0.01;
+                        [0.5 + 0.1 * a.cos(), 0.1 * a.sin(), 0.05]
+                    })
+                    .collect();
+                let cloud = StreamCloud {
+                    t_host_us: host_time::now_us(),
+                    points,
+                };
+                if tx.send(cloud).is_err() {
+                    return;
+                }
+                k += 1;
+                std::thread::sleep(Duration::from_millis(33));
+            }
+        });
+        Self {
+            addr,
+            stop,
+            feeder: Some(feeder),
+        }
+    }
+}
+
+impl Drop for CloudServer {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(f) = self.feeder.take() {
+            let _ = f.join();
+        }
+    }
+}
+
+/// A replay buffer with one episode of `steps` clouds of `n` points (and silent audio).
+pub fn cloud_store(path: &Path, n: usize, steps: usize) {
+    let mut w = ReplayBufferWriter::create(path, n).unwrap();
+    let mut ep = Episode::new(n);
+    for k in 0..steps {
+        let cloud: Vec<f32> = (0..n)
+            .flat_map(|i| [0.4 + 0.2 * i as f32 / n as f32, 0.01 * k as f32, 0.05])
+            .collect();
+        let state = [0.5, 0.0, 0.3, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0];
+        ep.push(&Step {
+            point_cloud: &cloud,
+            state: &state,
+            action: &state,
+            audio_mel: &[40u8; 640],
+            onset: &[0u8; 10],
+            onset_strength: &[0.0f32; 10],
+        })
+        .unwrap();
+    }
+    let meta = EpisodeMeta {
+        task: "t".into(),
+        container: "c".into(),
+        seed: 0,
+        outcome: 0.0,
+    };
+    w.append_episode(&ep, &meta).unwrap();
+    w.finish().unwrap();
+}
+
+/// A config file for the bench: serial audio on `pty`, clouds from `cloud` (a TOML fragment
+/// for `[point_cloud]`), the NUC at `nuc`, plus `extra` TOML.
+pub fn config(
+    dir: &Path,
+    policy: Option<&Path>,
+    pty: &Path,
+    cloud: &str,
+    nuc: std::net::SocketAddr,
+    extra: &str,
+) -> PathBuf {
+    let policy = policy.map_or(String::new(), |p| {
+        format!(
+            "[policy]\ncheckpoint = {:?}\nthreads = 1\n",
+            p.display().to_string()
+        )
+    });
+    let text = format!(
+        "{policy}\n[audio]\nsource = \"serial\"\nport = {:?}\n\n[point_cloud]\n{cloud}\n\n[robot]\nnuc = \"{nuc}\"\n\n{extra}\n",
+        pty.display().to_string()
+    );
+    let path = dir.join("robot.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// The `[point_cloud]` fragment for the simulator stream at `addr`.
+pub fn sim_cloud(addr: std::net::SocketAddr) -> String {
+    format!("source = \"sim\"\n[point_cloud.sim]\naddress = \"{addr}\"\n")
+}
