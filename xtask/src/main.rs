@@ -207,6 +207,18 @@ fn test(root: &Path) -> Result {
             "warnings",
         ],
     )?;
+    // librealsense2 is not packaged here: the live-camera source must still compile, against
+    // the bindings' docs-only mode (which links nothing, hence check, not build).
+    cargo(
+        root,
+        &[
+            "check",
+            "--package",
+            "avp-host",
+            "--features",
+            "realsense-docs-only",
+        ],
+    )?;
     cargo(root, &["test", "--workspace"])?;
     fuzz::smoke(root)
 }
