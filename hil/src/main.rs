@@ -30,7 +30,9 @@ enum Command {
     Bench(bench::BenchArgs),
     /// The emulated MCU (in process, or the real firmware under QEMU) behind a serial device.
     Mcu(avp_hil::mcu::command::McuArgs),
-    /// Learned policies in closed loop (eval), checkpoint export (export-f16).
+    /// A learned policy in closed loop on the simulated tasks: metric table, JSON.
+    Eval(avp_hil::policy_eval::EvalArgs),
+    /// Checkpoint tools (export-f16).
     Policy(avp_hil::policy_eval::PolicyArgs),
 }
 
@@ -45,6 +47,7 @@ fn dispatch(command: Command) -> anyhow::Result<()> {
         Command::Diagnose(a) => print!("{}", diagnose::table(&diagnose::run(&a)?)),
         Command::Bench(a) => println!("{}", bench::run(&a)?),
         Command::Mcu(a) => avp_hil::mcu::command::run(&a, &mut std::io::stdout().lock())?,
+        Command::Eval(a) => print!("{}", avp_hil::policy_eval::run_eval_command(&a)?),
         Command::Policy(a) => print!("{}", avp_hil::policy_eval::run(&a)?),
     }
     Ok(())

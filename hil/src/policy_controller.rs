@@ -17,11 +17,7 @@
 //! policy, so inference time costs nothing in simulated time. It is a building block for quick
 //! experiments, not the deployment path.
 //!
-//! The policy never says it is done, so the controller decides ([`DoneRule`]): for pouring, once
-//! the source cup has been tilted past [`POURED_TILT`] and the commanded target is upright again
-//! (below [`UPRIGHT_TILT`]) and still for [`STILL_STEPS`] steps; for the cabinet, after it has
-//! moved and then stayed still for [`CABINET_STILL_STEPS`] steps. Otherwise the episode's time
-//! limit ([`crate::episode::max_duration_s`]) ends it.
+//! The policy never says it is done: [`crate::episode_end`] decides.
 
 use std::time::Instant;
 
@@ -30,45 +26,10 @@ use avp_models::policy::{Observation as PolicyObservation, ObservationShape, Pol
 use avp_models::ModelError;
 
 use crate::controller::Controller;
+use crate::episode_end::{DoneRule, EpisodeEnd};
 use crate::pose::{Pose, POSE_DIM};
-use crate::pouring::tilt_of;
-use crate::task::{Privileged, TaskKind};
+use crate::task::Privileged;
 use crate::world::{Observation, FRAMES_PER_STEP};
-
-/// A pour has happened once the commanded tilt exceeded this (rad); the onset tilt of the
-/// fullest source cup is about 42°.
-pub const POURED_TILT: f64 = 25.0 * std::f64::consts::PI / 180.0;
-/// The commanded source cup counts as upright below this tilt (rad).
-pub const UPRIGHT_TILT: f64 = 5.0 * std::f64::consts::PI / 180.0;
-/// Steps the target must stay within [`STILL_M`] / [`STILL_RAD`] to count as still (pouring).
-pub const STILL_STEPS: usize = 5;
-/// Steps of stillness that end a cabinet episode (the expert dwells up to 8 steps mid-task).
-pub const CABINET_STILL_STEPS: usize = 20;
-/// Translation per step below which the target is still (m).
-pub const STILL_M: f64 = 0.002;
-/// Rotation per step below which the target is still (rad).
-pub const STILL_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
-
-/// When a policy episode counts as finished.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum DoneRule {
-    /// Poured, upright again and still.
-    Pour,
-    /// Moved, then still for [`CABINET_STILL_STEPS`].
-    Cabinet,
-    /// Never: the episode runs to its time limit.
-    TimeLimit,
-}
-
-impl DoneRule {
-    /// The rule for a task.
-    pub fn for_task(task: TaskKind) -> Self {
-        match task {
-            TaskKind::Pour => DoneRule::Pour,
-            TaskKind::Cabinet => DoneRule::Cabinet,
-        }
-    }
-}
 
 /// Settings of a [`PolicyController`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -112,9 +73,7 @@ pub struct PolicyController<'p> {
     plan: Vec<[f32; POSE_DIM]>,
     since_plan: usize,
     last_target: Option<Pose>,
-    poured: bool,
-    moved_m: f64,
-    still: usize,
+    end: EpisodeEnd,
     done: bool,
     stats: PolicyStats,
 }
@@ -150,9 +109,7 @@ impl<'p> PolicyController<'p> {
             plan: Vec::new(),
             since_plan: 0,
             last_target: None,
-            poured: false,
-            moved_m: 0.0,
-            still: 0,
+            end: EpisodeEnd::new(settings.done_rule),
             done: false,
             stats: PolicyStats::default(),
         })
@@ -221,28 +178,7 @@ impl<'p> PolicyController<'p> {
 
     /// Updates the done rule with the new target.
     fn watch(&mut self, target: &Pose) {
-        if let Some(prev) = self.last_target {
-            let dp = (target.position - prev.position).norm();
-            let dr = target.rotation.angle_to(&prev.rotation);
-            self.moved_m += dp;
-            let still = dp < STILL_M && dr < STILL_RAD;
-            self.still = if still { self.still + 1 } else { 0 };
-        }
-        let tilt = tilt_of(&target.rotation);
-        match self.settings.done_rule {
-            DoneRule::Pour => {
-                self.poured |= tilt > POURED_TILT;
-                if self.poured && tilt < UPRIGHT_TILT && self.still >= STILL_STEPS {
-                    self.done = true;
-                }
-            }
-            DoneRule::Cabinet => {
-                if self.moved_m > 0.05 && self.still >= CABINET_STILL_STEPS {
-                    self.done = true;
-                }
-            }
-            DoneRule::TimeLimit => {}
-        }
+        self.done |= self.end.watch(target);
         self.last_target = Some(*target);
     }
 }

@@ -1,5 +1,9 @@
-//! Closed-loop evaluation of learned policies in the simulator (`avp-hil policy eval`), and a
+//! Closed-loop evaluation of learned policies in the simulator (`avp-hil eval`), and a
 //! half-precision export of a checkpoint (`avp-hil policy export-f16`) small enough to commit.
+//!
+//! `avp-hil eval` runs each episode through the host's own controller in virtual time
+//! ([`crate::host_loop`], `--loop host`, the default), or through the direct experimental path
+//! below (`--loop direct`).
 //!
 //! Each episode runs a [`PolicyController`] on a fresh [`World`] through
 //! [`crate::episode::run_loop`]; episode `i` of a run seeded `S` uses the same seed as
@@ -7,8 +11,8 @@
 //! controllers are compared on the same episodes (and a training store collected with seed `S`
 //! is evaluated on exactly its own episodes: use another seed for held-out ones).
 //!
-//! This is the fast experimental path (targets set at 10 Hz directly, no Ruckig, no safety, no
-//! wire; see [`crate::policy_controller`]); `avp-hil eval` is to run the host's real controller.
+//! The direct path sets targets at 10 Hz (no Ruckig, no safety, no wire; see
+//! [`crate::policy_controller`]).
 //! [`run_policy_episode`] and [`evaluate`] are the building blocks to call from elsewhere.
 
 use std::fmt::Write as _;
@@ -16,6 +20,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::Instant;
 
+use avp_host::motion::Seconds;
 use avp_models::checkpoint::{self, MANIFEST_FILE, WEIGHTS_FILE};
 use avp_models::policy::{parse_device, Policy};
 use avp_models::ModelError;
@@ -25,9 +30,11 @@ use crate::container::ContainerId;
 use crate::controller::ControllerKind;
 use crate::diagnose::{self, parse_containers, Row, Stats};
 use crate::episode::{run_loop, StepRecord};
+use crate::episode_end::DoneRule;
 use crate::error::HilError;
+use crate::host_loop::{self, HostLoopSettings};
 use crate::parallel::{default_threads, episode_seed, ordered_map};
-use crate::policy_controller::{DoneRule, PolicyController, PolicySettings, PolicyStats};
+use crate::policy_controller::{PolicyController, PolicySettings, PolicyStats};
 use crate::task::{Outcome, TaskKind};
 use crate::world::{EpisodeSpec, World};
 
@@ -81,6 +88,54 @@ pub fn run_policy_episode(
     })
 }
 
+/// How an episode closes the loop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum LoopMode {
+    /// Through the host's controller in virtual time, answers `latency` after each request.
+    Host { latency: Seconds },
+    /// The direct path: targets at 10 Hz, a chunk every `replan_every` steps.
+    Direct { replan_every: usize },
+}
+
+/// One episode through the host's controller ([`crate::host_loop`]).
+pub fn run_host_episode(
+    policy: &mut Policy,
+    spec: EpisodeSpec,
+    latency: Seconds,
+) -> Result<PolicyEpisode, HilError> {
+    let mut world = World::new(spec, policy.config().n_points);
+    let settings = HostLoopSettings {
+        latency,
+        seed: settings_for(&spec, 1).seed,
+        done_rule: DoneRule::for_task(spec.task),
+        max_s: None,
+    };
+    let ep = host_loop::run_episode(policy, &mut world, &settings)?;
+    let c = ep.controller;
+    tracing::debug!(
+        accepted = c.chunks_accepted,
+        refused = c.chunks_rejected,
+        late = c.late_chunks,
+        stale = c.stale_actions,
+        hold = ?ep.hold,
+        "host-loop episode"
+    );
+    let mut stats = ep.policy;
+    if stats.error.is_none() && c.chunks_rejected > 0 {
+        stats.error = Some(format!(
+            "{} chunk(s) refused by the controller",
+            c.chunks_rejected
+        ));
+    }
+    Ok(PolicyEpisode {
+        spec,
+        outcome: world.outcome(),
+        n_steps: (ep.duration_s * f64::from(crate::world::CONTROL_HZ)).round() as usize,
+        stats,
+        steps: Vec::new(),
+    })
+}
+
 /// Loads a checkpoint folder (or a training output folder with `policy/` inside).
 pub fn load_policy(path: &Path, device: &str) -> Result<Policy, HilError> {
     let device = parse_device(device).map_err(model_error)?;
@@ -101,7 +156,7 @@ pub fn evaluate(
     container: ContainerId,
     episodes: usize,
     seed: u64,
-    replan_every: usize,
+    mode: LoopMode,
     threads: usize,
 ) -> Result<Vec<PolicyEpisode>, HilError> {
     let first = load_policy(path, device)?;
@@ -120,8 +175,14 @@ pub fn evaluate(
             container,
             seed: episode_seed(seed, i),
         };
-        let result = run_policy_episode(&policy, spec, settings_for(&spec, replan_every), false)
-            .map_err(model_error);
+        let mut policy = policy;
+        let result = match mode {
+            LoopMode::Direct { replan_every } => {
+                run_policy_episode(&policy, spec, settings_for(&spec, replan_every), false)
+                    .map_err(model_error)
+            }
+            LoopMode::Host { latency } => run_host_episode(&mut policy, spec, latency),
+        };
         if let Ok(mut p) = pool.lock() {
             p.push(policy);
         }
@@ -247,13 +308,20 @@ pub struct PolicyArgs {
 /// The subcommands of `avp-hil policy`.
 #[derive(Debug, Clone, clap::Subcommand)]
 pub enum PolicyCommand {
-    /// Run checkpoints in closed loop (10 Hz targets, no Ruckig) and print the metric table.
-    Eval(EvalArgs),
     /// Write a checkpoint's weights as f16 (half the size; loads into the f32 network).
     ExportF16(ExportArgs),
 }
 
-/// Arguments of `avp-hil policy eval`.
+/// How `avp-hil eval` closes the loop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LoopKind {
+    /// The host's controller (Ruckig, safety, latency compensation) in virtual time.
+    Host,
+    /// Targets at 10 Hz straight into the simulator (quick experiments).
+    Direct,
+}
+
+/// Arguments of `avp-hil eval`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct EvalArgs {
     /// Checkpoint folders (or training output folders), comma-separated; one row each.
@@ -271,9 +339,19 @@ pub struct EvalArgs {
     /// Seed of the run: the same episodes as `avp-hil collect`/`diagnose` with this seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Steps between chunks (1 = re-plan every step, up to N_a).
+    /// How the loop is closed.
+    #[arg(long = "loop", value_enum, default_value_t = LoopKind::Host)]
+    pub loop_kind: LoopKind,
+    /// `--loop host`: virtual time from an inference request to its answer (ms).
+    #[arg(long, default_value_t = 0.0)]
+    pub latency_ms: f64,
+    /// `--loop direct`: steps between chunks (1 = re-plan every step, up to N_a).
     #[arg(long, default_value_t = 1)]
     pub replan_every: usize,
+    /// Run the deployment path in real time instead: the emulated MCU behind a pty, the
+    /// emulated NUC over UDP and `avp run` as separate processes.
+    #[arg(long)]
+    pub realtime: bool,
     /// Scripted controllers to run on the same episodes (comma-separated, e.g. expert,blind).
     #[arg(long, value_delimiter = ',')]
     pub baselines: Vec<ControllerKind>,
@@ -308,7 +386,6 @@ pub struct ExportArgs {
 /// Runs `avp-hil policy …` and returns what to print.
 pub fn run(args: &PolicyArgs) -> Result<String, HilError> {
     match &args.command {
-        PolicyCommand::Eval(a) => Ok(table(&run_eval(a)?)),
         PolicyCommand::ExportF16(a) => {
             let r = export_f16(&a.policy, &a.out, a.overwrite)?;
             Ok(format!(
@@ -335,7 +412,12 @@ fn policy_name(path: &Path) -> String {
     )
 }
 
-/// Runs `avp-hil policy eval`: the baselines, then every checkpoint, per container.
+/// `avp-hil eval`: the metric table (see [`run_eval`]).
+pub fn run_eval_command(args: &EvalArgs) -> Result<String, HilError> {
+    Ok(table(&run_eval(args)?))
+}
+
+/// Runs `avp-hil eval`: the baselines, then every checkpoint, per container.
 pub fn run_eval(args: &EvalArgs) -> Result<Vec<PolicyRow>, HilError> {
     if args.episodes == 0 {
         return Err(HilError::BadInput("--episodes must be at least 1".into()));
@@ -345,6 +427,20 @@ pub fn run_eval(args: &EvalArgs) -> Result<Vec<PolicyRow>, HilError> {
             "--replan-every must be at least 1".into(),
         ));
     }
+    if !(args.latency_ms.is_finite() && args.latency_ms >= 0.0) {
+        return Err(HilError::BadInput(format!(
+            "--latency-ms must be a non-negative number, got {}",
+            args.latency_ms
+        )));
+    }
+    let mode = match args.loop_kind {
+        LoopKind::Host => LoopMode::Host {
+            latency: Seconds(args.latency_ms * 1e-3),
+        },
+        LoopKind::Direct => LoopMode::Direct {
+            replan_every: args.replan_every,
+        },
+    };
     let containers = match args.task {
         TaskKind::Pour => parse_containers(&args.container)?,
         TaskKind::Cabinet => vec![ContainerId::I],
@@ -389,7 +485,7 @@ pub fn run_eval(args: &EvalArgs) -> Result<Vec<PolicyRow>, HilError> {
                 c,
                 args.episodes,
                 args.seed,
-                args.replan_every,
+                mode,
                 threads,
             )?;
             let name = policy_name(p);
@@ -522,21 +618,23 @@ pub fn first_chunk_deviation(a: &Policy, b: &Policy) -> Result<f64, ModelError> 
         .fold(0.0, f64::max))
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use avp_models::audio_encoder::normalise_db;
-    use avp_models::checkpoint::Manifest;
+/// Test support: the first expert steps of a pouring episode and tiny checkpoints.
+pub mod fixtures {
+    use std::path::Path;
+
+    use avp_models::checkpoint::{self, Manifest};
     use avp_models::normaliser::LimitsNormaliser;
     use avp_models::policy_net::PolicyNet;
-    use avp_models::train::{SequenceSampler, TrainData};
     use avp_models::{FusionKind, PolicyConfig};
 
+    use crate::container::ContainerId;
     use crate::controller::Controller;
     use crate::expert::PourExpert;
-    use crate::world::{Observation, CONTROL_HZ};
+    use crate::task::TaskKind;
+    use crate::world::{EpisodeSpec, Observation, World, CONTROL_HZ};
 
-    fn pour_spec(seed: u64) -> EpisodeSpec {
+    /// Pouring into the training cup (i).
+    pub fn pour_spec(seed: u64) -> EpisodeSpec {
         EpisodeSpec {
             task: TaskKind::Pour,
             container: ContainerId::I,
@@ -545,7 +643,7 @@ mod tests {
     }
 
     /// `n` expert steps of a pouring episode: the observations and the expert's actions.
-    fn expert_steps(
+    pub fn expert_steps(
         spec: EpisodeSpec,
         n_points: usize,
         n: usize,
@@ -564,20 +662,40 @@ mod tests {
         (obs, actions)
     }
 
-    /// An untrained tiny checkpoint whose normalisers span the first expert steps (so its random
+    /// For tests and smoke runs: an untrained tiny checkpoint whose normalisers span the first expert steps (so its random
     /// actions stay near the start pose).
-    fn tiny_checkpoint(dir: &Path, fusion: FusionKind) -> PolicyConfig {
+    pub fn tiny_checkpoint(dir: &Path, fusion: FusionKind) -> PolicyConfig {
         let cfg = PolicyConfig::tiny();
         let (_, actions) = expert_steps(pour_spec(5), cfg.n_points, 20);
         let flat: Vec<f32> = actions.iter().flatten().copied().collect();
-        let norm = LimitsNormaliser::fit(&flat, 10);
+        let mut norm = LimitsNormaliser::fit(&flat, 10);
+        // Constant dimensions (the closure) get a narrow span, kept inside the valid closure
+        // range, so the random network's actions stay plausible (the host refuses others).
+        for d in 0..10 {
+            if norm.max[d] - norm.min[d] < 1e-6 {
+                norm.min[d] -= 1e-3;
+                norm.max[d] += 1e-3;
+            }
+        }
+        norm.min[9] = norm.min[9].clamp(0.0, 1.0);
+        norm.max[9] = norm.max[9].clamp(0.0, 1.0);
         tch::manual_seed(3);
         let vs = tch::nn::VarStore::new(tch::Device::Cpu);
         let _net = PolicyNet::new(&vs.root(), &cfg, fusion);
         let manifest = Manifest::new(&cfg, fusion, norm.clone(), norm);
-        checkpoint::save(dir, &manifest, &vs, &[]).unwrap();
+        checkpoint::save(dir, &manifest, &vs, &[]).expect("tiny checkpoint saved");
         cfg
     }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use avp_models::audio_encoder::normalise_db;
+    use avp_models::train::{SequenceSampler, TrainData};
+    use avp_models::{FusionKind, PolicyConfig};
+
+    use super::fixtures::{expert_steps, pour_spec, tiny_checkpoint};
 
     #[test]
     fn untrained_tiny_policy_runs_a_pouring_episode_and_exports_to_f16() {
@@ -625,7 +743,10 @@ mod tests {
             container: vec!["i".into()],
             episodes: 1,
             seed: 3,
+            loop_kind: LoopKind::Direct,
+            latency_ms: 0.0,
             replan_every: 8,
+            realtime: false,
             baselines: vec![],
             device: "cpu".into(),
             threads: Some(1),

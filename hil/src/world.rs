@@ -218,6 +218,17 @@ impl World {
         a
     }
 
+    /// The front end's frames since the last call, oldest first (the live stream, frame by
+    /// frame, for the host's controller).
+    pub fn take_frames(&mut self) -> Vec<avp_edge::Features> {
+        std::mem::take(&mut self.frames)
+    }
+
+    /// The task's workspace (what the camera crops to).
+    pub fn workspace(&self) -> avp_host::point_cloud::WorkspaceBox {
+        self.task.workspace()
+    }
+
     /// Everything a controller sees now (consumes the audio frames since the last call).
     pub fn observe(&mut self, step: usize) -> Observation {
         Observation {

@@ -1,0 +1,99 @@
+//! When a learned policy's episode is over. A policy never says it is done, so the bench
+//! decides from the commanded (or measured) end-effector pose at the 10 Hz control rate
+//! ([`DoneRule`]): for pouring, once the source cup has been tilted past [`POURED_TILT`] and
+//! is upright again (below [`UPRIGHT_TILT`]) and still for [`STILL_STEPS`] steps; for the
+//! cabinet, after it has moved and then stayed still for [`CABINET_STILL_STEPS`] steps.
+//! Otherwise the episode's time limit ([`crate::episode::max_duration_s`]) ends it.
+
+use crate::pose::Pose;
+use crate::pouring::tilt_of;
+use crate::task::TaskKind;
+
+/// A pour has happened once the commanded tilt exceeded this (rad); the onset tilt of the
+/// fullest source cup is about 42°.
+pub const POURED_TILT: f64 = 25.0 * std::f64::consts::PI / 180.0;
+/// The commanded source cup counts as upright below this tilt (rad).
+pub const UPRIGHT_TILT: f64 = 5.0 * std::f64::consts::PI / 180.0;
+/// Steps the target must stay within [`STILL_M`] / [`STILL_RAD`] to count as still (pouring).
+pub const STILL_STEPS: usize = 5;
+/// Steps of stillness that end a cabinet episode (the expert dwells up to 8 steps mid-task).
+pub const CABINET_STILL_STEPS: usize = 20;
+/// Translation per step below which the target is still (m).
+pub const STILL_M: f64 = 0.002;
+/// Rotation per step below which the target is still (rad).
+pub const STILL_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
+
+/// When a policy episode counts as finished.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DoneRule {
+    /// Poured, upright again and still.
+    Pour,
+    /// Moved, then still for [`CABINET_STILL_STEPS`].
+    Cabinet,
+    /// Never: the episode runs to its time limit.
+    TimeLimit,
+}
+
+impl DoneRule {
+    /// The rule for a task.
+    pub fn for_task(task: TaskKind) -> Self {
+        match task {
+            TaskKind::Pour => DoneRule::Pour,
+            TaskKind::Cabinet => DoneRule::Cabinet,
+        }
+    }
+}
+
+/// Watches the poses of an episode, one per control step, for its [`DoneRule`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeEnd {
+    rule: DoneRule,
+    last: Option<Pose>,
+    poured: bool,
+    moved_m: f64,
+    still: usize,
+    done: bool,
+}
+
+impl EpisodeEnd {
+    /// A watcher that has seen nothing yet.
+    pub fn new(rule: DoneRule) -> Self {
+        Self {
+            rule,
+            last: None,
+            poured: false,
+            moved_m: 0.0,
+            still: 0,
+            done: false,
+        }
+    }
+
+    /// Takes the pose of the next control step; true once the episode is over (and after).
+    pub fn watch(&mut self, pose: &Pose) -> bool {
+        if let Some(prev) = self.last {
+            let dp = (pose.position - prev.position).norm();
+            let dr = pose.rotation.angle_to(&prev.rotation);
+            self.moved_m += dp;
+            let still = dp < STILL_M && dr < STILL_RAD;
+            self.still = if still { self.still + 1 } else { 0 };
+        }
+        self.last = Some(*pose);
+        let tilt = tilt_of(&pose.rotation);
+        match self.rule {
+            DoneRule::Pour => {
+                self.poured |= tilt > POURED_TILT;
+                self.done |= self.poured && tilt < UPRIGHT_TILT && self.still >= STILL_STEPS;
+            }
+            DoneRule::Cabinet => {
+                self.done |= self.moved_m > 0.05 && self.still >= CABINET_STILL_STEPS;
+            }
+            DoneRule::TimeLimit => {}
+        }
+        self.done
+    }
+
+    /// Whether the episode is over.
+    pub fn done(&self) -> bool {
+        self.done
+    }
+}
