@@ -33,6 +33,7 @@ pub mod policy_controller;
 pub mod policy_eval;
 pub mod pose;
 pub mod pouring;
+pub mod realtime;
 pub mod render;
 pub mod rng;
 pub mod robot;

@@ -3,14 +3,14 @@
 //!
 //! It speaks [`avp_protocol::nuc_link`], streams [`RobotState`]s at 1 kHz to whoever said hello,
 //! holds by itself after 50 ms without setpoints, and drives any [`RobotModel`] (the simple
-//! [`FirstOrderRobot`] here; the simulated world's arm once plugged in). Link faults (dropped
-//! or reordered states, paused streaming) can be injected for the tests.
+//! [`FirstOrderRobot`] here; the simulated world's arm in [`crate::realtime::WorldArm`]). Link
+//! faults (dropped or reordered states, paused streaming) can be injected for the tests.
 
 mod core;
 mod model;
 
 pub use self::core::{to_command, NucCore, NucStats, SessionEvent};
-pub use self::model::{CommandedPose, FirstOrderRobot, ModelState, RobotModel};
+pub use self::model::{CommandedPose, FirstOrderRobot, ModelState, RobotModel, READY_Q};
 
 use std::io;
 use std::net::{SocketAddr, UdpSocket};

@@ -35,6 +35,7 @@ use crate::error::HilError;
 use crate::host_loop::{self, HostLoopSettings};
 use crate::parallel::{default_threads, episode_seed, ordered_map};
 use crate::policy_controller::{PolicyController, PolicySettings, PolicyStats};
+use crate::realtime::{self, RealtimeEpisode, RealtimeOptions};
 use crate::task::{Outcome, TaskKind};
 use crate::world::{EpisodeSpec, World};
 
@@ -349,9 +350,16 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 1)]
     pub replan_every: usize,
     /// Run the deployment path in real time instead: the emulated MCU behind a pty, the
-    /// emulated NUC over UDP and `avp run` as separate processes.
+    /// emulated NUC over UDP and `avp run` as separate processes, one episode at a time.
     #[arg(long)]
     pub realtime: bool,
+    /// `--realtime`: the real firmware under QEMU as the MCU (else its core in process).
+    #[arg(long, requires = "realtime")]
+    pub qemu: bool,
+    /// `--realtime`: each episode's configuration, run log and `avp run` output go in
+    /// OUT/<policy>-<container>-<episode>/.
+    #[arg(long, default_value = "target/eval")]
+    pub out: PathBuf,
     /// Scripted controllers to run on the same episodes (comma-separated, e.g. expert,blind).
     #[arg(long, value_delimiter = ',')]
     pub baselines: Vec<ControllerKind>,
@@ -410,6 +418,56 @@ fn policy_name(path: &Path) -> String {
         || p.display().to_string(),
         |n| n.to_string_lossy().into_owned(),
     )
+}
+
+/// `--realtime`: the episodes one after another through `avp run` ([`crate::realtime`]).
+fn evaluate_realtime(
+    path: &Path,
+    name: &str,
+    args: &EvalArgs,
+    container: ContainerId,
+) -> Result<Vec<PolicyEpisode>, HilError> {
+    let dir = checkpoint_dir(path);
+    (0..args.episodes)
+        .map(|i| {
+            let spec = EpisodeSpec {
+                task: args.task,
+                container,
+                seed: episode_seed(args.seed, i),
+            };
+            let work = args.out.join(format!("{name}-{}-{i}", container.numeral()));
+            let opts = RealtimeOptions {
+                qemu: args.qemu,
+                ..RealtimeOptions::new(work)
+            };
+            let ep = realtime::run_episode(spec, &dir, &opts)?;
+            Ok(realtime_episode(spec, &ep))
+        })
+        .collect()
+}
+
+/// A realtime episode as a table row's episode: a limit violation or a failed `avp run`
+/// counts as an error.
+fn realtime_episode(spec: EpisodeSpec, ep: &RealtimeEpisode) -> PolicyEpisode {
+    tracing::info!(run_log = %ep.run_log.display(), "{}", ep.summary);
+    let error = if ep.exit_code != 0 {
+        Some(format!("avp run exited with {}", ep.exit_code))
+    } else if ep.limit_violations > 0 {
+        Some(format!("{} setpoint(s) broke a limit", ep.limit_violations))
+    } else {
+        None
+    };
+    PolicyEpisode {
+        spec,
+        outcome: ep.outcome,
+        n_steps: (ep.duration_s * f64::from(crate::world::CONTROL_HZ)).round() as usize,
+        stats: PolicyStats {
+            chunks: ep.latency_ms.len(),
+            inference_s: ep.latency_ms.iter().sum::<f64>() * 1e-3,
+            error,
+        },
+        steps: Vec::new(),
+    }
 }
 
 /// `avp-hil eval`: the metric table (see [`run_eval`]).
@@ -478,17 +536,21 @@ pub fn run_eval(args: &EvalArgs) -> Result<Vec<PolicyRow>, HilError> {
         }
         for p in &args.policy {
             let t = Instant::now();
-            let eps = evaluate(
-                p,
-                &args.device,
-                args.task,
-                c,
-                args.episodes,
-                args.seed,
-                mode,
-                threads,
-            )?;
             let name = policy_name(p);
+            let eps = if args.realtime {
+                evaluate_realtime(p, &name, args, c)?
+            } else {
+                evaluate(
+                    p,
+                    &args.device,
+                    args.task,
+                    c,
+                    args.episodes,
+                    args.seed,
+                    mode,
+                    threads,
+                )?
+            };
             let row = summarise(&name, args.task, c, &eps);
             tracing::info!(policy = %name, container = %c, mean = row.row.metric.mean, seconds = t.elapsed().as_secs_f64(), "evaluated");
             push_json(&mut json_lines, &name, &eps);
@@ -747,6 +809,8 @@ mod tests {
             latency_ms: 0.0,
             replan_every: 8,
             realtime: false,
+            qemu: false,
+            out: PathBuf::from("target/eval"),
             baselines: vec![],
             device: "cpu".into(),
             threads: Some(1),

@@ -152,16 +152,18 @@ impl PolicyConfig {
         Self::reference("dp3", vec![512, 1024, 2048])
     }
 
-    /// A compact configuration for CPU training and a committable checkpoint (< 1 M parameters,
-    /// under 2 MiB as f16): the reference observation and action shapes (N = 1024 points,
-    /// T = 100 × 64 mels, N_o = 2, H = 16, N_a = 8, 10-D state and action) with D = 32, 32-channel
-    /// audio branches, a 32-wide step embedding and a two-level U-Net [48, 96].
+    /// A compact configuration for CPU training in minutes and a committable checkpoint (< 1 M
+    /// parameters, under 2 MiB as f16): the reference audio and action shapes (T = 100 × 64
+    /// mels, N_o = 2, H = 16, N_a = 8, 10-D state and action) with N = 256 points (the point
+    /// encoder dominates CPU training time at 1024), D = 32, 32-channel audio branches, a
+    /// 32-wide step embedding and a two-level U-Net [48, 96].
     pub fn small() -> Self {
         Self {
             name: "small".into(),
             d: 32,
             audio_channels: 32,
             step_embed: 32,
+            n_points: 256,
             ..Self::reference("small", vec![48, 96])
         }
     }

@@ -1,6 +1,7 @@
 //! The bench loop: MCU → fault injector → pty, host commands back, unplug and replug.
 
 use super::inprocess::InProcessMcu;
+use super::live::LivePcm;
 use super::pty::{point_link, remove_link, Pty, PtyError};
 use super::qemu::{QemuMcu, QemuOptions};
 use super::Mcu;
@@ -83,14 +84,10 @@ impl Bench {
     /// Starts the MCU and exposes it on a pty.
     pub fn start(options: BenchOptions) -> Result<Self, BenchError> {
         let mcu: Box<dyn Mcu> = if options.qemu {
-            let qemu = QemuOptions {
-                firmware: options.firmware.clone(),
-                pace: options.pace,
-                looping: options.looping,
-                icount: options.icount,
-                drift_ppm: options.faults.drift_ppm,
-            };
-            Box::new(QemuMcu::start(options.pcm.clone(), &qemu)?)
+            Box::new(QemuMcu::start(
+                options.pcm.clone(),
+                &qemu_options(&options),
+            )?)
         } else {
             let mcu = InProcessMcu::new(
                 options.pcm.clone(),
@@ -100,6 +97,22 @@ impl Bench {
             );
             Box::new(mcu)
         };
+        Self::launch(mcu, options)
+    }
+
+    /// Starts the MCU hearing `pcm` live (the simulated world's audio as it is produced) and
+    /// exposes it on a pty; `options.pcm`, `pace` and `looping` do not apply. The bench is
+    /// done once the stream is closed and everything was delivered.
+    pub fn start_live(options: BenchOptions, pcm: LivePcm) -> Result<Self, BenchError> {
+        let mcu: Box<dyn Mcu> = if options.qemu {
+            Box::new(QemuMcu::start_live(pcm, &qemu_options(&options))?)
+        } else {
+            Box::new(InProcessMcu::live(pcm, options.faults.drift_ppm))
+        };
+        Self::launch(mcu, options)
+    }
+
+    fn launch(mcu: Box<dyn Mcu>, options: BenchOptions) -> Result<Self, BenchError> {
         let pty = Pty::open()?;
         let path = match &options.link {
             Some(link) => {
@@ -175,6 +188,16 @@ impl Drop for Bench {
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
+    }
+}
+
+fn qemu_options(options: &BenchOptions) -> QemuOptions {
+    QemuOptions {
+        firmware: options.firmware.clone(),
+        pace: options.pace,
+        looping: options.looping,
+        icount: options.icount,
+        drift_ppm: options.faults.drift_ppm,
     }
 }
 

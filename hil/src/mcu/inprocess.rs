@@ -1,7 +1,9 @@
 //! The firmware core in process, paced by the bench's clock: the same state machine the
-//! boards run, with an edge clock that has its own offset and, if asked, drift.
+//! boards run, with an edge clock that has its own offset and, if asked, drift. The
+//! microphone plays a recording, or a [`LivePcm`] stream as it arrives.
 
 use super::bench::Pace;
+use super::live::LivePcm;
 use super::Mcu;
 use avp_edge::firmware::{BoardInfo, Firmware};
 use avp_edge::{HOP_LEN, HOP_US};
@@ -17,11 +19,20 @@ const FAST_HOPS_PER_TICK: usize = 20;
 pub struct InProcessMcu {
     core: Firmware,
     pcm: Vec<i16>,
+    /// When set, the microphone hears this stream instead of `pcm`.
+    live: Option<LiveMic>,
     pace: Pace,
     looping: bool,
     drift_ppm: i32,
     hops_fed: u64,
     booted: bool,
+}
+
+/// A live microphone and its sample clock: hop j starts at `start_us + j × 10 ms` of edge
+/// time, counted from the first hop heard (as a real microphone's DMA would stamp it).
+struct LiveMic {
+    pcm: LivePcm,
+    start_us: Option<u64>,
 }
 
 impl InProcessMcu {
@@ -34,11 +45,36 @@ impl InProcessMcu {
         Self {
             core: Firmware::new(info),
             pcm,
+            live: None,
             pace,
             looping,
             drift_ppm,
             hops_fed: 0,
             booted: false,
+        }
+    }
+
+    /// An MCU that hears `pcm` live: each hop as soon as it has arrived; done once the stream
+    /// is closed and drained.
+    pub fn live(pcm: LivePcm, drift_ppm: i32) -> Self {
+        let mut mcu = Self::new(Vec::new(), Pace::Realtime, false, drift_ppm);
+        mcu.live = Some(LiveMic {
+            pcm,
+            start_us: None,
+        });
+        mcu
+    }
+
+    /// Feeds every hop of the live stream that has arrived by edge time `now`.
+    fn feed_live(&mut self, now: u64) {
+        let Some(live) = self.live.as_mut() else {
+            return;
+        };
+        while let Some(hop) = live.pcm.take_hop() {
+            // The first hop ended just now: it started one hop earlier.
+            let start = *live.start_us.get_or_insert(now.saturating_sub(HOP_US));
+            self.core.audio_hop(&hop, start + self.hops_fed * HOP_US);
+            self.hops_fed += 1;
         }
     }
 
@@ -74,6 +110,11 @@ impl Mcu for InProcessMcu {
             self.core.boot(now);
             self.booted = true;
         }
+        if self.live.is_some() {
+            self.feed_live(now);
+            self.core.tick(now);
+            return;
+        }
         let due = match self.pace {
             Pace::Realtime => self.hops_due(now),
             Pace::Fast => self.hops_fed + FAST_HOPS_PER_TICK as u64,
@@ -102,6 +143,9 @@ impl Mcu for InProcessMcu {
     }
 
     fn finished(&mut self) -> bool {
+        if let Some(live) = &self.live {
+            return live.pcm.is_over();
+        }
         !self.looping && self.hops_fed >= self.hops_total()
     }
 }

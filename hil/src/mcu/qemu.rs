@@ -4,6 +4,7 @@
 //! once. The bench starts, supervises and cleans up QEMU.
 
 use super::bench::Pace;
+use super::live::LivePcm;
 use super::Mcu;
 use avp_edge::HOP_LEN;
 use std::fs::File;
@@ -64,9 +65,27 @@ pub struct QemuOptions {
     pub drift_ppm: i32,
 }
 
+/// What the microphone file is fed from.
+enum Feed {
+    /// A recording, at the options' pace.
+    Recorded(Vec<i16>),
+    /// A live stream, appended as it arrives.
+    Live(LivePcm),
+}
+
 impl QemuMcu {
     /// Starts QEMU with the firmware and begins feeding `pcm` (16 kHz mono).
     pub fn start(pcm: Vec<i16>, options: &QemuOptions) -> Result<Self, QemuError> {
+        Self::launch(Feed::Recorded(pcm), options)
+    }
+
+    /// Starts QEMU with the firmware hearing `pcm` live (the options' pace and looping do not
+    /// apply: the stream's producer sets the pace).
+    pub fn start_live(pcm: LivePcm, options: &QemuOptions) -> Result<Self, QemuError> {
+        Self::launch(Feed::Live(pcm), options)
+    }
+
+    fn launch(feed: Feed, options: &QemuOptions) -> Result<Self, QemuError> {
         let qemu = which("qemu-system-arm").ok_or(QemuError::Missing)?;
         if !options.firmware.is_file() {
             return Err(QemuError::NoFirmware(options.firmware.clone()));
@@ -83,14 +102,17 @@ impl QemuMcu {
         let uart_path = read_pty_path(&mut child)?;
         let uart = open_raw(&uart_path).map_err(io)?;
         let stop = Arc::new(AtomicBool::new(false));
-        let feeder = spawn_feeder(
-            stream,
-            pcm,
-            options.pace,
-            options.looping,
-            options.drift_ppm,
-            stop.clone(),
-        );
+        let feeder = match feed {
+            Feed::Recorded(pcm) => spawn_feeder(
+                stream,
+                pcm,
+                options.pace,
+                options.looping,
+                options.drift_ppm,
+                stop.clone(),
+            ),
+            Feed::Live(pcm) => spawn_live_feeder(stream, pcm, stop.clone()),
+        };
         Ok(Self {
             child,
             uart,
@@ -241,6 +263,34 @@ fn spawn_feeder(
             }
         }
         let _ = std::fs::write(end_marker(&path), b"");
+    })
+}
+
+/// Appends whatever the live stream has delivered, every millisecond, until it is over (then
+/// creates `PATH.end`) or told to stop.
+fn spawn_live_feeder(
+    path: PathBuf,
+    pcm: LivePcm,
+    stop: Arc<AtomicBool>,
+) -> std::thread::JoinHandle<()> {
+    std::thread::spawn(move || {
+        let Ok(mut file) = std::fs::OpenOptions::new().append(true).open(&path) else {
+            return;
+        };
+        let mut samples = Vec::new();
+        while !stop.load(Ordering::Relaxed) {
+            samples.clear();
+            pcm.drain_into(&mut samples);
+            let bytes: Vec<u8> = samples.iter().flat_map(|s| s.to_le_bytes()).collect();
+            if file.write_all(&bytes).is_err() {
+                return;
+            }
+            if pcm.is_over() {
+                let _ = std::fs::write(end_marker(&path), b"");
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
     })
 }
 

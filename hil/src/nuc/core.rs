@@ -188,6 +188,7 @@ impl<M: RobotModel> NucCore<M> {
             self.flags = ErrorFlags::NONE;
         }
         self.held = cmd;
+        self.model.observe_setpoint(sp);
         self.model.command(&cmd);
         self.last_setpoint_at = now;
         self.stats.setpoints_applied += 1;

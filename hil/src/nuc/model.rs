@@ -1,7 +1,8 @@
 //! What the emulated NUC drives: a [`RobotModel`], and a first-order tracking model of its
-//! own ([`FirstOrderRobot`]) for tests until it is plugged onto the simulated world.
+//! own ([`FirstOrderRobot`]) for tests that need no simulated world
+//! ([`crate::realtime::WorldArm`] drives that one).
 
-use avp_protocol::nuc_link::ErrorFlags;
+use avp_protocol::nuc_link::{ErrorFlags, Setpoint};
 use nalgebra::{UnitQuaternion, Vector3};
 
 /// A commanded end-effector pose (robot base frame) with feed-forward rates.
@@ -55,6 +56,9 @@ pub trait RobotModel: Send + 'static {
     fn state(&self) -> ModelState;
     /// Clears recoverable faults (Franka `recover()`); the default has none to clear.
     fn recover(&mut self) {}
+    /// Sees each setpoint the NUC applies, exactly as it came off the wire, just before its
+    /// [`RobotModel::command`] (for benches that check the stream); the default ignores it.
+    fn observe_setpoint(&mut self, _setpoint: &Setpoint) {}
 }
 
 /// First-order tracking: the pose follows the setpoint with time constant `tau` plus the
@@ -74,7 +78,7 @@ pub struct FirstOrderRobot {
 }
 
 /// The Panda's "ready" posture, rad.
-const READY_Q: [f64; 7] = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785];
+pub const READY_Q: [f64; 7] = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785];
 
 impl FirstOrderRobot {
     /// At rest at `position`/`orientation` with closure `gripper`; τ = 20 ms, 1.25 closures/s.

@@ -1,0 +1,175 @@
+//! The realtime bench (`avp-hil eval --realtime`): `avp run` as a child process with the
+//! emulated MCU on a pty hearing the simulated world live, the emulated NUC moving the
+//! simulated arm over UDP and the world's clouds on the TCP stream, with a tiny random policy.
+//! A pouring episode runs to its end within every limit; killing the MCU or the NUC mid-episode
+//! makes the robot hold within one watchdog period and the run log says why.
+//!
+//! The tests run one at a time (each is a real-time episode with its own `avp run` process on a
+//! small machine). They need the `avp` binary: built once with cargo if it is missing.
+
+use std::path::PathBuf;
+use std::sync::{Mutex, OnceLock};
+use std::time::Instant;
+
+use avp_hil::container::ContainerId;
+use avp_hil::realtime::{self, Kill, RealtimeEpisode, RealtimeOptions};
+use avp_hil::task::TaskKind;
+use avp_hil::world::{EpisodeSpec, World};
+use avp_host::safety::WatchdogConfig;
+
+/// One real-time episode at a time.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+/// The `avp` binary next to this test's target folder, built with cargo if missing.
+fn avp_bin() -> PathBuf {
+    static BIN: OnceLock<PathBuf> = OnceLock::new();
+    BIN.get_or_init(|| {
+        if let Ok(p) = realtime::find_avp() {
+            return p;
+        }
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let exe = std::env::current_exe().unwrap();
+        let mut cmd = std::process::Command::new(cargo);
+        cmd.args(["build", "-p", "avp-host", "--bin", "avp"]);
+        if exe.components().any(|c| c.as_os_str() == "release") {
+            cmd.arg("--release");
+        }
+        let status = cmd.status().expect("cargo runs");
+        assert!(status.success(), "cargo build -p avp-host --bin avp failed");
+        realtime::find_avp().expect("avp built")
+    })
+    .clone()
+}
+
+fn pour() -> EpisodeSpec {
+    EpisodeSpec {
+        task: TaskKind::Pour,
+        container: ContainerId::Ii,
+        seed: 5,
+    }
+}
+
+/// Runs one realtime episode of `spec` with a tiny random policy around its start pose.
+fn episode(max_s: f64, kill: Option<Kill>, qemu: bool) -> (RealtimeEpisode, tempfile::TempDir) {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    avp_models::set_num_threads(1);
+    let dir = tempfile::tempdir().unwrap();
+    let spec = pour();
+    let start = World::new(spec, 32).robot_pose();
+    let policy = realtime::random_policy(dir.path(), &start, 3).unwrap();
+    let opts = RealtimeOptions {
+        avp_bin: Some(avp_bin()),
+        watchdog_kill: kill,
+        max_s: Some(max_s),
+        qemu,
+        ..RealtimeOptions::new(dir.path().join("run"))
+    };
+    let t = Instant::now();
+    let ep = realtime::run_episode(spec, &policy, &opts).unwrap();
+    let latency = ep.latency_ms.iter().sum::<f64>() / ep.latency_ms.len().max(1) as f64;
+    println!(
+        "{:.1} s episode in {:.1} s wall: {} setpoints ({:.0} Hz), {} violations, clouds {:.1} Hz, \
+         {} chunks (mean latency {latency:.1} ms), exit {}, hold {:?}, at rest after {:?} s; avp: {}",
+        ep.duration_s,
+        t.elapsed().as_secs_f64(),
+        ep.setpoints,
+        ep.setpoint_rate_hz,
+        ep.limit_violations,
+        ep.cloud_rate_hz,
+        ep.latency_ms.len(),
+        ep.exit_code,
+        ep.hold,
+        ep.still_s,
+        ep.summary
+    );
+    (ep, dir)
+}
+
+fn log_has(ep: &RealtimeEpisode, needle: &str) -> bool {
+    std::fs::read_to_string(&ep.run_log)
+        .unwrap()
+        .lines()
+        .any(|l| l.contains(needle))
+}
+
+#[test]
+fn a_pouring_episode_runs_through_avp_run_within_the_limits() {
+    let (ep, _dir) = episode(6.0, None, false);
+    assert_eq!(ep.exit_code, 0, "avp run: {}", ep.summary);
+    assert!(ep.summary.contains("stopped by Ctrl-C"), "{}", ep.summary);
+    assert!(ep.duration_s >= 5.9, "{}", ep.duration_s);
+    assert!(ep.setpoint_rate_hz > 800.0, "{} Hz", ep.setpoint_rate_hz);
+    assert!(ep.cloud_rate_hz > 20.0, "{} Hz", ep.cloud_rate_hz);
+    assert!(ep.latency_ms.len() >= 10, "{} chunks", ep.latency_ms.len());
+    assert_eq!(ep.limit_violations, 0);
+    assert!(ep.outcome.metric().is_finite());
+    assert!(ep.hold.is_none() && ep.still_s.is_none());
+}
+
+#[test]
+fn killing_the_mcu_holds_within_one_watchdog_period() {
+    let (ep, _dir) = episode(5.0, Some(Kill::Mcu { at_s: 3.0 }), false);
+    let (after, reason) = ep
+        .hold
+        .clone()
+        .unwrap_or_else(|| panic!("no hold after the kill: {}", ep.summary));
+    let period = WatchdogConfig::default().audio.0;
+    assert!(
+        after <= period + 0.025,
+        "held {:.1} ms after the kill",
+        after * 1e3
+    );
+    assert!(reason.starts_with("audio stale for"), "{reason}");
+    assert!(log_has(&ep, "\"reason\":\"audio stale for"));
+    // The NUC is alive: it sees the arm brake to rest and stay there.
+    let still = ep.still_s.expect("setpoints at rest after the kill");
+    assert!(
+        still > after && still < after + 1.0,
+        "at rest {still} s after the kill"
+    );
+    assert!(ep.summary.contains("audio stale"), "{}", ep.summary);
+    assert_eq!(ep.exit_code, 0);
+    assert_eq!(ep.limit_violations, 0);
+}
+
+#[test]
+fn killing_the_nuc_holds_within_one_watchdog_period() {
+    let (ep, _dir) = episode(5.0, Some(Kill::Nuc { at_s: 3.0 }), false);
+    let (after, reason) = ep
+        .hold
+        .clone()
+        .unwrap_or_else(|| panic!("no hold after the kill: {}", ep.summary));
+    let period = WatchdogConfig::default().robot_state.0;
+    assert!(
+        after <= period + 0.025,
+        "held {:.1} ms after the kill",
+        after * 1e3
+    );
+    assert!(reason.starts_with("robot state stale for"), "{reason}");
+    assert!(ep.summary.contains("robot state stale"), "{}", ep.summary);
+    assert_eq!(ep.exit_code, 0);
+    assert_eq!(ep.limit_violations, 0);
+}
+
+/// The same with the real firmware under QEMU hearing the world live (skipped without QEMU or
+/// the firmware ELF: `cargo xtask firmware`).
+#[test]
+fn the_real_firmware_under_qemu_hears_the_world_live() {
+    let firmware = avp_hil::mcu::qemu::default_firmware();
+    let qemu = std::env::split_paths(&std::env::var_os("PATH").unwrap_or_default())
+        .any(|p| p.join("qemu-system-arm").is_file());
+    if !(qemu && firmware.is_file()) {
+        eprintln!("skipped: needs qemu-system-arm and {}", firmware.display());
+        return;
+    }
+    let (ep, _dir) = episode(5.0, Some(Kill::Mcu { at_s: 3.0 }), true);
+    assert!(ep.latency_ms.len() >= 10, "{} chunks", ep.latency_ms.len());
+    let (after, reason) = ep
+        .hold
+        .clone()
+        .unwrap_or_else(|| panic!("no hold after the kill: {}", ep.summary));
+    assert!(reason.starts_with("audio stale for"), "{reason}");
+    assert!(after <= WatchdogConfig::default().audio.0 + 0.025);
+    assert_eq!(ep.exit_code, 0);
+    assert_eq!(ep.limit_violations, 0);
+}
