@@ -72,6 +72,9 @@ pub struct RealtimeOptions {
     pub work_dir: PathBuf,
     /// Cut the episode off after this long (s; None: the task's time limit).
     pub max_s: Option<f64>,
+    /// Add a click to the microphone's sound at this episode time (s), to measure the
+    /// latency from an audio onset to the first setpoint that reflects it.
+    pub click_at_s: Option<f64>,
 }
 
 impl RealtimeOptions {
@@ -83,6 +86,7 @@ impl RealtimeOptions {
             watchdog_kill: None,
             work_dir: work_dir.into(),
             max_s: None,
+            click_at_s: None,
         }
     }
 }
@@ -143,6 +147,22 @@ pub struct RealtimeEpisode {
     pub cloud_rate_hz: f64,
     /// Setpoints applied per second of episode.
     pub setpoint_rate_hz: f64,
+    /// Streaming jitter: |interval − nominal period| between setpoints arriving at the NUC,
+    /// median and 99th percentile (ms).
+    pub jitter_ms: (f64, f64),
+    /// After a click: its latency to the host (the onset frame's arrival) and to the first
+    /// setpoint that reflects it (the next 1 ms cycle after the first chunk whose
+    /// observation was taken once the onset frame had arrived), ms.
+    pub click_latency_ms: Option<ClickLatency>,
+}
+
+/// The latency of an audio onset through the whole loop (ms from the click at the microphone).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ClickLatency {
+    /// To the host: the frame carrying the onset has arrived.
+    pub to_host_ms: f64,
+    /// To the first setpoint computed from a chunk that saw it.
+    pub to_setpoint_ms: f64,
 }
 
 /// Runs one episode of `spec` with the policy in `policy_dir` through `avp run` in real time
@@ -170,7 +190,7 @@ pub fn run_episode(
     let config = session.config_text(spec, policy_dir, limit_s, &files);
     std::fs::write(&files.config, config).map_err(|e| HilError::io(&files.config, e))?;
     let mut child = spawn_avp(&avp, &files)?;
-    let outcome = session.drive(&mut child, limit_s, opts.watchdog_kill, &files);
+    let outcome = session.drive(&mut child, limit_s, opts, &files);
     let status = stop_avp(&mut child, &mut session);
     let run = outcome?;
     let status = status?;
@@ -331,6 +351,8 @@ struct Ran {
     ended_us: u64,
     /// Our host time of the kill (µs).
     killed_us: Option<u64>,
+    /// Our host time of the click's first sample (µs).
+    click_us: Option<u64>,
     clouds: usize,
 }
 
@@ -348,6 +370,10 @@ struct Session {
     limits: Limits,
     clock: Clock,
     audio_sent: usize,
+    /// World tick at which to click, until it has been played.
+    click_tick: Option<u64>,
+    /// Our host time of the click's first sample once played.
+    click_us: Option<u64>,
 }
 
 impl Session {
@@ -384,6 +410,8 @@ impl Session {
             limits: Limits::default(),
             clock: Clock::new(),
             audio_sent: 0,
+            click_tick: None,
+            click_us: None,
         })
     }
 
@@ -440,9 +468,10 @@ impl Session {
         &mut self,
         child: &mut Child,
         limit_s: f64,
-        kill: Option<Kill>,
+        opts: &RealtimeOptions,
         files: &RunFiles,
     ) -> Result<Ran, HilError> {
+        let kill = opts.watchdog_kill;
         let startup = Instant::now();
         while self.setpoint_count() == 0 {
             self.pace();
@@ -458,6 +487,9 @@ impl Session {
         }
         let started_us = host_time::now_us();
         let t0 = self.clock.ticks;
+        self.click_tick = opts
+            .click_at_s
+            .map(|s| t0 + (s * f64::from(PHYSICS_HZ)).round() as u64);
         let mut end = EpisodeEnd::new(DoneRule::for_task(lock(&self.world).spec().task));
         let mut killed_us = None;
         let mut clouds = 0;
@@ -489,6 +521,7 @@ impl Session {
             started_us,
             ended_us: host_time::now_us(),
             killed_us,
+            click_us: self.click_us,
             clouds,
         })
     }
@@ -503,11 +536,15 @@ impl Session {
             world.step(1.0 / f64::from(PHYSICS_HZ));
             self.clock.ticks += 1;
         }
-        let audio = &world.recorded_audio()[self.audio_sent..];
-        if self.bench.is_some() {
-            self.mic.push(audio);
-        }
+        let mut audio = world.recorded_audio()[self.audio_sent..].to_vec();
         self.audio_sent += audio.len();
+        if self.click_tick.is_some_and(|at| self.clock.ticks >= at) {
+            self.click_tick = None;
+            self.click_us = Some(add_click(&mut audio));
+        }
+        if self.bench.is_some() {
+            self.mic.push(&audio);
+        }
         let mut sent = 0;
         if self.clock.cloud_due() {
             let points = world.point_cloud();
@@ -558,6 +595,12 @@ impl Session {
         let hold = killed.and_then(|k| log.first_hold_after(k, clock_offset_us(&received)));
         let still_s = killed.and_then(|k| at_rest_after(&received, k));
         let duration_s = ran.ended_us.saturating_sub(ran.started_us) as f64 * 1e-6;
+        let offset = clock_offset_us(&received);
+        let click_latency_ms = ran
+            .click_us
+            .zip(offset)
+            .and_then(|(c, o)| log.click_latency(c, o));
+        let jitter_ms = jitter_ms(&received, &ran);
         let mut world = lock(&self.world);
         world.step(SETTLE_S);
         Ok(RealtimeEpisode {
@@ -577,6 +620,8 @@ impl Session {
                 .filter(|r| r.at_us >= ran.started_us && r.at_us <= ran.ended_us)
                 .count() as f64
                 / duration_s.max(1e-9),
+            jitter_ms,
+            click_latency_ms,
         })
     }
 }
@@ -741,9 +786,54 @@ fn at_rest_after(received: &[Received], killed_us: u64) -> Option<f64> {
     Some(first_still.at_us.saturating_sub(killed_us) as f64 * 1e-6)
 }
 
+/// Click length (samples, 4 ms at 16 kHz).
+const CLICK_SAMPLES: usize = 64;
+
+/// Overwrites the end of `audio` (the samples just produced, the newest ending now) with a
+/// loud, decaying broadband click; returns our host time of its first sample (µs).
+fn add_click(audio: &mut [i16]) -> u64 {
+    let n = CLICK_SAMPLES.min(audio.len());
+    let start = audio.len() - n;
+    let mut rng = 0x2545_F491u32;
+    for (k, s) in audio[start..].iter_mut().enumerate() {
+        rng ^= rng << 13;
+        rng ^= rng >> 17;
+        rng ^= rng << 5;
+        let noise = (rng >> 16) as f32 / 32768.0 - 1.0;
+        let env = (-(k as f32) / 16.0).exp();
+        *s = (noise * env * 30_000.0) as i16;
+    }
+    let len_us = n as u64 * 1_000_000 / u64::from(avp_edge::SAMPLE_RATE_HZ);
+    host_time::now_us().saturating_sub(len_us)
+}
+
+/// Streaming jitter between the episode's applied setpoints: median and p99 of
+/// |interval − 1 ms| (ms).
+fn jitter_ms(received: &[Received], ran: &Ran) -> (f64, f64) {
+    let times: Vec<u64> = received
+        .iter()
+        .map(|r| r.at_us)
+        .filter(|&t| t >= ran.started_us && t <= ran.ended_us)
+        .collect();
+    let mut dev: Vec<f64> = times
+        .windows(2)
+        .map(|w| (w[1] as f64 - w[0] as f64 - 1000.0).abs() * 1e-3)
+        .collect();
+    if dev.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    dev.sort_by(f64::total_cmp);
+    let q = |p: f64| dev[((dev.len() - 1) as f64 * p).round() as usize];
+    (q(0.5), q(0.99))
+}
+
 /// What the bench reads back from the run log.
 struct RunLogSummary {
     latency_ms: Vec<f64>,
+    /// Accepted chunks: (observation time, arrival time), `avp run`'s host time (s).
+    chunks: Vec<(f64, f64)>,
+    /// Onset frames: (their host time from the edge clock mapping, arrival), s.
+    onsets: Vec<(f64, f64)>,
     /// Hold starts (with their reason) and ends (None), in order: `avp run`'s host time (s).
     holds: Vec<(f64, Option<String>)>,
 }
@@ -753,6 +843,8 @@ impl RunLogSummary {
         let text = std::fs::read_to_string(path).map_err(|e| HilError::io(path, e))?;
         let mut out = Self {
             latency_ms: Vec::new(),
+            chunks: Vec::new(),
+            onsets: Vec::new(),
             holds: Vec::new(),
         };
         for record in text
@@ -765,6 +857,16 @@ impl RunLogSummary {
                     if let Some(l) = record["latency_s"].as_f64() {
                         out.latency_ms.push(l * 1e3);
                     }
+                    if let (Some(obs), Some(true)) =
+                        (record["t_obs"].as_f64(), record["accepted"].as_bool())
+                    {
+                        out.chunks.push((obs, t));
+                    }
+                }
+                Some("onset") => {
+                    if let Some(frame_t) = record["frame_t"].as_f64() {
+                        out.onsets.push((frame_t, t));
+                    }
                 }
                 Some("hold") => {
                     let reason = record["reason"].as_str().unwrap_or_default();
@@ -775,6 +877,23 @@ impl RunLogSummary {
             }
         }
         Ok(out)
+    }
+
+    /// The click at our host time `click_us` through the loop: the first onset frame stamped
+    /// within 50 ms of it, then the first accepted chunk observed after that frame arrived.
+    fn click_latency(&self, click_us: u64, offset_us: i64) -> Option<ClickLatency> {
+        let click = (click_us as f64 - offset_us as f64) * 1e-6;
+        let &(_, arrived) = self
+            .onsets
+            .iter()
+            .find(|(frame_t, _)| (frame_t - click).abs() < 0.05)?;
+        let &(_, answered) = self.chunks.iter().find(|(obs, _)| *obs >= arrived)?;
+        // The next streaming cycle after the answer is the first setpoint from it.
+        let cycle = 1e-3;
+        Some(ClickLatency {
+            to_host_ms: (arrived - click) * 1e3,
+            to_setpoint_ms: (answered + cycle - click) * 1e3,
+        })
     }
 
     /// The first hold at or after our host time `killed_us`, as (seconds after it, reason);
@@ -891,6 +1010,8 @@ mod tests {
         assert_eq!(offset, Some(300));
         let log = RunLogSummary {
             latency_ms: vec![],
+            chunks: vec![],
+            onsets: vec![],
             holds: vec![
                 (4.0, Some("stop".into())),
                 (4.5, None),

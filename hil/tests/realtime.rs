@@ -62,21 +62,25 @@ fn episode(max_s: f64, kill: Option<Kill>, qemu: bool) -> (RealtimeEpisode, temp
         watchdog_kill: kill,
         max_s: Some(max_s),
         qemu,
+        // A click mid-episode: the onset-to-setpoint latency of every run is measured.
+        click_at_s: Some(max_s * 0.4),
         ..RealtimeOptions::new(dir.path().join("run"))
     };
     let t = Instant::now();
     let ep = realtime::run_episode(spec, &policy, &opts).unwrap();
     let latency = ep.latency_ms.iter().sum::<f64>() / ep.latency_ms.len().max(1) as f64;
     println!(
-        "{:.1} s episode in {:.1} s wall: {} setpoints ({:.0} Hz), {} violations, clouds {:.1} Hz, \
-         {} chunks (mean latency {latency:.1} ms), exit {}, hold {:?}, at rest after {:?} s; avp: {}",
+        "{:.1} s episode in {:.1} s wall: {} setpoints ({:.0} Hz, jitter p50/p99 {:?} ms), {} violations, clouds {:.1} Hz, \
+         {} chunks (mean latency {latency:.1} ms), click {:?}, exit {}, hold {:?}, at rest after {:?} s; avp: {}",
         ep.duration_s,
         t.elapsed().as_secs_f64(),
         ep.setpoints,
         ep.setpoint_rate_hz,
+        ep.jitter_ms,
         ep.limit_violations,
         ep.cloud_rate_hz,
         ep.latency_ms.len(),
+        ep.click_latency_ms,
         ep.exit_code,
         ep.hold,
         ep.still_s,
@@ -104,6 +108,18 @@ fn a_pouring_episode_runs_through_avp_run_within_the_limits() {
     assert_eq!(ep.limit_violations, 0);
     assert!(ep.outcome.metric().is_finite());
     assert!(ep.hold.is_none() && ep.still_s.is_none());
+    // The click reaches the host within a few hops and the robot within a control period
+    // plus an inference.
+    let click = ep.click_latency_ms.expect("the click was heard");
+    assert!(
+        click.to_host_ms > 0.0 && click.to_host_ms < 100.0,
+        "{click:?}"
+    );
+    assert!(
+        click.to_setpoint_ms > click.to_host_ms && click.to_setpoint_ms < 300.0,
+        "{click:?}"
+    );
+    assert!(ep.jitter_ms.0 < 1.0, "{:?}", ep.jitter_ms);
 }
 
 #[test]

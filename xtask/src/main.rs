@@ -79,6 +79,12 @@ fn cargo(dir: &Path, args: &[&str]) -> Result {
     run_in(dir, env!("CARGO"), args)
 }
 
+/// The committed demo policy (see its README for how it was made).
+const DEMO_POLICY: &str = "assets/policy/pour_small";
+/// Held-out episode seed of the demo (the policy was trained on seed 0's episodes).
+const DEMO_SEED: &str = "100";
+
+/// One pouring episode on the emulated robot through `avp run`, then its picture.
 fn demo(root: &Path) -> Result {
     cargo(
         root,
@@ -87,33 +93,54 @@ fn demo(root: &Path) -> Result {
             "--release",
             "--package",
             "avp-host",
-            "--bin",
-            "avp",
+            "--package",
+            "avp-hil",
+            "--bins",
         ],
     )?;
-    let avp = root.join("target/release/avp");
-    let avp = avp.to_str().ok_or("non-UTF-8 path")?;
-    let wav = "assets/demo_impacts.wav";
-    eprintln!("\n== avp features {wav} (first rows) ==");
-    let out = Command::new(avp)
-        .args(["features", wav])
-        .current_dir(root)
-        .output()
-        .map_err(|e| format!("cannot start avp: {e}"))?;
-    if !out.status.success() {
-        return Err(format!(
-            "avp features failed: {}",
-            String::from_utf8_lossy(&out.stderr)
-        ));
-    }
-    let csv = String::from_utf8_lossy(&out.stdout);
-    for line in csv.lines().take(6) {
-        let cols: Vec<&str> = line.split(',').take(8).collect();
-        println!("{},…", cols.join(","));
-    }
-    println!("… {} rows", csv.lines().count().saturating_sub(1));
-    eprintln!("\n== avp onsets {wav} ==");
-    run_in(root, avp, &["onsets", wav])
+    let bin = |name: &str| root.join("target/release").join(name);
+    let (avp, hil) = (bin("avp"), bin("avp-hil"));
+    let out = root.join("target/demo");
+    // A fresh folder: the run's files are the demo's output.
+    let _ = std::fs::remove_dir_all(&out);
+    eprintln!(
+        "\n== one pouring episode (container i, seed {DEMO_SEED}): emulated MCU on a pty, \
+         emulated NUC over UDP, simulated pouring, `avp run` with {DEMO_POLICY} =="
+    );
+    let text = |p: &Path| p.to_str().map(str::to_owned).ok_or("non-UTF-8 path");
+    let (out_s, hil_s, avp_s) = (text(&out)?, text(&hil)?, text(&avp)?);
+    let json = format!("{out_s}/eval.jsonl");
+    run_in(
+        root,
+        &hil_s,
+        &[
+            "eval",
+            "--task",
+            "pour",
+            "--container",
+            "i",
+            "--policy",
+            DEMO_POLICY,
+            "--episodes",
+            "1",
+            "--seed",
+            DEMO_SEED,
+            "--realtime",
+            "--out",
+            &out_s,
+            "--json",
+            &json,
+        ],
+    )?;
+    let name = Path::new(DEMO_POLICY)
+        .file_name()
+        .and_then(|n| n.to_str())
+        .ok_or("bad demo policy path")?;
+    let log = format!("{out_s}/{name}-i-0/run.jsonl");
+    eprintln!("\n== the episode, drawn from its run log ==");
+    run_in(root, &avp_s, &["run", "--plot", &log, "--out", &out_s])?;
+    eprintln!("per-episode JSON: {json}; run log: {log}");
+    Ok(())
 }
 
 /// Board crates are their own workspaces with their own `.cargo/config.toml` (target,

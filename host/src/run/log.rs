@@ -6,6 +6,7 @@
 //! | `start` | once | `config`, `audio`, `point_cloud`, `nuc`, `policy`, `stream_rate_hz` |
 //! | `chunk` | each inference | `id`, `t_obs`, `latency_s`, `late`, `accepted`, `dropped_stale`, `error`, `actions` (`[t, x, y, z, closure]` per executed action) |
 //! | `setpoint` | every `log.setpoint_every`-th setpoint | `p` (m), `q` (x, y, z, w), `g`, `v` (m/s), `mode`, `measured` (m, or null), `hold` (reason or null) |
+//! | `onset` | a frame with an onset flag arrives (`t`: its arrival) | `frame_t` (its host time from the edge clock mapping), `seq`, `strength` |
 //! | `hold` / `resume` | hold starts / clears | `reason` |
 //! | `skipped` | ticks passed during an inference | `ticks` |
 //! | `not_ready` | an observation could not be built | `missing` |
@@ -101,6 +102,19 @@ impl RunLog {
                 "dropped_stale": dropped,
                 "error": error,
                 "actions": actions,
+            }),
+        );
+    }
+
+    /// Writes the arrival of an onset frame (end-to-end latency is measured from these).
+    pub fn onset(&mut self, arrived: Seconds, f: &crate::edge_link::TimedFrame) {
+        self.write(
+            "onset",
+            arrived,
+            json!({
+                "frame_t": round(f.t_host_us as f64 * 1e-6, 6),
+                "seq": f.frame.seq,
+                "strength": round(f64::from(f.frame.onset_strength), 3),
             }),
         );
     }

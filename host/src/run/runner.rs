@@ -435,6 +435,11 @@ impl Loop {
     }
 
     fn observe(&mut self, sample: Sample) {
+        if let (Sample::Audio(f), Some(log)) = (&sample, self.log.as_mut()) {
+            if f.frame.onset_us.is_some() {
+                log.onset(Seconds::now(), f);
+            }
+        }
         if let Some(r) = self.recorder.as_mut() {
             r.observe(sample.clone());
         }
