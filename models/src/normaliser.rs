@@ -66,9 +66,19 @@ impl LimitsNormaliser {
         x.to_kind(Kind::Float) * s + o
     }
 
+    /// Back to robot units. A constant dimension comes back as its constant whatever the
+    /// network says (its normalised value is 0 in every training sample, but a sampled
+    /// chunk can put anything in [−1, 1] there).
     pub fn unnormalise(&self, x: &Tensor) -> Tensor {
         let (s, o) = self.tensors(x.device());
-        (x.to_kind(Kind::Float) - o) / s
+        let varies: Vec<f32> = self
+            .min
+            .iter()
+            .zip(&self.max)
+            .map(|(&lo, &hi)| f32::from(u8::from(hi - lo >= RANGE_EPS)))
+            .collect();
+        let varies = Tensor::from_slice(&varies).to_device(x.device());
+        (x.to_kind(Kind::Float) * varies - o) / s
     }
 
     /// Slice versions for the host side.
@@ -79,5 +89,28 @@ impl LimitsNormaliser {
                 *v = *v * s + o;
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_constant_dimension_comes_back_exactly_whatever_the_network_says() {
+        // Dimension 0 varies over [0, 2]; dimension 1 is always 1.0 (a held gripper).
+        let n = LimitsNormaliser::fit(&[0.0, 1.0, 2.0, 1.0], 2);
+        let sampled = Tensor::from_slice(&[-1.0f32, 0.7, 1.0, -0.3]).reshape([2, 2]);
+        let back = Vec::<f32>::try_from(n.unnormalise(&sampled).flatten(0, -1)).unwrap();
+        assert_eq!(back, vec![0.0, 1.0, 2.0, 1.0]);
+        let round = Vec::<f32>::try_from(
+            n.unnormalise(&n.normalise(&Tensor::from_slice(&[0.5f32, 1.0]).reshape([1, 2])))
+                .flatten(0, -1),
+        )
+        .unwrap();
+        assert!(
+            (round[0] - 0.5).abs() < 1e-6 && round[1] == 1.0,
+            "{round:?}"
+        );
     }
 }
