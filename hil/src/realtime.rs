@@ -183,10 +183,14 @@ pub fn run_episode(
         }
         None => find_avp()?,
     };
+    // The generated configuration resolves paths against its own folder: make ours absolute.
+    let absolute = |p: &Path| std::path::absolute(p).map_err(|e| HilError::io(p, e));
+    let policy_dir = &absolute(policy_dir)?;
     let manifest = policy_manifest(policy_dir)?;
-    std::fs::create_dir_all(&opts.work_dir).map_err(|e| HilError::io(&opts.work_dir, e))?;
+    let work_dir = absolute(&opts.work_dir)?;
+    std::fs::create_dir_all(&work_dir).map_err(|e| HilError::io(&work_dir, e))?;
     let mut session = Session::start(spec, manifest.config.n_points, opts.qemu)?;
-    let files = RunFiles::new(&opts.work_dir);
+    let files = RunFiles::new(&work_dir);
     let config = session.config_text(spec, policy_dir, limit_s, &files);
     std::fs::write(&files.config, config).map_err(|e| HilError::io(&files.config, e))?;
     let mut child = spawn_avp(&avp, &files)?;
