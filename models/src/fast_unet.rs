@@ -59,9 +59,12 @@ impl Precision {
     }
 
     /// The fastest precision known to stay within tolerance on `device`: bf16 on a CPU with
-    /// native bf16 matrix instructions, f32 elsewhere.
+    /// native bf16 matrix instructions, or with AVX2 + F16C, where the native engine runs it
+    /// as f16 weights ([`crate::native`]); f32 elsewhere. (On such a CPU the libtorch engine
+    /// would emulate bf16: force [`Precision::F32`] with it.)
     pub fn fastest_for(device: Device) -> Self {
-        if device == Device::Cpu && cpu_has_bf16_matmul() {
+        let cpu_fast = cpu_has_bf16_matmul() || crate::native::NativeUnet::has_f16_weights();
+        if device == Device::Cpu && cpu_fast {
             Self::Bf16
         } else {
             Self::F32

@@ -349,8 +349,8 @@ fn dataset_err(path: &Path) -> impl Fn(DatasetError) -> SourceError + '_ {
     }
 }
 
-/// The wire frames of a recorded episode, in order, as frame records (times filled in later).
-fn replay_frames(r: &ReplaySource) -> Result<Vec<FrameRecord>, SourceError> {
+/// The store of a replay source and the rows of its episode.
+fn open_episode(r: &ReplaySource) -> Result<(ReplayBuffer, std::ops::Range<usize>), SourceError> {
     let store = open_store(&r.store)?;
     let rows = store
         .episode_range(r.episode)
@@ -362,6 +362,12 @@ fn replay_frames(r: &ReplaySource) -> Result<Vec<FrameRecord>, SourceError> {
                 store.n_episodes()
             )),
         })?;
+    Ok((store, rows))
+}
+
+/// The wire frames of a recorded episode, in order, as frame records (times filled in later).
+fn replay_frames(r: &ReplaySource) -> Result<Vec<FrameRecord>, SourceError> {
+    let (store, rows) = open_episode(r)?;
     let err = dataset_err(&r.store);
     let mel = store.read_audio_mel(rows.clone()).map_err(&err)?;
     let onset = store.read_onset(rows.clone()).map_err(&err)?;
@@ -499,17 +505,7 @@ pub(crate) fn deliver_cloud(
 
 /// The clouds of a recorded episode, flat, and their point count.
 fn replay_clouds(r: &ReplaySource) -> Result<(Vec<f32>, usize), SourceError> {
-    let store = open_store(&r.store)?;
-    let rows = store
-        .episode_range(r.episode)
-        .ok_or_else(|| SourceError::Dataset {
-            path: r.store.display().to_string(),
-            error: DatasetError::Inconsistent(format!(
-                "no episode {} (the store has {})",
-                r.episode,
-                store.n_episodes()
-            )),
-        })?;
+    let (store, rows) = open_episode(r)?;
     let clouds = store
         .read_point_cloud(rows)
         .map_err(dataset_err(&r.store))?;

@@ -15,11 +15,7 @@ use avp_hil::mcu::{Bench, BenchOptions, Pace};
 use avp_hil::nuc::{EmulatedNuc, FirstOrderRobot, NucConfig};
 use avp_host::host_time;
 use avp_host::run::cloud_stream::{spawn_server, StreamCloud};
-use avp_models::checkpoint::{self, Manifest};
-use avp_models::config::{FusionKind, PolicyConfig};
 use avp_models::dataset::{Episode, EpisodeMeta, ReplayBufferWriter, Step};
-use avp_models::normaliser::LimitsNormaliser;
-use avp_models::policy_net::PolicyNet;
 use nalgebra::{UnitQuaternion, Vector3};
 
 /// Where the robot starts: inside the default workspace, gripper open, identity orientation.
@@ -30,27 +26,12 @@ pub fn init() {
     avp_models::set_num_threads(1);
 }
 
-/// A tiny hierarchical policy (the models tests' configuration) with random weights whose
-/// normalisers keep every action plausible: positions within a 10 cm box around [`START`],
-/// the identity rotation (±1e-3), closure 0 … 1. Saved under `dir/policy`.
+/// A tiny hierarchical policy with random weights whose actions stay within 5 cm of
+/// [`START`] at the identity orientation (the bench's [`avp_hil::realtime::random_policy`]).
+/// Saved under `dir/policy`.
 pub fn tiny_policy(dir: &Path) -> PathBuf {
-    tch::manual_seed(3);
-    let cfg = PolicyConfig::tiny();
-    let vs = tch::nn::VarStore::new(tch::Device::Cpu);
-    let net = PolicyNet::new(&vs.root(), &cfg, FusionKind::Hierarchical);
-    let _ = net;
-    let centre = [
-        START[0], START[1], START[2], 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.5,
-    ];
-    let half = [0.05, 0.05, 0.05, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 0.5];
-    let norm = LimitsNormaliser {
-        min: centre.iter().zip(half).map(|(c, h)| c - h).collect(),
-        max: centre.iter().zip(half).map(|(c, h)| c + h).collect(),
-    };
-    let manifest = Manifest::new(&cfg, FusionKind::Hierarchical, norm.clone(), norm);
-    let out = dir.join("policy");
-    checkpoint::save(&out, &manifest, &vs, &[]).expect("checkpoint saved");
-    out
+    let around = avp_hil::pose::Pose::new(Vector3::from(START), UnitQuaternion::identity(), 0.5);
+    avp_hil::realtime::random_policy(dir, &around, 3).expect("checkpoint saved")
 }
 
 /// The emulated MCU on a pty, playing a click every 50 ms over noise, looping, in real time.

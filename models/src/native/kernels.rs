@@ -24,6 +24,7 @@ pub(crate) struct Isa {
     pub avx512: bool,
     pub avx512_bf16: bool,
     pub avx2_fma: bool,
+    pub f16c: bool,
 }
 
 impl Isa {
@@ -36,6 +37,7 @@ impl Isa {
                 avx512_bf16: avx512 && std::arch::is_x86_feature_detected!("avx512bf16"),
                 avx2_fma: std::arch::is_x86_feature_detected!("avx2")
                     && std::arch::is_x86_feature_detected!("fma"),
+                f16c: std::arch::is_x86_feature_detected!("f16c"),
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
@@ -49,6 +51,12 @@ impl Isa {
         self.avx512 || self.avx2_fma
     }
 
+    /// Whether reduced precision means f16 weights (AVX2 + F16C, converted on load, f32
+    /// arithmetic): CPUs without AVX512-BF16, where the weights' bytes bound the U-Net.
+    pub(crate) fn f16_weights(self) -> bool {
+        !self.avx512_bf16 && self.avx2_fma && self.f16c
+    }
+
     /// The portable loops only (tests compare them with the vector kernels).
     #[allow(dead_code)]
     pub(crate) fn portable() -> Self {
@@ -56,6 +64,7 @@ impl Isa {
             avx512: false,
             avx512_bf16: false,
             avx2_fma: false,
+            f16c: false,
         }
     }
 }
@@ -105,6 +114,8 @@ pub(crate) struct ConvWeights {
     pub w32: super::aligned::AlignedVec<f32>,
     /// [panel][tap][c_in/2 rounded up][16][2], when the layer has a bf16 form.
     pub w16: Option<super::aligned::AlignedVec<u16>>,
+    /// `w32` as f16 (same layout), when the layer has an f16 form ([`Self::add_f16`]).
+    pub wh: Option<super::aligned::AlignedVec<u16>>,
     /// panels·16 (zero beyond C_out).
     pub bias: super::aligned::AlignedVec<f32>,
 }
@@ -164,12 +175,23 @@ impl ConvWeights {
             out_step,
             w32,
             w16,
+            wh: None,
             bias: b,
         }
     }
 
     fn taps(&self) -> usize {
         self.cols.len()
+    }
+
+    /// Adds the f16 form of the weights (for CPUs with F16C but no AVX512-BF16).
+    pub(crate) fn add_f16(&mut self) {
+        let w = self.w32.as_slice();
+        let mut h = super::aligned::AlignedVec::zeroed(w.len());
+        for (d, &v) in h.as_mut_slice().iter_mut().zip(w) {
+            *d = half::f16::from_f32(v).to_bits();
+        }
+        self.wh = Some(h);
     }
 
     /// Compute output panels `panels` (all rows), bias included, in bf16 when `bf16` and the
@@ -186,6 +208,10 @@ impl ConvWeights {
         bf16: bool,
         isa: Isa,
     ) {
+        #[cfg(target_arch = "x86_64")]
+        if bf16 && self.wh.is_some() && isa.avx2_fma && isa.f16c {
+            return unsafe { avx2::run::<true>(self, io, panels) };
+        }
         let bf16 = bf16 && self.w16.is_some() && !io.src_bf.is_null();
         #[cfg(target_arch = "x86_64")]
         {
@@ -196,7 +222,7 @@ impl ConvWeights {
                 return unsafe { avx512::run_f32(self, io, panels) };
             }
             if !bf16 && isa.avx2_fma {
-                return unsafe { avx2::run_f32(self, io, panels) };
+                return unsafe { avx2::run::<false>(self, io, panels) };
             }
         }
         let _ = isa;
@@ -431,11 +457,25 @@ mod avx2 {
     use super::{ConvIo, ConvWeights, LANES};
     use std::arch::x86_64::*;
 
+    /// Eight weights at `off`: f32, or f16 converted on load (`vcvtph2ps`).
+    #[inline(always)]
+    unsafe fn load8<const HALF: bool>(w: &ConvWeights, off: usize) -> __m256 {
+        unsafe {
+            match (HALF, w.wh.as_ref()) {
+                (true, Some(h)) => {
+                    _mm256_cvtph_ps(_mm_load_si128(h.as_ptr().add(off) as *const __m128i))
+                }
+                _ => _mm256_load_ps(w.w32.as_ptr().add(off)),
+            }
+        }
+    }
+
     /// R rows × P panels of f32 output, a panel being two 8-lane halves: per input channel,
-    /// R broadcasts and 2P weight loads feed 2·R·P fused multiply-adds. S is the input step.
-    /// At most 12 accumulators, so they, a broadcast and the weights fit the 16 ymm registers.
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn micro<const R: usize, const P: usize, const S: usize>(
+    /// R broadcasts and 2P weight loads (f16 when HALF) feed 2·R·P fused multiply-adds. S is
+    /// the input step. At most 12 accumulators, so they, a broadcast and the weights fit the 16
+    /// ymm registers.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    unsafe fn micro<const R: usize, const P: usize, const S: usize, const HALF: bool>(
         w: &ConvWeights,
         io: &ConvIo,
         r0: usize,
@@ -447,15 +487,15 @@ mod avx2 {
         for (t, &col) in w.cols.iter().enumerate() {
             unsafe {
                 let mut x = io.src.add(col + r0 * S);
-                let mut wp = [std::ptr::null::<f32>(); P];
+                let mut wp = [0usize; P];
                 for (p, q) in wp.iter_mut().enumerate() {
-                    *q = w.w32.as_ptr().add((p0 + p) * panel_len + t * cin * LANES);
+                    *q = (p0 + p) * panel_len + t * cin * LANES;
                 }
                 for _ in 0..cin {
                     let mut wv = [[_mm256_setzero_ps(); 2]; P];
                     for p in 0..P {
-                        wv[p] = [_mm256_load_ps(wp[p]), _mm256_load_ps(wp[p].add(8))];
-                        wp[p] = wp[p].add(LANES);
+                        wv[p] = [load8::<HALF>(w, wp[p]), load8::<HALF>(w, wp[p] + 8)];
+                        wp[p] += LANES;
                     }
                     for (r, row) in acc.iter_mut().enumerate() {
                         let xb = _mm256_broadcast_ss(&*x.add(r * S));
@@ -487,8 +527,12 @@ mod avx2 {
     const SHAPES: [(usize, usize); 4] = [(6, 1), (4, 1), (2, 2), (1, 2)];
 
     /// # Safety
-    /// As [`ConvWeights::run`], on a CPU with AVX2 and FMA.
-    pub(super) unsafe fn run_f32(w: &ConvWeights, io: &ConvIo, panels: std::ops::Range<usize>) {
+    /// As [`ConvWeights::run`], on a CPU with AVX2, FMA and F16C (HALF: with `w.wh` set).
+    pub(super) unsafe fn run<const HALF: bool>(
+        w: &ConvWeights,
+        io: &ConvIo,
+        panels: std::ops::Range<usize>,
+    ) {
         debug_assert!(w.in_step <= 2);
         let stride2 = w.in_step == 2;
         let mut r0 = 0;
@@ -503,18 +547,18 @@ mod avx2 {
                 let p = if panels.end - p0 >= pw { pw } else { 1 };
                 unsafe {
                     match (r, p, stride2) {
-                        (6, 1, false) => micro::<6, 1, 1>(w, io, r0, p0),
-                        (4, 1, false) => micro::<4, 1, 1>(w, io, r0, p0),
-                        (2, 2, false) => micro::<2, 2, 1>(w, io, r0, p0),
-                        (2, 1, false) => micro::<2, 1, 1>(w, io, r0, p0),
-                        (1, 2, false) => micro::<1, 2, 1>(w, io, r0, p0),
-                        (1, 1, false) => micro::<1, 1, 1>(w, io, r0, p0),
-                        (6, 1, true) => micro::<6, 1, 2>(w, io, r0, p0),
-                        (4, 1, true) => micro::<4, 1, 2>(w, io, r0, p0),
-                        (2, 2, true) => micro::<2, 2, 2>(w, io, r0, p0),
-                        (2, 1, true) => micro::<2, 1, 2>(w, io, r0, p0),
-                        (1, 2, true) => micro::<1, 2, 2>(w, io, r0, p0),
-                        (1, 1, true) => micro::<1, 1, 2>(w, io, r0, p0),
+                        (6, 1, false) => micro::<6, 1, 1, HALF>(w, io, r0, p0),
+                        (4, 1, false) => micro::<4, 1, 1, HALF>(w, io, r0, p0),
+                        (2, 2, false) => micro::<2, 2, 1, HALF>(w, io, r0, p0),
+                        (2, 1, false) => micro::<2, 1, 1, HALF>(w, io, r0, p0),
+                        (1, 2, false) => micro::<1, 2, 1, HALF>(w, io, r0, p0),
+                        (1, 1, false) => micro::<1, 1, 1, HALF>(w, io, r0, p0),
+                        (6, 1, true) => micro::<6, 1, 2, HALF>(w, io, r0, p0),
+                        (4, 1, true) => micro::<4, 1, 2, HALF>(w, io, r0, p0),
+                        (2, 2, true) => micro::<2, 2, 2, HALF>(w, io, r0, p0),
+                        (2, 1, true) => micro::<2, 1, 2, HALF>(w, io, r0, p0),
+                        (1, 2, true) => micro::<1, 2, 2, HALF>(w, io, r0, p0),
+                        (1, 1, true) => micro::<1, 1, 2, HALF>(w, io, r0, p0),
                         _ => unreachable!("block shapes come from SHAPES"),
                     }
                 }
@@ -622,6 +666,23 @@ mod tests {
                 assert!(
                     worst <= tol,
                     "{cout}x{cin} rows {rows} step {in_step} bf16 {bf16}: {worst}"
+                );
+            }
+            if detected.f16_weights() {
+                // f16 weights (rounded to 11 significant bits) against the f32 loops.
+                let mut w = w;
+                w.add_f16();
+                let fast = run(&w, cin, lp, true, detected);
+                let slow = run(&w, cin, lp, false, Isa::portable());
+                let worst = fast
+                    .iter()
+                    .zip(&slow)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0f32, f32::max);
+                assert!(worst > 0.0, "the f16 weights were used");
+                assert!(
+                    worst <= 1e-3 * (cin * taps) as f32,
+                    "{cout}x{cin} f16: {worst}"
                 );
             }
         }

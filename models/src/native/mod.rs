@@ -18,7 +18,10 @@
 //! - with T threads, each computes the whole GroupNorm groups of its share of every layer's
 //!   output channels, and the threads meet at a spin barrier between layers ([`team`]).
 //!
-//! [`Precision::Bf16`] runs the convolutions that [`Bf16Rule`] picks with bf16 weights and
+//! On CPUs without AVX512-BF16 but with AVX2 + F16C, [`Precision::Bf16`] means f16 weights
+//! instead (every convolution; converted on load, f32 arithmetic), which halves the bytes that
+//! bound those CPUs. Otherwise, [`Precision::Bf16`] runs the convolutions that [`Bf16Rule`]
+//! picks with bf16 weights and
 //! activations (`vdpbf16ps`, f32 accumulation) and the last [`TAIL_STEPS_F32`] DDIM step(s)
 //! entirely in f32, as the libtorch fast path does.
 //!
@@ -367,6 +370,9 @@ struct Builder {
     layout: Layout,
     /// The bf16 rule, when the plan is bf16 and the CPU has AVX512-BF16.
     bf16: Option<Bf16Rule>,
+    /// The plan is bf16 but the CPU runs reduced precision as f16 weights (every U-Net
+    /// convolution: without AVX-512 they are all bound by their weights' bytes).
+    f16: bool,
     pad: usize,
     dsed: i64,
     step_feats: Tensor,
@@ -383,8 +389,13 @@ impl Builder {
             .is_some_and(|r| weights >= r.min_weights && rows <= r.max_rows)
     }
 
-    fn track(&mut self, conv: &ConvWeights) {
+    /// Records a packed layer's output width, and gives it its f16 form when the plan runs
+    /// reduced precision as f16 weights.
+    fn track(&mut self, conv: &mut ConvWeights) {
         self.raw_stride = self.raw_stride.max(conv.panels * LANES);
+        if self.f16 {
+            conv.add_f16();
+        }
     }
 
     /// A stride-1 convolution with "same" padding over `rows` time steps.
@@ -393,7 +404,7 @@ impl Builder {
         let (cout, cin, k) = (size[0] as usize, size[1] as usize, size[2] as usize);
         let w = values(&conv.ws)?;
         let cols = (0..k).map(|t| self.pad + t - k / 2).collect();
-        let packed = ConvWeights::pack(
+        let mut packed = ConvWeights::pack(
             cout,
             cin,
             cols,
@@ -404,7 +415,7 @@ impl Builder {
             self.use_bf16(w.len(), rows),
             |co, ci, t| w[(co * cin + ci) * k + t],
         );
-        self.track(&packed);
+        self.track(&mut packed);
         Ok(packed)
     }
 
@@ -479,7 +490,7 @@ impl Builder {
         let (cout, cin) = (size[0] as usize, size[1] as usize);
         let w = values(&conv.ws)?;
         let cols = (0..3).map(|t| self.pad + t - 1).collect();
-        let packed = ConvWeights::pack(
+        let mut packed = ConvWeights::pack(
             cout,
             cin,
             cols,
@@ -490,7 +501,7 @@ impl Builder {
             self.use_bf16(w.len(), rows / 2),
             |co, ci, t| w[(co * cin + ci) * 3 + t],
         );
-        self.track(&packed);
+        self.track(&mut packed);
         self.layout.reads_bf16(src, &packed);
         let dst = self.layout.buffer(cout, rows / 2);
         self.stages.push(Stage::Resample {
@@ -519,7 +530,7 @@ impl Builder {
         let pad = self.pad;
         let mut convs = Vec::new();
         for (phase, taps, cols) in [(0, [1, 3], [pad, pad - 1]), (1, [0, 2], [pad + 1, pad])] {
-            let packed = ConvWeights::pack(
+            let mut packed = ConvWeights::pack(
                 cout,
                 cin,
                 cols.to_vec(),
@@ -530,7 +541,7 @@ impl Builder {
                 bf16,
                 |co, ci, t| w[(ci * cout + co) * 4 + taps[t]],
             );
-            self.track(&packed);
+            self.track(&mut packed);
             self.layout.reads_bf16(src, &packed);
             convs.push(packed);
         }
@@ -675,6 +686,11 @@ impl NativeUnet {
         Isa::detect().vector()
     }
 
+    /// Whether this CPU runs [`Precision::Bf16`] as f16 weights (AVX2 + F16C, no AVX512-BF16).
+    pub fn has_f16_weights() -> bool {
+        Isa::detect().f16_weights()
+    }
+
     /// Pack `unet`'s current weights for `ddim`'s schedule (`precision` F32 or Bf16, with the
     /// default [`Bf16Rule`]).
     pub fn new(
@@ -723,6 +739,7 @@ impl NativeUnet {
                 ..Default::default()
             },
             bf16: (precision == Precision::Bf16 && isa.avx512_bf16).then_some(rule),
+            f16: precision == Precision::Bf16 && isa.f16_weights(),
             pad,
             dsed: unet.step_embed as i64,
             step_feats,
