@@ -185,14 +185,12 @@ fn faults_never_let_a_corrupt_frame_through_and_loss_is_counted_exactly() {
         .filter(|s| !lost.contains(s))
         .copied()
         .collect();
-    assert_eq!(
-        received, expected,
-        "every frame that was not damaged arrives (resync at the first good frame)"
-    );
+    let edge_dropped = edge_dropped(&state);
+    assert_arrivals(&received, &expected, edge_dropped, "ber+garbage+unplug");
     assert_eq!(
         state.counters.seq.lost,
-        lost.len() as u64,
-        "the host's loss counter equals what was injected"
+        lost.len() as u64 + edge_dropped,
+        "the host's loss counter equals what was injected plus what the edge reported dropping"
     );
     assert_eq!(state.stats.reconnects, 5);
     for (replug, reconnect) in report
@@ -212,6 +210,33 @@ fn faults_never_let_a_corrupt_frame_through_and_loss_is_counted_exactly() {
 /// Runs `seconds` of the demo through `spec` on the in-process MCU and checks the link's
 /// books against the bench's: nothing corrupt accepted, every undamaged frame delivered,
 /// loss counted exactly. Returns the final link state's clock estimate.
+/// Frames the edge says it dropped itself (its transmit queue overflows while the host is
+/// away for long: an unplug, a stall), from its last heartbeat.
+fn edge_dropped(state: &avp_host::edge_link::LinkState) -> u64 {
+    u64::from(state.heartbeat.as_ref().map_or(0, |h| h.frames_dropped))
+}
+
+/// Every undamaged frame arrives except those the edge reported dropping: nothing else is lost
+/// and nothing arrives that should not.
+fn assert_arrivals(
+    received: &std::collections::BTreeSet<u32>,
+    expected: &std::collections::BTreeSet<u32>,
+    edge_dropped: u64,
+    what: &str,
+) {
+    let extra: Vec<&u32> = received.difference(expected).collect();
+    assert!(
+        extra.is_empty(),
+        "{what}: frames that were damaged arrived: {extra:?}"
+    );
+    let missing: Vec<&u32> = expected.difference(received).collect();
+    assert_eq!(
+        missing.len() as u64,
+        edge_dropped,
+        "{what}: undamaged frames missing beyond what the edge dropped: {missing:?}"
+    );
+}
+
 fn run_faults(spec: &str, seconds: usize) -> Option<avp_host::edge_link::ClockEstimate> {
     let pcm: Vec<i16> = demo_pcm()
         .into_iter()
@@ -247,8 +272,8 @@ fn run_faults(spec: &str, seconds: usize) -> Option<avp_host::edge_link::ClockEs
         .filter(|s| !lost.contains(s))
         .copied()
         .collect();
-    assert_eq!(received, expected, "{spec}: undamaged frames all arrive");
-    let edge_dropped = u64::from(state.heartbeat.as_ref().map_or(0, |h| h.frames_dropped));
+    let edge_dropped = edge_dropped(&state);
+    assert_arrivals(&received, &expected, edge_dropped, spec);
     assert_eq!(
         state.counters.seq.lost,
         lost.len() as u64 + edge_dropped,
