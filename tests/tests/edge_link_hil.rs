@@ -62,16 +62,34 @@ fn options(
 /// Collects every frame the link delivers until `done` says stop.
 fn collect(link: &EdgeLink, mut done: impl FnMut(&LinkState) -> bool) -> Vec<FrameRecord> {
     let mut frames: BTreeMap<u32, FrameRecord> = BTreeMap::new();
+    let mut quiet_since: Option<Instant> = None;
     loop {
-        std::thread::sleep(Duration::from_millis(50));
+        std::thread::sleep(Duration::from_millis(20));
         let state = link.state();
+        let before = frames.len();
         for f in state.ring.window_until(u64::MAX, usize::MAX) {
             frames.entry(f.frame.seq).or_insert_with(|| f.frame.clone());
         }
+        // Once done, keep reading until nothing new has arrived for a while: the last frames
+        // may still be in flight on a busy machine.
         if done(&state) {
-            return frames.into_values().collect();
+            let quiet = *quiet_since.get_or_insert_with(Instant::now);
+            if frames.len() != before {
+                quiet_since = Some(Instant::now());
+            } else if quiet.elapsed() > Duration::from_millis(300) {
+                return frames.into_values().collect();
+            }
         }
     }
+}
+
+/// Link options whose ring keeps every frame of a test stream, so a reader that polls less
+/// often than bursts arrive (after an unplug the edge flushes its queue) misses none.
+fn lossless(port: &str) -> LinkOptions {
+    let mut opts = LinkOptions::new(port);
+    opts.ring_frames = 100_000;
+    opts.max_backoff = Duration::from_millis(100);
+    opts
 }
 
 #[test]
@@ -79,7 +97,7 @@ fn in_process_mcu_on_a_pty_matches_avp_features_with_no_loss() {
     let pcm = demo_pcm();
     let truth = ground_truth(&pcm);
     let bench = Bench::start(options(pcm, false, FaultSpec::default(), None, false)).unwrap();
-    let link = EdgeLink::open(LinkOptions::new(bench.path().to_str().unwrap())).unwrap();
+    let link = EdgeLink::open(lossless(bench.path().to_str().unwrap())).unwrap();
     let last = *truth.keys().last().unwrap();
     let deadline = Instant::now() + Duration::from_secs(30);
     let got = collect(&link, |s| {
@@ -105,7 +123,7 @@ fn qemu_firmware_on_a_pty_matches_avp_features_with_no_loss_at_real_time() {
     let bench = Bench::start(options(pcm, true, FaultSpec::default(), None, false)).expect(
         "QEMU and the firmware are installed by `cargo xtask setup` and `cargo xtask firmware`",
     );
-    let link = EdgeLink::open(LinkOptions::new(bench.path().to_str().unwrap())).unwrap();
+    let link = EdgeLink::open(lossless(bench.path().to_str().unwrap())).unwrap();
     let last = *truth.keys().last().unwrap();
     let deadline = Instant::now() + Duration::from_secs(30);
     let got = collect(&link, |s| {
@@ -161,9 +179,7 @@ fn faults_never_let_a_corrupt_frame_through_and_loss_is_counted_exactly() {
     let dir = tempfile::tempdir().unwrap();
     let link_path = dir.path().join("edge");
     let bench = Bench::start(options(pcm, false, spec, Some(link_path.clone()), false)).unwrap();
-    let mut opts = LinkOptions::new(link_path.to_str().unwrap());
-    opts.max_backoff = Duration::from_millis(100);
-    let link = EdgeLink::open(opts).unwrap();
+    let link = EdgeLink::open(lossless(link_path.to_str().unwrap())).unwrap();
     let got = collect(&link, |_| bench.is_done());
     std::thread::sleep(Duration::from_millis(300));
     let report = bench.stop().unwrap();
@@ -254,9 +270,7 @@ fn run_faults(spec: &str, seconds: usize) -> Option<avp_host::edge_link::ClockEs
         false,
     ))
     .unwrap();
-    let mut opts = LinkOptions::new(link_path.to_str().unwrap());
-    opts.max_backoff = Duration::from_millis(100);
-    let link = EdgeLink::open(opts).unwrap();
+    let link = EdgeLink::open(lossless(link_path.to_str().unwrap())).unwrap();
     let got = collect(&link, |_| bench.is_done());
     std::thread::sleep(Duration::from_millis(300));
     let report = bench.stop().unwrap();

@@ -32,7 +32,8 @@ impl FrameRing {
     /// A ring holding at most `capacity` frames.
     pub fn new(capacity: usize) -> Self {
         Self {
-            frames: VecDeque::with_capacity(capacity),
+            // A large ring (a recorder's) grows as frames come, not all at once.
+            frames: VecDeque::with_capacity(capacity.min(WINDOW_FRAMES)),
             capacity: capacity.max(1),
         }
     }

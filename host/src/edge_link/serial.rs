@@ -51,6 +51,9 @@ pub struct LinkOptions {
     pub hello_timeout: Duration,
     /// Longest wait between reconnection attempts.
     pub max_backoff: Duration,
+    /// Frames [`LinkState::ring`] keeps (the policy needs its audio window; a recorder or a
+    /// test that reads less often than frames arrive needs more).
+    pub ring_frames: usize,
 }
 
 impl LinkOptions {
@@ -62,6 +65,7 @@ impl LinkOptions {
             ping_interval: Duration::from_millis(50),
             hello_timeout: Duration::from_secs(2),
             max_backoff: Duration::from_millis(500),
+            ring_frames: super::WINDOW_FRAMES,
         }
     }
 }
@@ -103,9 +107,9 @@ pub struct LinkState {
 }
 
 impl LinkState {
-    fn new() -> Self {
+    fn new(ring_frames: usize) -> Self {
         Self {
-            ring: FrameRing::default(),
+            ring: FrameRing::new(ring_frames),
             clock: ClockMap::new(),
             hello: None,
             heartbeat: None,
@@ -135,7 +139,7 @@ impl EdgeLink {
     /// Opens the device, waits for its hello and starts the reader thread. Later unplugs are
     /// handled by reconnecting; only this first connection must succeed.
     pub fn open(options: LinkOptions) -> Result<Self, LinkError> {
-        let state = Arc::new(Mutex::new(LinkState::new()));
+        let state = Arc::new(Mutex::new(LinkState::new(options.ring_frames)));
         let mut reader = Reader::new(options, state.clone());
         reader.connect()?;
         let stop = Arc::new(AtomicBool::new(false));
