@@ -63,11 +63,16 @@ fn options(
 fn collect(link: &EdgeLink, mut done: impl FnMut(&LinkState) -> bool) -> Vec<FrameRecord> {
     let mut frames: BTreeMap<u32, FrameRecord> = BTreeMap::new();
     let mut quiet_since: Option<Instant> = None;
+    let mut seen = 0u64;
     loop {
         std::thread::sleep(Duration::from_millis(20));
         let state = link.state();
         let before = frames.len();
-        for f in state.ring.window_until(u64::MAX, usize::MAX) {
+        // Only the frames that came since the last look: copying the whole ring under the
+        // link's lock would slow the link itself.
+        let new = (state.stats.frames - seen) as usize;
+        seen = state.stats.frames;
+        for f in state.ring.window_until(u64::MAX, new) {
             frames.entry(f.frame.seq).or_insert_with(|| f.frame.clone());
         }
         // Once done, keep reading until nothing new has arrived for a while: the last frames
@@ -94,6 +99,7 @@ fn lossless(port: &str) -> LinkOptions {
 
 #[test]
 fn in_process_mcu_on_a_pty_matches_avp_features_with_no_loss() {
+    let _one = one_at_a_time();
     let pcm = demo_pcm();
     let truth = ground_truth(&pcm);
     let bench = Bench::start(options(pcm, false, FaultSpec::default(), None, false)).unwrap();
@@ -104,7 +110,14 @@ fn in_process_mcu_on_a_pty_matches_avp_features_with_no_loss() {
         s.ring.latest().is_some_and(|f| f.frame.seq == last) || Instant::now() > deadline
     });
     let state = link.state();
-    assert_eq!(got.len(), truth.len(), "every frame arrives");
+    let missing: Vec<&u32> = truth
+        .keys()
+        .filter(|k| !got.iter().any(|f| f.seq == **k))
+        .collect();
+    assert!(
+        missing.is_empty(),
+        "every frame arrives; missing {missing:?}"
+    );
     assert!(got.iter().all(|f| same_content(f, &truth[&f.seq])));
     assert_eq!(state.counters.seq.lost, 0);
     assert_eq!(state.counters.decode.errors(), 0);
@@ -118,6 +131,7 @@ fn in_process_mcu_on_a_pty_matches_avp_features_with_no_loss() {
 
 #[test]
 fn qemu_firmware_on_a_pty_matches_avp_features_with_no_loss_at_real_time() {
+    let _one = one_at_a_time();
     let pcm = demo_pcm();
     let truth = ground_truth(&pcm);
     let bench = Bench::start(options(pcm, true, FaultSpec::default(), None, false)).expect(
@@ -160,6 +174,7 @@ fn qemu_firmware_on_a_pty_matches_avp_features_with_no_loss_at_real_time() {
 /// unplug/replug cycles. Set AVP_FAULT_SECONDS to shorten it while developing.
 #[test]
 fn faults_never_let_a_corrupt_frame_through_and_loss_is_counted_exactly() {
+    let _one = one_at_a_time();
     let seconds: usize = std::env::var("AVP_FAULT_SECONDS")
         .ok()
         .and_then(|s| s.parse().ok())
@@ -209,6 +224,10 @@ fn faults_never_let_a_corrupt_frame_through_and_loss_is_counted_exactly() {
         "the host's loss counter equals what was injected plus what the edge reported dropping"
     );
     assert_eq!(state.stats.reconnects, 5);
+    println!(
+        "replugs {:?}, reconnects {:?}",
+        report.faults.replug_times_us, state.stats.reconnect_times_us
+    );
     for (replug, reconnect) in report
         .faults
         .replug_times_us
@@ -226,6 +245,13 @@ fn faults_never_let_a_corrupt_frame_through_and_loss_is_counted_exactly() {
 /// Runs `seconds` of the demo through `spec` on the in-process MCU and checks the link's
 /// books against the bench's: nothing corrupt accepted, every undamaged frame delivered,
 /// loss counted exactly. Returns the final link state's clock estimate.
+/// The real-time tests run one at a time: each paces an emulated MCU (or QEMU) against the
+/// wall clock, and on a 2-core machine two of them starve each other's link threads.
+fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// Frames the edge says it dropped itself (its transmit queue overflows while the host is
 /// away for long: an unplug, a stall), from its last heartbeat.
 fn edge_dropped(state: &avp_host::edge_link::LinkState) -> u64 {
@@ -288,9 +314,13 @@ fn run_faults(spec: &str, seconds: usize) -> Option<avp_host::edge_link::ClockEs
         .collect();
     let edge_dropped = edge_dropped(&state);
     assert_arrivals(&received, &expected, edge_dropped, spec);
+    // A gap shows only when a later frame arrives: frames lost after the last one received
+    // cannot be counted yet.
+    let newest = received.last().copied().unwrap_or(0);
+    let visible = lost.iter().filter(|&&s| s < newest).count() as u64;
     assert_eq!(
         state.counters.seq.lost,
-        lost.len() as u64 + edge_dropped,
+        visible + edge_dropped,
         "{spec}: loss counted exactly"
     );
     state.clock_estimate()
@@ -298,6 +328,7 @@ fn run_faults(spec: &str, seconds: usize) -> Option<avp_host::edge_link::ClockEs
 
 #[test]
 fn each_fault_on_its_own_is_survived_and_accounted_for() {
+    let _one = one_at_a_time();
     for spec in [
         "drop=2e-3,seed=3",
         "truncate=0.05,seed=4",
@@ -310,6 +341,7 @@ fn each_fault_on_its_own_is_survived_and_accounted_for() {
 
 #[test]
 fn edge_clock_drift_is_measured() {
+    let _one = one_at_a_time();
     let clock = run_faults("drift=300", 10).expect("pongs arrived");
     assert!(
         (clock.drift_ppm - 300.0).abs() < 60.0,

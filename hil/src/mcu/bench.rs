@@ -70,6 +70,8 @@ const BACKLOG_LIMIT: usize = 24;
 /// Chunks written to the pty that are remembered, to tell which the host never read.
 const WRITTEN_HISTORY: usize = 256;
 /// The loop's tick.
+/// How long the device stays after the last byte was read.
+const LINGER: Duration = Duration::from_millis(200);
 const TICK: Duration = Duration::from_micros(500);
 
 /// A running bench; the loop runs on its own thread.
@@ -228,6 +230,9 @@ impl Runner {
                 phase = now;
             }
             self.mcu.advance(t_us);
+            // Whether the MCU's transmit queue was emptied this round: the run may only end
+            // after it was, or a frame queued while the backlog was full would be left behind.
+            let mut drained = true;
             match phase {
                 LinkPhase::Up if self.backlog.len() < BACKLOG_LIMIT => {
                     raw.clear();
@@ -239,13 +244,17 @@ impl Runner {
                     self.mcu.take_tx(&mut raw);
                     self.injector.swallow(&raw);
                 }
-                _ => {}
+                _ => drained = false,
             }
             if phase == LinkPhase::Up {
                 self.exchange(t_us);
             }
             self.publish();
-            if self.mcu.finished() && self.backlog.is_empty() && self.host_has_read_all() {
+            if drained && self.mcu.finished() && self.backlog.is_empty() && self.host_has_read_all()
+            {
+                // Stay plugged in a moment, as a device would: the host may still be decoding
+                // the last bytes it read when the pty would otherwise vanish.
+                std::thread::sleep(LINGER);
                 break;
             }
             std::thread::sleep(TICK);

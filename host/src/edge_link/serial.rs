@@ -40,6 +40,9 @@ pub enum LinkError {
     Write(std::io::Error),
 }
 
+/// How often the link repeats its hello request and start command while it waits.
+const HELLO_REPEAT: Duration = Duration::from_millis(200);
+
 /// How to run the link.
 #[derive(Debug, Clone)]
 pub struct LinkOptions {
@@ -223,11 +226,17 @@ impl Reader {
             })?;
         self.port = Some(port);
         self.session.resync();
-        self.send(&HostMsg::RequestHello)?;
-        self.send(&HostMsg::StartStreaming)?;
         let deadline = Instant::now() + self.options.hello_timeout;
         let had_hello = self.lock().hello.is_some();
+        let mut next_request = Instant::now();
         while Instant::now() < deadline {
+            // Both commands are idempotent: repeat them until the edge answers, so one that a
+            // noisy line corrupted costs a repeat period, not the whole hello timeout.
+            if Instant::now() >= next_request {
+                self.send(&HostMsg::RequestHello)?;
+                self.send(&HostMsg::StartStreaming)?;
+                next_request = Instant::now() + HELLO_REPEAT;
+            }
             // After a reconnect, frames alone prove the edge is back.
             let got = self.read_once();
             let state = self.lock();
