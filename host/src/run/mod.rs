@@ -33,6 +33,7 @@
 //!     t = t + Seconds(0.001);
 //! #   let _ = &stop;
 //! }
+//! # }
 //! ```
 //!
 //! - [`Controller::observe`]`(Sample)` — [`Sample::Audio`] (a [`crate::edge_link::TimedFrame`]:
