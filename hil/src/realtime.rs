@@ -540,14 +540,18 @@ impl Session {
             world.step(1.0 / f64::from(PHYSICS_HZ));
             self.clock.ticks += 1;
         }
-        let mut audio = world.recorded_audio()[self.audio_sent..].to_vec();
-        self.audio_sent += audio.len();
+        let new = &world.recorded_audio()[self.audio_sent..];
+        self.audio_sent += new.len();
+        // The 1 ms path pushes the world's samples as they are; only the click copies them.
         if self.click_tick.is_some_and(|at| self.clock.ticks >= at) {
             self.click_tick = None;
+            let mut audio = new.to_vec();
             self.click_us = Some(add_click(&mut audio));
-        }
-        if self.bench.is_some() {
-            self.mic.push(&audio);
+            if self.bench.is_some() {
+                self.mic.push(&audio);
+            }
+        } else if self.bench.is_some() {
+            self.mic.push(new);
         }
         let mut sent = 0;
         if self.clock.cloud_due() {

@@ -385,12 +385,8 @@ impl FastUnet {
         } else {
             Kind::Float
         };
-        let device = unet.step1.ws.device();
         let steps = ddim.steps();
-        let ts: Vec<i64> = steps.iter().map(|s| s.t).collect();
-        let step_feats = unet
-            .step_embedding(&Tensor::from_slice(&ts).to_device(device))
-            .mish();
+        let step_feats = unet.schedule_step_features(ddim);
         let dsed = unet.step_embed as i64;
         let block = |b: &ResBlock| FastResBlock::new(b, kind, &step_feats, dsed);
         let resample_down = |c: &tch::nn::Conv1D| Resample {

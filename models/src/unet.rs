@@ -190,6 +190,15 @@ impl Unet {
         }
     }
 
+    /// Mish of the step embedding of every step of `ddim`'s inference schedule, in order:
+    /// what the fast engines precompute their FiLM step terms from.
+    pub fn schedule_step_features(&self, ddim: &crate::ddim::Ddim) -> Tensor {
+        let ts: Vec<i64> = ddim.steps().iter().map(|s| s.t).collect();
+        let device = self.step1.ws.device();
+        self.step_embedding(&Tensor::from_slice(&ts).to_device(device))
+            .mish()
+    }
+
     /// The diffusion-step encoder: sinusoidal embedding → Linear → Mish → Linear.
     pub fn step_embedding(&self, t: &Tensor) -> Tensor {
         let e = sinusoidal_embedding(t, self.step_embed);

@@ -198,29 +198,26 @@ unsafe fn copy_body(e: &Epilogue, channels: std::ops::Range<usize>) {
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn norm_mish_avx512(e: &Epilogue, norm: &Norm, channels: std::ops::Range<usize>) {
-    unsafe { norm_mish_body(e, norm, channels) }
+/// `$body` compiled once for AVX-512 and once for AVX2 + FMA: the bodies are plain loops the
+/// compiler vectorises for whichever instruction set their wrapper enables.
+macro_rules! vector_variants {
+    ($avx512:ident, $avx2:ident, $body:ident, ($($arg:ident: $ty:ty),*)) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn $avx512($($arg: $ty),*) {
+            unsafe { $body($($arg),*) }
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn $avx2($($arg: $ty),*) {
+            unsafe { $body($($arg),*) }
+        }
+    };
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn copy_avx512(e: &Epilogue, channels: std::ops::Range<usize>) {
-    unsafe { copy_body(e, channels) }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn norm_mish_avx2(e: &Epilogue, norm: &Norm, channels: std::ops::Range<usize>) {
-    unsafe { norm_mish_body(e, norm, channels) }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn copy_avx2(e: &Epilogue, channels: std::ops::Range<usize>) {
-    unsafe { copy_body(e, channels) }
-}
+vector_variants!(norm_mish_avx512, norm_mish_avx2, norm_mish_body, (e: &Epilogue, norm: &Norm, channels: std::ops::Range<usize>));
+vector_variants!(copy_avx512, copy_avx2, copy_body, (e: &Epilogue, channels: std::ops::Range<usize>));
 
 /// GroupNorm (`norm`) → Mish → FiLM / residual, or a plain transposed copy when `norm` is none.
 ///
@@ -311,33 +308,7 @@ unsafe fn ln_relu_body(
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn ln_relu_avx512(
-    raw: *const f32,
-    stride: usize,
-    rows: usize,
-    gamma: &[f32],
-    beta: &[f32],
-    eps: f32,
-    out: RowsOut,
-) {
-    unsafe { ln_relu_body(raw, stride, rows, gamma, beta, eps, out) }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn ln_relu_avx2(
-    raw: *const f32,
-    stride: usize,
-    rows: usize,
-    gamma: &[f32],
-    beta: &[f32],
-    eps: f32,
-    out: RowsOut,
-) {
-    unsafe { ln_relu_body(raw, stride, rows, gamma, beta, eps, out) }
-}
+vector_variants!(ln_relu_avx512, ln_relu_avx2, ln_relu_body, (raw: *const f32, stride: usize, rows: usize, gamma: &[f32], beta: &[f32], eps: f32, out: RowsOut));
 
 /// LayerNorm → ReLU of each of `rows` time-major rows at `raw` (row stride `stride`, as many
 /// channels as `gamma`), into `out`.

@@ -726,12 +726,8 @@ impl NativeUnet {
                 "the native U-Net needs widths in multiples of {LANES} and at most {MAX_GROUPS} groups"
             )));
         }
-        let device = unet.step1.ws.device();
         let steps = ddim.steps();
-        let ts: Vec<i64> = steps.iter().map(|s| s.t).collect();
-        let step_feats = unet
-            .step_embedding(&Tensor::from_slice(&ts).to_device(device))
-            .mish();
+        let step_feats = unet.schedule_step_features(ddim);
         let pad = (cfg.kernel / 2).max(1);
         let mut b = Builder {
             layout: Layout {

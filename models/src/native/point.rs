@@ -145,6 +145,16 @@ impl NativePointEncoder {
         })
     }
 
+    /// Row stride of the kernel output: the widest layer, in whole panels.
+    fn raw_stride(&self) -> usize {
+        self.widths
+            .iter()
+            .max()
+            .copied()
+            .unwrap_or(0)
+            .next_multiple_of(LANES)
+    }
+
     /// Offsets in a thread's scratch: input, the hidden layers, the kernel output, the maxima.
     fn scratch_layout(&self, steps: usize) -> (Vec<usize>, usize, usize, usize) {
         let mut offs = Vec::new();
@@ -153,13 +163,7 @@ impl NativePointEncoder {
             offs.push(len);
             len += w * BLOCK;
         }
-        let raw_stride = self
-            .widths
-            .iter()
-            .max()
-            .copied()
-            .unwrap_or(0)
-            .next_multiple_of(LANES);
+        let raw_stride = self.raw_stride();
         let raw = len;
         len += BLOCK * raw_stride;
         let maxima = len;
@@ -237,13 +241,7 @@ impl NativePointEncoder {
     /// One block of points from `first` through the MLP into the maxima of `step`.
     fn block(&self, scratch: &mut Scratch, pts: &[f32], first: usize, step: usize, steps: usize) {
         let (offs, raw, maxima, _) = self.scratch_layout(steps);
-        let raw_stride = self
-            .widths
-            .iter()
-            .max()
-            .copied()
-            .unwrap_or(0)
-            .next_multiple_of(LANES);
+        let raw_stride = self.raw_stride();
         let n = pts.len() / 3;
         let f = scratch.f.as_mut_slice();
         for j in 0..BLOCK {
