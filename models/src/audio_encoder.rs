@@ -27,12 +27,12 @@ pub fn normalise_db(db: &Tensor) -> Tensor {
 
 #[derive(Debug)]
 pub struct AudioEncoder {
-    t1: nn::Conv1D,
-    t2: nn::Conv1D,
-    f1: nn::Conv1D,
-    f2: nn::Conv1D,
-    proj: nn::Linear,
-    norm: nn::LayerNorm,
+    pub(crate) t1: nn::Conv1D,
+    pub(crate) t2: nn::Conv1D,
+    pub(crate) f1: nn::Conv1D,
+    pub(crate) f2: nn::Conv1D,
+    pub(crate) proj: nn::Linear,
+    pub(crate) norm: nn::LayerNorm,
 }
 
 fn strided(p: nn::Path, input: usize, output: usize) -> nn::Conv1D {

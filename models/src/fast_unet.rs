@@ -59,11 +59,12 @@ impl Precision {
     }
 
     /// The fastest precision known to stay within tolerance on `device`: bf16 on a CPU with
-    /// native bf16 matrix instructions, or with AVX2 + F16C, where the native engine runs it
-    /// as f16 weights ([`crate::native`]); f32 elsewhere. (On such a CPU the libtorch engine
+    /// native bf16 matrix instructions, or with AVX2, where the native engine runs it with
+    /// bf16 weights widened to f32 ([`crate::native`]); f32 elsewhere. (On such a CPU the libtorch engine
     /// would emulate bf16: force [`Precision::F32`] with it.)
     pub fn fastest_for(device: Device) -> Self {
-        let cpu_fast = cpu_has_bf16_matmul() || crate::native::NativeUnet::has_f16_weights();
+        let cpu_fast =
+            cpu_has_bf16_matmul() || crate::native::NativeUnet::has_widened_bf16_weights();
         if device == Device::Cpu && cpu_fast {
             Self::Bf16
         } else {

@@ -25,7 +25,7 @@ use crate::config::{FusionKind, PolicyConfig};
 use crate::ddim::Ddim;
 use crate::error::{ModelError, ObservationError};
 use crate::fast_unet::{Engine, FastUnet, Precision};
-use crate::native::{NativePointEncoder, NativeUnet};
+use crate::native::{NativeAudioEncoder, NativePointEncoder, NativeUnet};
 use crate::policy_net::{ObsTensors, PolicyNet};
 use crate::rng::SplitMix64;
 
@@ -147,6 +147,7 @@ enum Sampler {
 struct NativeParts {
     unet: NativeUnet,
     points: NativePointEncoder,
+    audio: Option<NativeAudioEncoder>,
 }
 
 /// The native engine's threads: as many as libtorch is set to use
@@ -282,6 +283,12 @@ impl Policy {
                 Sampler::Native(Box::new(NativeParts {
                     unet: NativeUnet::new(&self.net.unet, self.config(), &self.ddim, p)?,
                     points: NativePointEncoder::new(&self.net.point)?,
+                    audio: self
+                        .net
+                        .audio
+                        .as_ref()
+                        .map(NativeAudioEncoder::new)
+                        .transpose()?,
                 }))
             }
         };
@@ -399,12 +406,21 @@ impl Policy {
             Sampler::Native(native) => {
                 let threads = native_threads();
                 let _one = OneLibtorchThread::new();
-                self.net.encode_with(obs, |points| {
-                    native
-                        .points
-                        .forward(points, threads)
-                        .unwrap_or_else(|_| self.net.point.forward(points))
-                })
+                self.net.encode_with(
+                    obs,
+                    |points| {
+                        native
+                            .points
+                            .forward(points, threads)
+                            .unwrap_or_else(|_| self.net.point.forward(points))
+                    },
+                    |enc, mel| match &native.audio {
+                        Some(native) => native
+                            .forward(mel, threads)
+                            .unwrap_or_else(|_| enc.forward(mel)),
+                        None => enc.forward(mel),
+                    },
+                )
             }
             _ => self.net.encode(obs),
         })

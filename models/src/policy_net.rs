@@ -68,15 +68,21 @@ impl PolicyNet {
 
     /// The per-step encoder outputs x_a, x_p, x_s, each (B, N_o, D).
     pub fn encode_modalities(&self, obs: &ObsTensors) -> (Tensor, Tensor, Tensor) {
-        self.encode_modalities_with(obs, |points| self.point.forward(points))
+        self.encode_modalities_with(
+            obs,
+            |points| self.point.forward(points),
+            |enc, mel| enc.forward(mel),
+        )
     }
 
-    /// As [`encode_modalities`](Self::encode_modalities) with the point encoder given: `point`
-    /// maps (B·N_o, N, 3) points to (B·N_o, D) (the native inference path brings its own).
+    /// As [`encode_modalities`](Self::encode_modalities) with the point and audio encoders
+    /// given (the native inference path brings its own): `point` maps (B·N_o, N, 3) points to
+    /// (B·N_o, D), `audio` this net's audio encoder and (B·N_o, T, M) mel to (B·N_o, D).
     pub fn encode_modalities_with(
         &self,
         obs: &ObsTensors,
         point: impl FnOnce(&Tensor) -> Tensor,
+        audio: impl FnOnce(&AudioEncoder, &Tensor) -> Tensor,
     ) -> (Tensor, Tensor, Tensor) {
         let size = obs.state.size();
         let (b, n) = (size[0], size[1]);
@@ -84,7 +90,7 @@ impl PolicyNet {
         let p = per_step(point(&obs.points.flatten(0, 1)));
         let s = per_step(self.state.forward(&obs.state.flatten(0, 1)));
         let a = match (&self.audio, &obs.mel) {
-            (Some(enc), Some(mel)) => per_step(enc.forward(&mel.flatten(0, 1))),
+            (Some(enc), Some(mel)) => per_step(audio(enc, &mel.flatten(0, 1))),
             // Only `pc_state` has no audio encoder, and its fusion ignores this argument.
             _ => Tensor::zeros_like(&p),
         };
@@ -97,10 +103,15 @@ impl PolicyNet {
         self.fusion.forward(&a, &p, &s)
     }
 
-    /// As [`encode`](Self::encode) with the point encoder given (see
+    /// As [`encode`](Self::encode) with the point and audio encoders given (see
     /// [`encode_modalities_with`](Self::encode_modalities_with)).
-    pub fn encode_with(&self, obs: &ObsTensors, point: impl FnOnce(&Tensor) -> Tensor) -> Tensor {
-        let (a, p, s) = self.encode_modalities_with(obs, point);
+    pub fn encode_with(
+        &self,
+        obs: &ObsTensors,
+        point: impl FnOnce(&Tensor) -> Tensor,
+        audio: impl FnOnce(&AudioEncoder, &Tensor) -> Tensor,
+    ) -> Tensor {
+        let (a, p, s) = self.encode_modalities_with(obs, point, audio);
         self.fusion.forward(&a, &p, &s)
     }
 

@@ -4,7 +4,7 @@ use avp_models::checkpoint::{self, MANIFEST_FILE, WEIGHTS_FILE};
 use avp_models::config::{FusionKind, PolicyConfig};
 use avp_models::dataset::{Episode, EpisodeMeta, ReplayBufferWriter, Step};
 use avp_models::ddim::Ddim;
-use avp_models::native::{Bf16Rule, NativePointEncoder, NativeUnet};
+use avp_models::native::{Bf16Rule, NativeAudioEncoder, NativePointEncoder, NativeUnet};
 use avp_models::normaliser::LimitsNormaliser;
 use avp_models::policy::{Observation, Policy};
 use avp_models::policy_net::{parameter_count, ObsTensors, PolicyNet};
@@ -671,6 +671,19 @@ fn native_engine_matches_the_reference_for_every_fusion() {
             let p = native_points.forward(&points, threads).unwrap();
             let d = (p - &p_ref).abs().max().double_value(&[]);
             assert!(d < 1e-4, "{fusion}: native point encoder differs by {d}");
+        }
+        if let (Some(audio), Some(mel)) = (&net.audio, &obs.mel) {
+            let mel = mel.flatten(0, 1);
+            let native_audio = NativeAudioEncoder::new(audio).unwrap();
+            let a_ref = tch::no_grad(|| audio.forward(&mel));
+            for threads in [1, 2] {
+                let a = native_audio.forward(&mel, threads).unwrap();
+                assert_eq!(a.size(), a_ref.size());
+                let d = (a - &a_ref).abs().max().double_value(&[]);
+                assert!(d < 1e-4, "{fusion}: native audio encoder differs by {d}");
+            }
+            let wrong = mel.narrow(1, 0, mel.size()[1] - 1);
+            assert!(native_audio.forward(&wrong, 1).is_err(), "a short window");
         }
         println!(
             "{fusion}: native f32 {f32_diff:.1e}, bf16 {bf16_diff:.1e}, all-bf16 {all_bf16:.1e}"

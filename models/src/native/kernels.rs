@@ -24,7 +24,6 @@ pub(crate) struct Isa {
     pub avx512: bool,
     pub avx512_bf16: bool,
     pub avx2_fma: bool,
-    pub f16c: bool,
 }
 
 impl Isa {
@@ -37,7 +36,6 @@ impl Isa {
                 avx512_bf16: avx512 && std::arch::is_x86_feature_detected!("avx512bf16"),
                 avx2_fma: std::arch::is_x86_feature_detected!("avx2")
                     && std::arch::is_x86_feature_detected!("fma"),
-                f16c: std::arch::is_x86_feature_detected!("f16c"),
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
@@ -51,10 +49,11 @@ impl Isa {
         self.avx512 || self.avx2_fma
     }
 
-    /// Whether reduced precision means f16 weights (AVX2 + F16C, converted on load, f32
-    /// arithmetic): CPUs without AVX512-BF16, where the weights' bytes bound the U-Net.
-    pub(crate) fn f16_weights(self) -> bool {
-        !self.avx512_bf16 && self.avx2_fma && self.f16c
+    /// Whether reduced precision means bf16 weights widened in registers with f32 arithmetic
+    /// (AVX2 without AVX512-BF16), where streaming the weights bounds the U-Net. A shift and a
+    /// mask widen 16 of them; `vcvtph2ps` (f16) cost the FMA pipes twice that on Zen.
+    pub(crate) fn widened_bf16_weights(self) -> bool {
+        !self.avx512_bf16 && self.avx2_fma
     }
 
     /// The portable loops only (tests compare them with the vector kernels).
@@ -64,7 +63,6 @@ impl Isa {
             avx512: false,
             avx512_bf16: false,
             avx2_fma: false,
-            f16c: false,
         }
     }
 }
@@ -114,10 +112,14 @@ pub(crate) struct ConvWeights {
     pub w32: super::aligned::AlignedVec<f32>,
     /// [panel][tap][c_in/2 rounded up][16][2], when the layer has a bf16 form.
     pub w16: Option<super::aligned::AlignedVec<u16>>,
-    /// `w32` as f16 (same layout), when the layer has an f16 form ([`Self::add_f16`]).
-    pub wh: Option<super::aligned::AlignedVec<u16>>,
+    /// `w32` as bf16 for the AVX2 kernel ([`Self::add_widened_bf16`]): the same order, each
+    /// 16-channel row as 8 u32 that hold channels (j, j + 8).
+    pub wb: Option<super::aligned::AlignedVec<u16>>,
     /// panels·16 (zero beyond C_out).
     pub bias: super::aligned::AlignedVec<f32>,
+    /// The padded input columns that hold data; the rest are zero padding, whose products
+    /// the AVX2 kernel skips (at L = 4 a 5-tap "same" convolution is 30 % padding).
+    pub data_cols: std::ops::Range<usize>,
 }
 
 impl ConvWeights {
@@ -175,23 +177,47 @@ impl ConvWeights {
             out_step,
             w32,
             w16,
-            wh: None,
+            wb: None,
             bias: b,
+            data_cols: 0..usize::MAX,
         }
+    }
+
+    /// Marks the input columns `first..first + len` as the only ones holding data.
+    pub(crate) fn with_data_columns(mut self, first: usize, len: usize) -> Self {
+        self.data_cols = first..first + len;
+        self
     }
 
     fn taps(&self) -> usize {
         self.cols.len()
     }
 
-    /// Adds the f16 form of the weights (for CPUs with F16C but no AVX512-BF16).
-    pub(crate) fn add_f16(&mut self) {
+    /// Of the `rows` rows from `r0` that one tap (reading column `col` for row 0) feeds, how
+    /// many at the front and at the back read only zero padding.
+    fn padding_rows(&self, col: usize, r0: usize, rows: usize) -> (usize, usize) {
+        let s = self.in_step;
+        let first = col + r0 * s;
+        let last = first + (rows - 1) * s;
+        let front = self.data_cols.start.saturating_sub(first).div_ceil(s);
+        let back = match last.checked_sub(self.data_cols.end) {
+            Some(over) => over / s + 1,
+            None => 0,
+        };
+        (front.min(rows), back.min(rows))
+    }
+
+    /// Adds the bf16 form of the weights that the AVX2 kernel widens in registers.
+    pub(crate) fn add_widened_bf16(&mut self) {
         let w = self.w32.as_slice();
-        let mut h = super::aligned::AlignedVec::zeroed(w.len());
-        for (d, &v) in h.as_mut_slice().iter_mut().zip(w) {
-            *d = half::f16::from_f32(v).to_bits();
+        let mut b = super::aligned::AlignedVec::zeroed(w.len());
+        for (row, src) in b.as_mut_slice().chunks_mut(LANES).zip(w.chunks(LANES)) {
+            for j in 0..LANES / 2 {
+                row[2 * j] = to_bf16(src[j]);
+                row[2 * j + 1] = to_bf16(src[j + LANES / 2]);
+            }
         }
-        self.wh = Some(h);
+        self.wb = Some(b);
     }
 
     /// Compute output panels `panels` (all rows), bias included, in bf16 when `bf16` and the
@@ -209,7 +235,7 @@ impl ConvWeights {
         isa: Isa,
     ) {
         #[cfg(target_arch = "x86_64")]
-        if bf16 && self.wh.is_some() && isa.avx2_fma && isa.f16c {
+        if bf16 && self.wb.is_some() && isa.avx2_fma {
             return unsafe { avx2::run::<true>(self, io, panels) };
         }
         let bf16 = bf16 && self.w16.is_some() && !io.src_bf.is_null();
@@ -457,54 +483,57 @@ mod avx2 {
     use super::{ConvIo, ConvWeights, LANES};
     use std::arch::x86_64::*;
 
-    /// Eight weights at `off`: f32, or f16 converted on load (`vcvtph2ps`).
+    /// The 16 weights of a panel row at `off`, as channels 0..8 and 8..16: f32, or (HALF)
+    /// bf16 widened by a shift (channel j, low half of u32 j) and a mask (channel j + 8).
     #[inline(always)]
-    unsafe fn load8<const HALF: bool>(w: &ConvWeights, off: usize) -> __m256 {
+    unsafe fn load16<const HALF: bool>(w: &ConvWeights, off: usize) -> [__m256; 2] {
         unsafe {
-            match (HALF, w.wh.as_ref()) {
-                (true, Some(h)) => {
-                    _mm256_cvtph_ps(_mm_load_si128(h.as_ptr().add(off) as *const __m128i))
+            match (HALF, w.wb.as_ref()) {
+                (true, Some(b)) => {
+                    let v = _mm256_load_si256(b.as_ptr().add(off) as *const __m256i);
+                    let high = _mm256_set1_epi32(0xFFFF_0000_u32 as i32);
+                    [
+                        _mm256_castsi256_ps(_mm256_slli_epi32::<16>(v)),
+                        _mm256_castsi256_ps(_mm256_and_si256(v, high)),
+                    ]
                 }
-                _ => _mm256_load_ps(w.w32.as_ptr().add(off)),
+                _ => {
+                    let p = w.w32.as_ptr().add(off);
+                    [_mm256_load_ps(p), _mm256_load_ps(p.add(8))]
+                }
             }
         }
     }
 
     /// R rows × P panels of f32 output, a panel being two 8-lane halves: per input channel,
-    /// R broadcasts and 2P weight loads (f16 when HALF) feed 2·R·P fused multiply-adds. S is
+    /// R broadcasts and 2P weight vectors (widened bf16 when HALF) feed 2·R·P fused multiply-adds. S is
     /// the input step. At most 12 accumulators, so they, a broadcast and the weights fit the 16
-    /// ymm registers.
-    #[target_feature(enable = "avx2,fma,f16c")]
+    /// ymm registers. Rows that one tap would feed only from zero padding are skipped.
+    #[target_feature(enable = "avx2,fma")]
     unsafe fn micro<const R: usize, const P: usize, const S: usize, const HALF: bool>(
         w: &ConvWeights,
         io: &ConvIo,
         r0: usize,
         p0: usize,
     ) {
-        let cin = w.cin;
-        let panel_len = w.cols.len() * cin * LANES;
+        let panel_len = w.cols.len() * w.cin * LANES;
         let mut acc = [[[_mm256_setzero_ps(); 2]; P]; R];
         for (t, &col) in w.cols.iter().enumerate() {
+            let tap = Tap {
+                x: unsafe { io.src.add(col + r0 * S) },
+                lp: io.src_lp,
+                w: std::array::from_fn(|p| (p0 + p) * panel_len + t * w.cin * LANES),
+            };
+            // The clipped shapes of 3- and 5-tap kernels; any other falls back to all rows
+            // (the padding is zero, so that is only slower).
             unsafe {
-                let mut x = io.src.add(col + r0 * S);
-                let mut wp = [0usize; P];
-                for (p, q) in wp.iter_mut().enumerate() {
-                    *q = (p0 + p) * panel_len + t * cin * LANES;
-                }
-                for _ in 0..cin {
-                    let mut wv = [[_mm256_setzero_ps(); 2]; P];
-                    for p in 0..P {
-                        wv[p] = [load8::<HALF>(w, wp[p]), load8::<HALF>(w, wp[p] + 8)];
-                        wp[p] += LANES;
-                    }
-                    for (r, row) in acc.iter_mut().enumerate() {
-                        let xb = _mm256_broadcast_ss(&*x.add(r * S));
-                        for p in 0..P {
-                            row[p][0] = _mm256_fmadd_ps(xb, wv[p][0], row[p][0]);
-                            row[p][1] = _mm256_fmadd_ps(xb, wv[p][1], row[p][1]);
-                        }
-                    }
-                    x = x.add(io.src_lp);
+                match w.padding_rows(col, r0, R) {
+                    (f, b) if f + b >= R => {}
+                    (1, 0) => accumulate::<R, P, S, HALF, 1, 0>(&mut acc, w, &tap),
+                    (2, 0) => accumulate::<R, P, S, HALF, 2, 0>(&mut acc, w, &tap),
+                    (0, 1) => accumulate::<R, P, S, HALF, 0, 1>(&mut acc, w, &tap),
+                    (0, 2) => accumulate::<R, P, S, HALF, 0, 2>(&mut acc, w, &tap),
+                    _ => accumulate::<R, P, S, HALF, 0, 0>(&mut acc, w, &tap),
                 }
             }
         }
@@ -523,11 +552,53 @@ mod avx2 {
         }
     }
 
+    /// Where one tap of a block reads: its first input value and the offset of each panel's
+    /// weights.
+    struct Tap<const P: usize> {
+        x: *const f32,
+        lp: usize,
+        w: [usize; P],
+    }
+
+    /// One tap's products over all input channels into rows FRONT..R − BACK.
+    #[inline(always)]
+    unsafe fn accumulate<
+        const R: usize,
+        const P: usize,
+        const S: usize,
+        const HALF: bool,
+        const FRONT: usize,
+        const BACK: usize,
+    >(
+        acc: &mut [[[__m256; 2]; P]; R],
+        w: &ConvWeights,
+        tap: &Tap<P>,
+    ) {
+        let (mut x, mut wp) = (tap.x, tap.w);
+        for _ in 0..w.cin {
+            unsafe {
+                let mut wv = [[_mm256_setzero_ps(); 2]; P];
+                for p in 0..P {
+                    wv[p] = load16::<HALF>(w, wp[p]);
+                    wp[p] += LANES;
+                }
+                for (r, row) in acc.iter_mut().enumerate().take(R - BACK).skip(FRONT) {
+                    let xb = _mm256_broadcast_ss(&*x.add(r * S));
+                    for p in 0..P {
+                        row[p][0] = _mm256_fmadd_ps(xb, wv[p][0], row[p][0]);
+                        row[p][1] = _mm256_fmadd_ps(xb, wv[p][1], row[p][1]);
+                    }
+                }
+                x = x.add(tap.lp);
+            }
+        }
+    }
+
     /// Block shapes (rows, panels), largest first.
     const SHAPES: [(usize, usize); 4] = [(6, 1), (4, 1), (2, 2), (1, 2)];
 
     /// # Safety
-    /// As [`ConvWeights::run`], on a CPU with AVX2, FMA and F16C (HALF: with `w.wh` set).
+    /// As [`ConvWeights::run`], on a CPU with AVX2 and FMA (HALF: with `w.wb` set).
     pub(super) unsafe fn run<const HALF: bool>(
         w: &ConvWeights,
         io: &ConvIo,
@@ -668,21 +739,34 @@ mod tests {
                     "{cout}x{cin} rows {rows} step {in_step} bf16 {bf16}: {worst}"
                 );
             }
-            if detected.f16_weights() {
-                // f16 weights (rounded to 11 significant bits) against the f32 loops.
+            if detected.widened_bf16_weights() {
+                // Widened bf16 weights against the f32 loops on the same weights rounded to
+                // bf16: equal up to summation order, so the lane layout is checked exactly.
+                let rounded = ConvWeights::pack(
+                    cout,
+                    cin,
+                    w.cols.clone(),
+                    in_step,
+                    rows,
+                    (0, 1),
+                    &bias,
+                    false,
+                    |co, ci, t| from_bf16(to_bf16(wv[(co * cin + ci) * taps + t])),
+                );
                 let mut w = w;
-                w.add_f16();
+                w.add_widened_bf16();
                 let fast = run(&w, cin, lp, true, detected);
-                let slow = run(&w, cin, lp, false, Isa::portable());
+                let slow = run(&rounded, cin, lp, false, Isa::portable());
+                let unrounded = run(&w, cin, lp, false, Isa::portable());
                 let worst = fast
                     .iter()
                     .zip(&slow)
                     .map(|(a, b)| (a - b).abs())
                     .fold(0.0f32, f32::max);
-                assert!(worst > 0.0, "the f16 weights were used");
+                assert_ne!(fast, unrounded, "the bf16 weights were used");
                 assert!(
-                    worst <= 1e-3 * (cin * taps) as f32,
-                    "{cout}x{cin} f16: {worst}"
+                    worst <= 1e-5 * (cin * taps) as f32,
+                    "{cout}x{cin} widened bf16: {worst}"
                 );
             }
         }

@@ -18,22 +18,24 @@
 //! - with T threads, each computes the whole GroupNorm groups of its share of every layer's
 //!   output channels, and the threads meet at a spin barrier between layers ([`team`]).
 //!
-//! On CPUs without AVX512-BF16 but with AVX2 + F16C, [`Precision::Bf16`] means f16 weights
-//! instead (every convolution; converted on load, f32 arithmetic), which halves the bytes that
-//! bound those CPUs. Otherwise, [`Precision::Bf16`] runs the convolutions that [`Bf16Rule`]
-//! picks with bf16 weights and
-//! activations (`vdpbf16ps`, f32 accumulation) and the last [`TAIL_STEPS_F32`] DDIM step(s)
+//! On CPUs without AVX512-BF16 but with AVX2, [`Precision::Bf16`] means bf16 weights widened
+//! to f32 in registers instead (every convolution; f32 activations and arithmetic), which halves
+//! the bytes that bound those CPUs. Otherwise, [`Precision::Bf16`] runs the convolutions that
+//! [`Bf16Rule`] picks with bf16 weights and activations (`vdpbf16ps`, f32 accumulation) and the last [`TAIL_STEPS_F32`] DDIM step(s)
 //! entirely in f32, as the libtorch fast path does.
 //!
-//! [`NativePointEncoder`] does the same for the point encoder, the one encoder big enough to
-//! matter.
+//! [`NativePointEncoder`] and [`NativeAudioEncoder`] do the same for the point and audio
+//! encoders, which libtorch ran in ~2.7 and ~1 ms per chunk on this engine's machines.
 mod aligned;
+mod audio;
 mod epilogue;
 mod kernels;
 mod point;
 mod pool;
+mod projection;
 mod team;
 
+pub use audio::NativeAudioEncoder;
 pub use point::NativePointEncoder;
 
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -370,9 +372,9 @@ struct Builder {
     layout: Layout,
     /// The bf16 rule, when the plan is bf16 and the CPU has AVX512-BF16.
     bf16: Option<Bf16Rule>,
-    /// The plan is bf16 but the CPU runs reduced precision as f16 weights (every U-Net
+    /// The plan is bf16 but the CPU runs reduced precision as widened bf16 weights (every U-Net
     /// convolution: without AVX-512 they are all bound by their weights' bytes).
-    f16: bool,
+    widened_bf16: bool,
     pad: usize,
     dsed: i64,
     step_feats: Tensor,
@@ -389,12 +391,12 @@ impl Builder {
             .is_some_and(|r| weights >= r.min_weights && rows <= r.max_rows)
     }
 
-    /// Records a packed layer's output width, and gives it its f16 form when the plan runs
-    /// reduced precision as f16 weights.
+    /// Records a packed layer's output width, and gives it its widened-bf16 form when the plan
+    /// runs reduced precision that way.
     fn track(&mut self, conv: &mut ConvWeights) {
         self.raw_stride = self.raw_stride.max(conv.panels * LANES);
-        if self.f16 {
-            conv.add_f16();
+        if self.widened_bf16 {
+            conv.add_widened_bf16();
         }
     }
 
@@ -414,7 +416,8 @@ impl Builder {
             &bias_values(conv.bs.as_ref(), cout)?,
             self.use_bf16(w.len(), rows),
             |co, ci, t| w[(co * cin + ci) * k + t],
-        );
+        )
+        .with_data_columns(self.pad, rows);
         self.track(&mut packed);
         Ok(packed)
     }
@@ -500,7 +503,8 @@ impl Builder {
             &bias_values(conv.bs.as_ref(), cout)?,
             self.use_bf16(w.len(), rows / 2),
             |co, ci, t| w[(co * cin + ci) * 3 + t],
-        );
+        )
+        .with_data_columns(self.pad, rows);
         self.track(&mut packed);
         self.layout.reads_bf16(src, &packed);
         let dst = self.layout.buffer(cout, rows / 2);
@@ -540,7 +544,8 @@ impl Builder {
                 &bias,
                 bf16,
                 |co, ci, t| w[(ci * cout + co) * 4 + taps[t]],
-            );
+            )
+            .with_data_columns(pad, rows);
             self.track(&mut packed);
             self.layout.reads_bf16(src, &packed);
             convs.push(packed);
@@ -686,9 +691,9 @@ impl NativeUnet {
         Isa::detect().vector()
     }
 
-    /// Whether this CPU runs [`Precision::Bf16`] as f16 weights (AVX2 + F16C, no AVX512-BF16).
-    pub fn has_f16_weights() -> bool {
-        Isa::detect().f16_weights()
+    /// Whether this CPU runs [`Precision::Bf16`] as widened bf16 weights (AVX2, no AVX512-BF16).
+    pub fn has_widened_bf16_weights() -> bool {
+        Isa::detect().widened_bf16_weights()
     }
 
     /// Pack `unet`'s current weights for `ddim`'s schedule (`precision` F32 or Bf16, with the
@@ -735,7 +740,7 @@ impl NativeUnet {
                 ..Default::default()
             },
             bf16: (precision == Precision::Bf16 && isa.avx512_bf16).then_some(rule),
-            f16: precision == Precision::Bf16 && isa.f16_weights(),
+            widened_bf16: precision == Precision::Bf16 && isa.widened_bf16_weights(),
             pad,
             dsed: unet.step_embed as i64,
             step_feats,

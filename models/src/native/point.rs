@@ -11,11 +11,12 @@
 //! unchanged, so the result is the reference's up to summation order.
 use std::sync::Mutex;
 
-use tch::{nn, Tensor};
+use tch::Tensor;
 
 use super::aligned::AlignedVec;
 use super::epilogue::{layer_norm_relu, RowsOut};
 use super::kernels::{ConvIo, ConvWeights, Isa, LANES};
+use super::projection::{LayerNorm, Projection};
 use super::team::{run_team, share, SpinBarrier};
 use super::values;
 use crate::error::ModelError;
@@ -23,35 +24,6 @@ use crate::point_encoder::PointEncoder;
 
 /// Points per block.
 pub const BLOCK: usize = 64;
-
-/// LayerNorm parameters (γ, β); tch's default ε.
-#[derive(Debug)]
-struct LayerNorm {
-    gamma: Vec<f32>,
-    beta: Vec<f32>,
-}
-
-const EPS: f32 = 1e-5;
-
-impl LayerNorm {
-    fn new(ln: &nn::LayerNorm) -> Result<Self, ModelError> {
-        let c = ln.normalized_shape.iter().product::<i64>() as usize;
-        Ok(Self {
-            gamma: match &ln.ws {
-                Some(w) => values(w)?,
-                None => vec![1.0; c],
-            },
-            beta: match &ln.bs {
-                Some(b) => values(b)?,
-                None => vec![0.0; c],
-            },
-        })
-    }
-
-    fn params(&self) -> (&[f32], &[f32], f32) {
-        (&self.gamma, &self.beta, EPS)
-    }
-}
 
 #[derive(Debug)]
 struct Layer {
@@ -69,10 +41,7 @@ struct Scratch {
 pub struct NativePointEncoder {
     layers: Vec<Layer>,
     widths: Vec<usize>,
-    proj_w: Vec<f32>,
-    proj_b: Vec<f32>,
-    proj_norm: LayerNorm,
-    d: usize,
+    proj: Projection,
     isa: Isa,
     scratch: Mutex<Vec<Scratch>>,
 }
@@ -81,7 +50,7 @@ impl std::fmt::Debug for NativePointEncoder {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("NativePointEncoder")
             .field("widths", &self.widths)
-            .field("d", &self.d)
+            .field("d", &self.proj.out_dim())
             .finish()
     }
 }
@@ -132,14 +101,10 @@ impl NativePointEncoder {
                 norm: LayerNorm::new(ln)?,
             });
         }
-        let d = enc.proj.ws.size()[0] as usize;
         Ok(Self {
             layers,
             widths,
-            proj_w: values(&enc.proj.ws)?,
-            proj_b: super::bias_values(enc.proj.bs.as_ref(), d)?,
-            proj_norm: LayerNorm::new(&enc.proj_norm)?,
-            d,
+            proj: Projection::new(&enc.proj, &enc.proj_norm)?,
             isa: Isa::detect(),
             scratch: Mutex::new(Vec::new()),
         })
@@ -190,10 +155,10 @@ impl NativePointEncoder {
         let pooled = self.pool(&pts, steps, n, threads.max(1));
         let out: Vec<f32> = pooled
             .chunks(self.last_width())
-            .flat_map(|p| self.project(p))
+            .flat_map(|p| self.proj.forward(p))
             .collect();
         Ok(Tensor::from_slice(&out)
-            .view([steps as i64, self.d as i64])
+            .view([steps as i64, self.proj.out_dim() as i64])
             .to_device(points.device()))
     }
 
@@ -284,27 +249,5 @@ impl NativePointEncoder {
                 );
             }
         }
-    }
-
-    /// Linear(256 → D) → LayerNorm of one pooled vector.
-    fn project(&self, pooled: &[f32]) -> Vec<f32> {
-        let c = pooled.len();
-        let mut y: Vec<f32> = (0..self.d)
-            .map(|o| {
-                let w = &self.proj_w[o * c..(o + 1) * c];
-                self.proj_b[o] + w.iter().zip(pooled).map(|(a, b)| a * b).sum::<f32>()
-            })
-            .collect();
-        let mean = y.iter().sum::<f32>() / self.d as f32;
-        let var = y.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / self.d as f32;
-        let rstd = 1.0 / (var + EPS).sqrt();
-        for ((v, g), b) in y
-            .iter_mut()
-            .zip(&self.proj_norm.gamma)
-            .zip(&self.proj_norm.beta)
-        {
-            *v = (*v - mean) * rstd * g + b;
-        }
-        y
     }
 }
