@@ -31,6 +31,11 @@ pub enum Precision {
     /// The fast layout with the large convolutions as bf16 GEMMs (the CPU default where the CPU
     /// has AMX-BF16 or AVX512-BF16); within 1e-2 of the reference in normalised action units.
     Bf16,
+    /// The native engine with int8 weights (a scale per output channel) and f32 arithmetic, the
+    /// last DDIM step in f32 (the CPU default on AVX2 CPUs without bf16 instructions, where
+    /// streaming the weights bounds the U-Net); within 1e-2 of the reference. On the libtorch
+    /// engine it runs as [`Precision::F32`].
+    Int8,
 }
 
 impl std::str::FromStr for Precision {
@@ -40,10 +45,11 @@ impl std::str::FromStr for Precision {
             "reference" => Ok(Self::Reference),
             "f32" => Ok(Self::F32),
             "bf16" => Ok(Self::Bf16),
+            "int8" => Ok(Self::Int8),
             _ => Err(crate::error::ModelError::UnknownName {
                 what: "precision",
                 name: s.into(),
-                known: "reference, f32, bf16".into(),
+                known: "reference, f32, bf16, int8".into(),
             }),
         }
     }
@@ -55,18 +61,20 @@ impl Precision {
             Self::Reference => "reference",
             Self::F32 => "f32",
             Self::Bf16 => "bf16",
+            Self::Int8 => "int8",
         }
     }
 
     /// The fastest precision known to stay within tolerance on `device`: bf16 on a CPU with
-    /// native bf16 matrix instructions, or with AVX2, where the native engine runs it with
-    /// bf16 weights widened to f32 ([`crate::native`]); f32 elsewhere. (On such a CPU the libtorch engine
-    /// would emulate bf16: force [`Precision::F32`] with it.)
+    /// native bf16 matrix instructions; int8 on other CPUs with AVX2 (native engine,
+    /// [`crate::native`]); f32 elsewhere.
     pub fn fastest_for(device: Device) -> Self {
-        let cpu_fast =
-            cpu_has_bf16_matmul() || crate::native::NativeUnet::has_widened_bf16_weights();
-        if device == Device::Cpu && cpu_fast {
+        if device != Device::Cpu {
+            Self::F32
+        } else if cpu_has_bf16_matmul() {
             Self::Bf16
+        } else if crate::native::NativeUnet::has_int8_weights() {
+            Self::Int8
         } else {
             Self::F32
         }
@@ -379,6 +387,11 @@ impl FastUnet {
     }
 
     fn build(unet: &Unet, ddim: &Ddim, precision: Precision) -> Self {
+        // int8 weights are the native engine's; here they run as f32.
+        let precision = match precision {
+            Precision::Int8 => Precision::F32,
+            p => p,
+        };
         let f32_tail = (precision == Precision::Bf16 && TAIL_STEPS_F32 > 0)
             .then(|| Box::new(Self::build(unet, ddim, Precision::F32)));
         let kind = if precision == Precision::Bf16 {

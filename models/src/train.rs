@@ -428,6 +428,8 @@ pub struct Trainer {
 }
 
 impl Trainer {
+    /// Seeds libtorch's process-wide generator and initialises from it: the same `seed` gives
+    /// the same weights as long as no other thread draws from that generator meanwhile.
     pub fn new(
         cfg: &PolicyConfig,
         fusion: FusionKind,

@@ -15,8 +15,14 @@ use tch::{nn, nn::Module, Device, Kind, Tensor};
 
 /// One libtorch thread per test: the test runner already runs one test per core, and OpenMP
 /// threads spinning against each other on a shared 2-core machine cost 10× in wall time.
-fn init() {
+/// One test at a time: weight initialisation and `Tensor::randn` draw from libtorch's
+/// process-wide generator, so a test running beside a seeded training run would change the
+/// weights that run starts from (and the resume test's two runs would differ).
+fn init() -> std::sync::MutexGuard<'static, ()> {
+    static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     tch::set_num_threads(1);
+    guard
 }
 
 fn obs_tensors(cfg: &PolicyConfig, b: i64, audio: bool) -> ObsTensors {
@@ -35,7 +41,7 @@ fn obs_tensors(cfg: &PolicyConfig, b: i64, audio: bool) -> ObsTensors {
 
 #[test]
 fn every_variant_has_the_right_shapes() {
-    init();
+    let _serial = init();
     tch::manual_seed(0);
     let cfg = PolicyConfig::tiny();
     let ddim = Ddim::new(cfg.train_steps, cfg.inference_steps);
@@ -85,7 +91,7 @@ fn every_variant_has_the_right_shapes() {
 /// Parameter counts equal those of the PyTorch reference (models/bench/torch_policy.py --count).
 #[test]
 fn parameter_counts_match_the_reference_network() {
-    init();
+    let _serial = init();
     let expected_cpu = [
         (FusionKind::PcState, 13_224_010),
         (FusionKind::Concat, 14_120_714),
@@ -106,7 +112,7 @@ fn parameter_counts_match_the_reference_network() {
 
 #[test]
 fn ddim_recovers_the_clean_sample_from_a_perfect_model() {
-    init();
+    let _serial = init();
     let ddim = Ddim::new(100, 10);
     assert_eq!(
         ddim.timesteps(),
@@ -126,7 +132,7 @@ fn ddim_recovers_the_clean_sample_from_a_perfect_model() {
 
 #[test]
 fn normaliser_maps_to_unit_range_and_keeps_constant_dims() {
-    init();
+    let _serial = init();
     let values = [0.0f32, 5.0, 2.0, 5.0, 4.0, 5.0];
     let n = LimitsNormaliser::fit(&values, 2);
     let x = Tensor::from_slice(&values).view([3, 2]);
@@ -141,7 +147,7 @@ fn normaliser_maps_to_unit_range_and_keeps_constant_dims() {
 
 #[test]
 fn one_batch_is_overfitted_to_near_zero_loss() {
-    init();
+    let _serial = init();
     let cfg = PolicyConfig::tiny();
     let mut trainer = Trainer::new(&cfg, FusionKind::Hierarchical, Device::Cpu, 1).unwrap();
     let obs = obs_tensors(&cfg, 4, true);
@@ -166,7 +172,7 @@ fn one_batch_is_overfitted_to_near_zero_loss() {
 /// would answer 0).
 #[test]
 fn bimodal_toy_recovers_both_modes() {
-    init();
+    let _serial = init();
     let mut cfg = PolicyConfig::tiny();
     cfg.action_dim = 1;
     cfg.horizon = 4;
@@ -302,7 +308,7 @@ fn observation(policy: &Policy, k: f32) -> Observation {
 
 #[test]
 fn sampler_pads_by_repeating_episode_edges() {
-    init();
+    let _serial = init();
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("d.zarr");
     let cfg = PolicyConfig::tiny();
@@ -347,7 +353,7 @@ fn sampler_pads_by_repeating_episode_edges() {
 
 #[test]
 fn trained_checkpoint_reloads_to_identical_actions() {
-    init();
+    let _serial = init();
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("d.zarr");
     write_store(&data, &PolicyConfig::tiny(), &[12, 15]);
@@ -379,7 +385,7 @@ fn trained_checkpoint_reloads_to_identical_actions() {
 
 #[test]
 fn resumed_training_matches_an_uninterrupted_run() {
-    init();
+    let _serial = init();
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("d.zarr");
     write_store(&data, &PolicyConfig::tiny(), &[12, 15]);
@@ -417,7 +423,7 @@ fn trained_policy_dir(dir: &Path) -> std::path::PathBuf {
 
 #[test]
 fn bad_checkpoints_are_typed_errors() {
-    init();
+    let _serial = init();
     let dir = tempfile::tempdir().unwrap();
     let policy = trained_policy_dir(dir.path());
     let load = |p: &Path| Policy::load(p, Device::Cpu);
@@ -498,7 +504,7 @@ fn bad_checkpoints_are_typed_errors() {
 
 #[test]
 fn bad_observations_are_typed_errors() {
-    init();
+    let _serial = init();
     let dir = tempfile::tempdir().unwrap();
     let policy = Policy::load(trained_policy_dir(dir.path()), Device::Cpu).unwrap();
     let good = observation(&policy, 0.0);
@@ -577,7 +583,7 @@ fn unit_manifest(cfg: &PolicyConfig, fusion: FusionKind) -> checkpoint::Manifest
 /// configuration (random weights: every layer contributes), on both engines.
 #[test]
 fn fast_paths_match_the_reference() {
-    init();
+    let _serial = init();
     tch::manual_seed(5);
     // Widths that put layers on all three libtorch paths: native f32 (64-channel level), bf16
     // GEMM (1024→64, 327 k weights) and bf16 GEMM with the split activation (512→512, 1.3 M
@@ -598,10 +604,18 @@ fn fast_paths_match_the_reference() {
             "{engine:?} f32 fast path differs by {f32_diff}"
         );
         let bf16_diff = max_diff_vs_reference(&mut policy, &obs, Precision::Bf16, engine);
-        println!("{engine:?} fast f32: {f32_diff:.2e}, bf16: {bf16_diff:.2e} (normalised units)");
+        let int8_diff = max_diff_vs_reference(&mut policy, &obs, Precision::Int8, engine);
+        println!(
+            "{engine:?} fast f32: {f32_diff:.2e}, bf16: {bf16_diff:.2e}, int8: {int8_diff:.2e} \
+             (normalised units)"
+        );
         assert!(
             bf16_diff <= 1e-2,
             "{engine:?} bf16 fast path differs by {bf16_diff}"
+        );
+        assert!(
+            int8_diff <= 1e-2,
+            "{engine:?} int8 fast path differs by {int8_diff}"
         );
     }
     // Policy::load / from_parts pick the native engine on an AVX-512 CPU for this width.
@@ -617,7 +631,7 @@ fn fast_paths_match_the_reference() {
 /// in bf16, so that the bf16 kernels run), on 1 and 2 threads.
 #[test]
 fn native_engine_matches_the_reference_for_every_fusion() {
-    init();
+    let _serial = init();
     let cfg = PolicyConfig::tiny();
     let ddim = Ddim::new(cfg.train_steps, cfg.inference_steps);
     for (i, fusion) in FusionKind::ALL.into_iter().enumerate() {
@@ -639,6 +653,13 @@ fn native_engine_matches_the_reference_for_every_fusion() {
             bf16_diff <= 1e-2,
             "{fusion}: native bf16 differs by {bf16_diff}"
         );
+        let int8_diff = if NativeUnet::has_int8_weights() {
+            let d = max_diff_vs_reference(&mut policy, &obs, Precision::Int8, Engine::Native);
+            assert!(d <= 1e-2, "{fusion}: native int8 differs by {d}");
+            d
+        } else {
+            f64::NAN
+        };
         let net = policy.net();
         let z = tch::no_grad(|| net.encode(&obs));
         let noise = policy.noise(3);
@@ -686,7 +707,8 @@ fn native_engine_matches_the_reference_for_every_fusion() {
             assert!(native_audio.forward(&wrong, 1).is_err(), "a short window");
         }
         println!(
-            "{fusion}: native f32 {f32_diff:.1e}, bf16 {bf16_diff:.1e}, all-bf16 {all_bf16:.1e}"
+            "{fusion}: native f32 {f32_diff:.1e}, bf16 {bf16_diff:.1e}, all-bf16 {all_bf16:.1e}, \
+             int8 {int8_diff:.1e}"
         );
     }
 }
@@ -694,7 +716,7 @@ fn native_engine_matches_the_reference_for_every_fusion() {
 /// The full `cpu` configuration on the native engine, as `avp bench policy` runs it.
 #[test]
 fn native_engine_matches_the_reference_on_the_cpu_config() {
-    init();
+    let _serial = init();
     tch::manual_seed(7);
     let cfg = PolicyConfig::cpu();
     let vs = nn::VarStore::new(Device::Cpu);
@@ -704,14 +726,37 @@ fn native_engine_matches_the_reference_on_the_cpu_config() {
     let obs = policy
         .observation_tensors(&observation(&policy, 1.0))
         .unwrap();
-    let bf16_diff = max_diff_vs_reference(&mut policy, &obs, Precision::Bf16, Engine::Native);
-    println!("cpu config, native bf16: {bf16_diff:.2e} (normalised units)");
-    assert!(bf16_diff <= 1e-2, "native bf16 differs by {bf16_diff}");
+    for precision in [Precision::Bf16, Precision::Int8] {
+        let diff = max_diff_vs_reference(&mut policy, &obs, precision, Engine::Native);
+        println!("cpu config, native {precision:?}: {diff:.2e} (normalised units)");
+        assert!(diff <= 1e-2, "native {precision:?} differs by {diff}");
+    }
+}
+
+/// Trained weights (the committed pour policy) have wider ranges per channel than a fresh
+/// initialisation, which is where int8 rounding would show.
+#[test]
+fn reduced_precisions_keep_the_trained_pour_policy_within_tolerance() {
+    let _serial = init();
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/policy/pour_small");
+    let mut policy = Policy::load_with(&dir, Device::Cpu, Precision::Reference).unwrap();
+    if !NativeUnet::supports(policy.config(), Device::Cpu) || !NativeUnet::has_int8_weights() {
+        println!("SKIPPED: no AVX2 for the native engine's reduced precisions");
+        return;
+    }
+    let obs = policy
+        .observation_tensors(&observation(&policy, 3.0))
+        .unwrap();
+    for precision in [Precision::Bf16, Precision::Int8] {
+        let diff = max_diff_vs_reference(&mut policy, &obs, precision, Engine::Native);
+        println!("pour_small, native {precision:?}: {diff:.2e} (normalised units)");
+        assert!(diff <= 1e-2, "{precision:?} differs by {diff}");
+    }
 }
 
 #[test]
 fn audio_pretraining_learns_and_loads_into_the_policy() {
-    init();
+    let _serial = init();
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("d.zarr");
     write_store(&data, &PolicyConfig::tiny(), &[20, 20]);

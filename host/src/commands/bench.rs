@@ -33,7 +33,7 @@ pub struct PolicyArgs {
     /// libtorch intra-op threads.
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Sampling path: reference, f32 or bf16 (default: the fastest for the device).
+    /// Sampling path: reference, f32, bf16 or int8 (default: the fastest for the device).
     #[arg(long)]
     pub precision: Option<String>,
     /// Engine of a fast path: native or libtorch (default: the faster for the configuration).

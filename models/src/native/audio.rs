@@ -8,7 +8,7 @@ use std::sync::Mutex;
 
 use tch::Tensor;
 
-use super::kernels::{ConvIo, ConvWeights, Isa, LANES};
+use super::kernels::{ConvIo, ConvWeights, Form, Isa, LANES};
 use super::projection::Projection;
 use super::team::{run_team, share, SpinBarrier};
 use super::{bias_values, values};
@@ -84,7 +84,7 @@ impl Strided {
         let panels = 0..self.conv.panels;
         // SAFETY: `input` holds `cin` channels of `lp` columns, which cover every column the
         // taps read for `rows` output rows; `out` holds rows × stride values.
-        unsafe { self.conv.run(&io, panels, false, isa) };
+        unsafe { self.conv.run(&io, panels, Form::F32, isa) };
         out
     }
 }

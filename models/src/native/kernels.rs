@@ -79,6 +79,16 @@ pub(crate) fn from_bf16(h: u16) -> f32 {
     f32::from_bits((h as u32) << 16)
 }
 
+/// The weights a convolution call runs on, where the layer has that form (else f32).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Form {
+    F32,
+    /// bf16: with bf16 activations on AVX512-BF16, widened to f32 in registers on AVX2.
+    Bf16,
+    /// int8 with a scale per output channel (AVX2).
+    Int8,
+}
+
 /// Where one convolution call reads and writes. Pointers are raw because the threads of a
 /// chunk share the activation arena (each writes only its own output panels).
 #[derive(Debug, Clone, Copy)]
@@ -93,6 +103,15 @@ pub(crate) struct ConvIo {
     /// `out + r·out_stride + c`.
     pub out: *mut f32,
     pub out_stride: usize,
+}
+
+/// Symmetric int8 weights: w ≈ q · scale[output channel]. The scale multiplies the sum, so
+/// the kernel widens q without a multiply (a sign extension and a conversion per 8).
+#[derive(Debug)]
+pub(crate) struct Int8Weights {
+    pub q: super::aligned::AlignedVec<i8>,
+    /// panels·16 (zero beyond C_out).
+    pub scale: super::aligned::AlignedVec<f32>,
 }
 
 /// The fixed geometry and packed weights of one convolution-like layer.
@@ -115,6 +134,8 @@ pub(crate) struct ConvWeights {
     /// `w32` as bf16 for the AVX2 kernel ([`Self::add_widened_bf16`]): the same order, each
     /// 16-channel row as 8 u32 that hold channels (j, j + 8).
     pub wb: Option<super::aligned::AlignedVec<u16>>,
+    /// `w32` as int8 with a scale per output channel ([`Self::add_int8`]), same order.
+    pub wq: Option<Int8Weights>,
     /// panels·16 (zero beyond C_out).
     pub bias: super::aligned::AlignedVec<f32>,
     /// The padded input columns that hold data; the rest are zero padding, whose products
@@ -178,9 +199,52 @@ impl ConvWeights {
             w32,
             w16,
             wb: None,
+            wq: None,
             bias: b,
             data_cols: 0..usize::MAX,
         }
+    }
+
+    /// Adds the int8 form of the weights: per output channel, the largest |w| maps to 127.
+    pub(crate) fn add_int8(&mut self) {
+        let w = self.w32.as_slice();
+        let lanes = self.panels * LANES;
+        let mut scale = super::aligned::AlignedVec::zeroed(lanes);
+        let per_panel = w.len() / self.panels.max(1);
+        for (c, sc) in scale.as_mut_slice().iter_mut().enumerate() {
+            let (p, j) = (c / LANES, c % LANES);
+            let panel = &w[p * per_panel..(p + 1) * per_panel];
+            let max = panel
+                .iter()
+                .skip(j)
+                .step_by(LANES)
+                .fold(0f32, |m, v| m.max(v.abs()));
+            *sc = max / 127.0;
+        }
+        let mut q = super::aligned::AlignedVec::zeroed(w.len());
+        for (i, (d, &v)) in q.as_mut_slice().iter_mut().zip(w).enumerate() {
+            let sc = scale.as_slice()[(i / per_panel) * LANES + i % LANES];
+            *d = if sc > 0.0 {
+                (v / sc).round().clamp(-127.0, 127.0) as i8
+            } else {
+                0
+            };
+        }
+        self.wq = Some(Int8Weights { q, scale });
+    }
+
+    /// The weights as the int8 form represents them (tests compare the kernel with these).
+    #[cfg(test)]
+    pub(crate) fn int8_values(&self) -> Option<Vec<f32>> {
+        let Int8Weights { q, scale } = self.wq.as_ref()?;
+        let per_panel = q.len() / self.panels.max(1);
+        Some(
+            q.as_slice()
+                .iter()
+                .enumerate()
+                .map(|(i, &v)| v as f32 * scale.as_slice()[(i / per_panel) * LANES + i % LANES])
+                .collect(),
+        )
     }
 
     /// Marks the input columns `first..first + len` as the only ones holding data.
@@ -231,13 +295,19 @@ impl ConvWeights {
         &self,
         io: &ConvIo,
         panels: std::ops::Range<usize>,
-        bf16: bool,
+        form: Form,
         isa: Isa,
     ) {
         #[cfg(target_arch = "x86_64")]
-        if bf16 && self.wb.is_some() && isa.avx2_fma {
-            return unsafe { avx2::run::<true>(self, io, panels) };
+        if isa.avx2_fma {
+            if form == Form::Int8 && self.wq.is_some() {
+                return unsafe { avx2::run::<{ avx2::INT8 }>(self, io, panels) };
+            }
+            if form == Form::Bf16 && self.wb.is_some() {
+                return unsafe { avx2::run::<{ avx2::BF16 }>(self, io, panels) };
+            }
         }
+        let bf16 = form == Form::Bf16;
         let bf16 = bf16 && self.w16.is_some() && !io.src_bf.is_null();
         #[cfg(target_arch = "x86_64")]
         {
@@ -248,7 +318,7 @@ impl ConvWeights {
                 return unsafe { avx512::run_f32(self, io, panels) };
             }
             if !bf16 && isa.avx2_fma {
-                return unsafe { avx2::run::<false>(self, io, panels) };
+                return unsafe { avx2::run::<{ avx2::F32 }>(self, io, panels) };
             }
         }
         let _ = isa;
@@ -483,12 +553,27 @@ mod avx2 {
     use super::{ConvIo, ConvWeights, LANES};
     use std::arch::x86_64::*;
 
-    /// The 16 weights of a panel row at `off`, as channels 0..8 and 8..16: f32, or (HALF)
-    /// bf16 widened by a shift (channel j, low half of u32 j) and a mask (channel j + 8).
+    /// Weight forms of the AVX2 kernel.
+    pub(super) const F32: u8 = 0;
+    pub(super) const BF16: u8 = 1;
+    pub(super) const INT8: u8 = 2;
+
+    /// The 16 weights of a panel row at `off`, as channels 0..8 and 8..16: f32; bf16 widened
+    /// by a shift (channel j, low half of u32 j) and a mask (channel j + 8); or int8 widened
+    /// by a sign extension and a conversion (unscaled: the store applies the scale).
     #[inline(always)]
-    unsafe fn load16<const HALF: bool>(w: &ConvWeights, off: usize) -> [__m256; 2] {
+    unsafe fn load16<const FORM: u8>(w: &ConvWeights, off: usize) -> [__m256; 2] {
         unsafe {
-            match (HALF, w.wb.as_ref()) {
+            if FORM == INT8 {
+                if let Some(q) = w.wq.as_ref() {
+                    let p = q.q.as_ptr().add(off) as *const __m128i;
+                    let widen = |p: *const __m128i| {
+                        _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(_mm_loadl_epi64(p)))
+                    };
+                    return [widen(p), widen((p as *const i8).add(8) as *const __m128i)];
+                }
+            }
+            match (FORM == BF16, w.wb.as_ref()) {
                 (true, Some(b)) => {
                     let v = _mm256_load_si256(b.as_ptr().add(off) as *const __m256i);
                     let high = _mm256_set1_epi32(0xFFFF_0000_u32 as i32);
@@ -506,11 +591,11 @@ mod avx2 {
     }
 
     /// R rows × P panels of f32 output, a panel being two 8-lane halves: per input channel,
-    /// R broadcasts and 2P weight vectors (widened bf16 when HALF) feed 2·R·P fused multiply-adds. S is
+    /// R broadcasts and 2P weight vectors (widened from FORM) feed 2·R·P fused multiply-adds. S is
     /// the input step. At most 12 accumulators, so they, a broadcast and the weights fit the 16
     /// ymm registers. Rows that one tap would feed only from zero padding are skipped.
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn micro<const R: usize, const P: usize, const S: usize, const HALF: bool>(
+    unsafe fn micro<const R: usize, const P: usize, const S: usize, const FORM: u8>(
         w: &ConvWeights,
         io: &ConvIo,
         r0: usize,
@@ -529,11 +614,11 @@ mod avx2 {
             unsafe {
                 match w.padding_rows(col, r0, R) {
                     (f, b) if f + b >= R => {}
-                    (1, 0) => accumulate::<R, P, S, HALF, 1, 0>(&mut acc, w, &tap),
-                    (2, 0) => accumulate::<R, P, S, HALF, 2, 0>(&mut acc, w, &tap),
-                    (0, 1) => accumulate::<R, P, S, HALF, 0, 1>(&mut acc, w, &tap),
-                    (0, 2) => accumulate::<R, P, S, HALF, 0, 2>(&mut acc, w, &tap),
-                    _ => accumulate::<R, P, S, HALF, 0, 0>(&mut acc, w, &tap),
+                    (1, 0) => accumulate::<R, P, S, FORM, 1, 0>(&mut acc, w, &tap),
+                    (2, 0) => accumulate::<R, P, S, FORM, 2, 0>(&mut acc, w, &tap),
+                    (0, 1) => accumulate::<R, P, S, FORM, 0, 1>(&mut acc, w, &tap),
+                    (0, 2) => accumulate::<R, P, S, FORM, 0, 2>(&mut acc, w, &tap),
+                    _ => accumulate::<R, P, S, FORM, 0, 0>(&mut acc, w, &tap),
                 }
             }
         }
@@ -545,7 +630,14 @@ mod avx2 {
                     unsafe {
                         let bias = _mm256_load_ps(w.bias.as_ptr().add(c + 8 * h));
                         let out = io.out.add(t * io.out_stride + c + 8 * h);
-                        _mm256_storeu_ps(out, _mm256_add_ps(*v, bias));
+                        let y = match w.wq.as_ref().filter(|_| FORM == INT8) {
+                            Some(q) => {
+                                let scale = _mm256_load_ps(q.scale.as_ptr().add(c + 8 * h));
+                                _mm256_fmadd_ps(*v, scale, bias)
+                            }
+                            None => _mm256_add_ps(*v, bias),
+                        };
+                        _mm256_storeu_ps(out, y);
                     }
                 }
             }
@@ -566,7 +658,7 @@ mod avx2 {
         const R: usize,
         const P: usize,
         const S: usize,
-        const HALF: bool,
+        const FORM: u8,
         const FRONT: usize,
         const BACK: usize,
     >(
@@ -579,7 +671,7 @@ mod avx2 {
             unsafe {
                 let mut wv = [[_mm256_setzero_ps(); 2]; P];
                 for p in 0..P {
-                    wv[p] = load16::<HALF>(w, wp[p]);
+                    wv[p] = load16::<FORM>(w, wp[p]);
                     wp[p] += LANES;
                 }
                 for (r, row) in acc.iter_mut().enumerate().take(R - BACK).skip(FRONT) {
@@ -598,8 +690,9 @@ mod avx2 {
     const SHAPES: [(usize, usize); 4] = [(6, 1), (4, 1), (2, 2), (1, 2)];
 
     /// # Safety
-    /// As [`ConvWeights::run`], on a CPU with AVX2 and FMA (HALF: with `w.wb` set).
-    pub(super) unsafe fn run<const HALF: bool>(
+    /// As [`ConvWeights::run`], on a CPU with AVX2 and FMA (with `w.wb` for BF16, `w.wq` for
+    /// INT8).
+    pub(super) unsafe fn run<const FORM: u8>(
         w: &ConvWeights,
         io: &ConvIo,
         panels: std::ops::Range<usize>,
@@ -618,18 +711,18 @@ mod avx2 {
                 let p = if panels.end - p0 >= pw { pw } else { 1 };
                 unsafe {
                     match (r, p, stride2) {
-                        (6, 1, false) => micro::<6, 1, 1, HALF>(w, io, r0, p0),
-                        (4, 1, false) => micro::<4, 1, 1, HALF>(w, io, r0, p0),
-                        (2, 2, false) => micro::<2, 2, 1, HALF>(w, io, r0, p0),
-                        (2, 1, false) => micro::<2, 1, 1, HALF>(w, io, r0, p0),
-                        (1, 2, false) => micro::<1, 2, 1, HALF>(w, io, r0, p0),
-                        (1, 1, false) => micro::<1, 1, 1, HALF>(w, io, r0, p0),
-                        (6, 1, true) => micro::<6, 1, 2, HALF>(w, io, r0, p0),
-                        (4, 1, true) => micro::<4, 1, 2, HALF>(w, io, r0, p0),
-                        (2, 2, true) => micro::<2, 2, 2, HALF>(w, io, r0, p0),
-                        (2, 1, true) => micro::<2, 1, 2, HALF>(w, io, r0, p0),
-                        (1, 2, true) => micro::<1, 2, 2, HALF>(w, io, r0, p0),
-                        (1, 1, true) => micro::<1, 1, 2, HALF>(w, io, r0, p0),
+                        (6, 1, false) => micro::<6, 1, 1, FORM>(w, io, r0, p0),
+                        (4, 1, false) => micro::<4, 1, 1, FORM>(w, io, r0, p0),
+                        (2, 2, false) => micro::<2, 2, 1, FORM>(w, io, r0, p0),
+                        (2, 1, false) => micro::<2, 1, 1, FORM>(w, io, r0, p0),
+                        (1, 2, false) => micro::<1, 2, 1, FORM>(w, io, r0, p0),
+                        (1, 1, false) => micro::<1, 1, 1, FORM>(w, io, r0, p0),
+                        (6, 1, true) => micro::<6, 1, 2, FORM>(w, io, r0, p0),
+                        (4, 1, true) => micro::<4, 1, 2, FORM>(w, io, r0, p0),
+                        (2, 2, true) => micro::<2, 2, 2, FORM>(w, io, r0, p0),
+                        (2, 1, true) => micro::<2, 1, 2, FORM>(w, io, r0, p0),
+                        (1, 2, true) => micro::<1, 2, 2, FORM>(w, io, r0, p0),
+                        (1, 1, true) => micro::<1, 1, 2, FORM>(w, io, r0, p0),
                         _ => unreachable!("block shapes come from SHAPES"),
                     }
                 }
@@ -653,8 +746,20 @@ mod tests {
     }
 
     /// One layer's output by the given ISA (and bf16 flag) on a padded random input.
-    fn run(w: &ConvWeights, cin: usize, lp: usize, bf16: bool, isa: Isa) -> Vec<f32> {
-        let x = pseudo(1, cin * lp);
+    fn run(w: &ConvWeights, cin: usize, lp: usize, form: Form, isa: Isa) -> Vec<f32> {
+        let bf16 = form == Form::Bf16;
+        // Zero padding outside the layer's data columns, as the U-Net's buffers have.
+        let x: Vec<f32> = pseudo(1, cin * lp)
+            .into_iter()
+            .enumerate()
+            .map(|(i, v)| {
+                if w.data_cols.contains(&(i % lp)) {
+                    v
+                } else {
+                    0.0
+                }
+            })
+            .collect();
         let pairs: Vec<u32> = (0..cin.div_ceil(2) * lp)
             .map(|k| {
                 let (i, j) = (k / lp, k % lp);
@@ -682,7 +787,7 @@ mod tests {
             out_stride: stride,
         };
         // SAFETY: the buffers above cover every column and row the geometry addresses.
-        unsafe { w.run(&io, 0..w.panels, bf16, isa) };
+        unsafe { w.run(&io, 0..w.panels, form, isa) };
         out.as_slice().to_vec()
     }
 
@@ -708,26 +813,37 @@ mod tests {
         ] {
             let pad: usize = 2;
             let lp = (rows * in_step + 2 * pad + 4).next_multiple_of(16);
-            let cols: Vec<usize> = (0..taps).map(|t| t + pad / 2).collect();
+            // Centred taps, as the U-Net's layers read them.
+            let cols: Vec<usize> = (0..taps).map(|t| pad + t - taps / 2).collect();
             let wv = pseudo(2, cout * cin * taps);
             let bias = pseudo(3, cout);
-            let w = ConvWeights::pack(
-                cout,
-                cin,
-                cols,
-                in_step,
-                rows,
-                (0, 1),
-                &bias,
-                true,
-                |co, ci, t| wv[(co * cin + ci) * taps + t],
-            );
-            for (isa, bf16) in [(detected, false), (detected, true), (avx2_only, false)] {
-                if (bf16 && !isa.avx512_bf16) || !isa.vector() {
+            // Rows whose taps read padding are skipped (at both ends for these geometries).
+            let pack = |bf16: bool, weight: &dyn Fn(usize, usize, usize) -> f32| {
+                ConvWeights::pack(
+                    cout,
+                    cin,
+                    cols.clone(),
+                    in_step,
+                    rows,
+                    (0, 1),
+                    &bias,
+                    bf16,
+                    weight,
+                )
+                .with_data_columns(pad, rows * in_step)
+            };
+            let original = |co: usize, ci: usize, t: usize| wv[(co * cin + ci) * taps + t];
+            let w = pack(true, &original);
+            for (isa, form) in [
+                (detected, Form::F32),
+                (detected, Form::Bf16),
+                (avx2_only, Form::F32),
+            ] {
+                if (form == Form::Bf16 && !isa.avx512_bf16) || !isa.vector() {
                     continue;
                 }
-                let fast = run(&w, cin, lp, bf16, isa);
-                let slow = run(&w, cin, lp, bf16, Isa::portable());
+                let fast = run(&w, cin, lp, form, isa);
+                let slow = run(&w, cin, lp, form, Isa::portable());
                 let worst = fast
                     .iter()
                     .zip(&slow)
@@ -736,37 +852,45 @@ mod tests {
                 let tol = 1e-5 * (cin * taps) as f32;
                 assert!(
                     worst <= tol,
-                    "{cout}x{cin} rows {rows} step {in_step} bf16 {bf16}: {worst}"
+                    "{cout}x{cin} rows {rows} step {in_step} {form:?}: {worst}"
                 );
             }
-            if detected.widened_bf16_weights() {
-                // Widened bf16 weights against the f32 loops on the same weights rounded to
-                // bf16: equal up to summation order, so the lane layout is checked exactly.
-                let rounded = ConvWeights::pack(
-                    cout,
+            if !detected.avx2_fma {
+                continue;
+            }
+            // Widened bf16 and int8 weights against the f32 loops on the weights those forms
+            // represent: equal up to summation order, so the lane layouts are checked exactly.
+            let mut int8 = pack(false, &original);
+            int8.add_int8();
+            let int8_values = int8.int8_values().expect("int8 form");
+            let mut bf16 = pack(false, &original);
+            bf16.add_widened_bf16();
+            let per_panel = taps * cin * LANES;
+            let as_int8 = |co: usize, ci: usize, t: usize| {
+                int8_values[(co / LANES) * per_panel + (t * cin + ci) * LANES + co % LANES]
+            };
+            let as_bf16 = |co: usize, ci: usize, t: usize| from_bf16(to_bf16(original(co, ci, t)));
+            let cases: [(Form, &ConvWeights, &dyn Fn(usize, usize, usize) -> f32); 2] =
+                [(Form::Bf16, &bf16, &as_bf16), (Form::Int8, &int8, &as_int8)];
+            for (form, reduced, represented) in cases {
+                let fast = run(reduced, cin, lp, form, avx2_only);
+                let slow = run(
+                    &pack(false, represented),
                     cin,
-                    w.cols.clone(),
-                    in_step,
-                    rows,
-                    (0, 1),
-                    &bias,
-                    false,
-                    |co, ci, t| from_bf16(to_bf16(wv[(co * cin + ci) * taps + t])),
+                    lp,
+                    Form::F32,
+                    Isa::portable(),
                 );
-                let mut w = w;
-                w.add_widened_bf16();
-                let fast = run(&w, cin, lp, true, detected);
-                let slow = run(&rounded, cin, lp, false, Isa::portable());
-                let unrounded = run(&w, cin, lp, false, Isa::portable());
+                let unrounded = run(reduced, cin, lp, Form::F32, Isa::portable());
                 let worst = fast
                     .iter()
                     .zip(&slow)
                     .map(|(a, b)| (a - b).abs())
                     .fold(0.0f32, f32::max);
-                assert_ne!(fast, unrounded, "the bf16 weights were used");
+                assert_ne!(fast, unrounded, "{form:?}: the reduced weights were used");
                 assert!(
                     worst <= 1e-5 * (cin * taps) as f32,
-                    "{cout}x{cin} widened bf16: {worst}"
+                    "{cout}x{cin} {form:?}: {worst}"
                 );
             }
         }

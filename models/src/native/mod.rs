@@ -18,11 +18,15 @@
 //! - with T threads, each computes the whole GroupNorm groups of its share of every layer's
 //!   output channels, and the threads meet at a spin barrier between layers ([`team`]).
 //!
-//! On CPUs without AVX512-BF16 but with AVX2, [`Precision::Bf16`] means bf16 weights widened
-//! to f32 in registers instead (every convolution; f32 activations and arithmetic), which halves
-//! the bytes that bound those CPUs. Otherwise, [`Precision::Bf16`] runs the convolutions that
-//! [`Bf16Rule`] picks with bf16 weights and activations (`vdpbf16ps`, f32 accumulation) and the last [`TAIL_STEPS_F32`] DDIM step(s)
-//! entirely in f32, as the libtorch fast path does.
+//! Reduced precision, every DDIM step but the last [`TAIL_STEPS_F32`] (whose clean-sample
+//! prediction *is* the chunk, so it runs in f32):
+//! - [`Precision::Bf16`] on AVX512-BF16: the convolutions that [`Bf16Rule`] picks with bf16
+//!   weights and activations (`vdpbf16ps`, f32 accumulation), as the libtorch fast path does;
+//! - [`Precision::Bf16`] on AVX2 only: bf16 weights widened to f32 in registers;
+//! - [`Precision::Int8`] (AVX2): int8 weights with a scale per output channel, f32 activations
+//!   and arithmetic. Where the CPU has no bf16 instructions streaming the weights from DRAM
+//!   bounds the U-Net (~17 GB/s for the 2-core box's two cores), so a quarter of the bytes is
+//!   the lever: the `cpu` chunk went 35 ms (f32) → 25 (widened bf16) → 23 (int8) there.
 //!
 //! [`NativePointEncoder`] and [`NativeAudioEncoder`] do the same for the point and audio
 //! encoders, which libtorch ran in ~2.7 and ~1 ms per chunk on this engine's machines.
@@ -50,7 +54,7 @@ use crate::fast_unet::{Precision, TAIL_STEPS_F32};
 use crate::unet::{Conv1dBlock, ResBlock, Unet};
 use aligned::AlignedVec;
 use epilogue::{Epilogue, Norm, Residual, MAX_GROUPS};
-use kernels::{ConvIo, ConvWeights, Isa, LANES};
+use kernels::{ConvIo, ConvWeights, Form, Isa, LANES};
 use team::{run_team, share, SpinBarrier};
 
 /// Which convolutions the bf16 path runs in bf16: those with at least `min_weights` weights and
@@ -372,9 +376,10 @@ struct Builder {
     layout: Layout,
     /// The bf16 rule, when the plan is bf16 and the CPU has AVX512-BF16.
     bf16: Option<Bf16Rule>,
-    /// The plan is bf16 but the CPU runs reduced precision as widened bf16 weights (every U-Net
-    /// convolution: without AVX-512 they are all bound by their weights' bytes).
-    widened_bf16: bool,
+    /// The form every U-Net convolution adds to its f32 weights on AVX2: widened bf16 (a bf16
+    /// plan without AVX512-BF16) or int8 (an int8 plan). Without AVX-512 streaming the weights
+    /// bounds every layer.
+    avx2_form: Option<Form>,
     pad: usize,
     dsed: i64,
     step_feats: Tensor,
@@ -395,8 +400,10 @@ impl Builder {
     /// runs reduced precision that way.
     fn track(&mut self, conv: &mut ConvWeights) {
         self.raw_stride = self.raw_stride.max(conv.panels * LANES);
-        if self.widened_bf16 {
-            conv.add_widened_bf16();
+        match self.avx2_form {
+            Some(Form::Bf16) => conv.add_widened_bf16(),
+            Some(Form::Int8) => conv.add_int8(),
+            _ => {}
         }
     }
 
@@ -691,12 +698,12 @@ impl NativeUnet {
         Isa::detect().vector()
     }
 
-    /// Whether this CPU runs [`Precision::Bf16`] as widened bf16 weights (AVX2, no AVX512-BF16).
-    pub fn has_widened_bf16_weights() -> bool {
-        Isa::detect().widened_bf16_weights()
+    /// Whether this CPU runs [`Precision::Int8`] (AVX2 and FMA).
+    pub fn has_int8_weights() -> bool {
+        Isa::detect().avx2_fma
     }
 
-    /// Pack `unet`'s current weights for `ddim`'s schedule (`precision` F32 or Bf16, with the
+    /// Pack `unet`'s current weights for `ddim`'s schedule (`precision` F32, Bf16 or Int8, with the
     /// default [`Bf16Rule`]).
     pub fn new(
         unet: &Unet,
@@ -731,6 +738,11 @@ impl NativeUnet {
                 "the native U-Net needs widths in multiples of {LANES} and at most {MAX_GROUPS} groups"
             )));
         }
+        if precision == Precision::Int8 && !isa.avx2_fma {
+            return Err(ModelError::BadConfig(
+                "int8 weights need a CPU with AVX2 and FMA".into(),
+            ));
+        }
         let steps = ddim.steps();
         let step_feats = unet.schedule_step_features(ddim);
         let pad = (cfg.kernel / 2).max(1);
@@ -740,7 +752,11 @@ impl NativeUnet {
                 ..Default::default()
             },
             bf16: (precision == Precision::Bf16 && isa.avx512_bf16).then_some(rule),
-            widened_bf16: precision == Precision::Bf16 && isa.widened_bf16_weights(),
+            avx2_form: match precision {
+                Precision::Bf16 if isa.widened_bf16_weights() => Some(Form::Bf16),
+                Precision::Int8 => Some(Form::Int8),
+                _ => None,
+            },
             pad,
             dsed: unet.step_embed as i64,
             step_feats,
@@ -956,16 +972,28 @@ impl NativeUnet {
         }
     }
 
+    /// The weights DDIM step `k` runs on: the plan's reduced form, except the last
+    /// [`TAIL_STEPS_F32`] step(s) in f32, whose clean-sample prediction *is* the chunk.
+    fn step_form(&self, k: usize) -> Form {
+        if k + TAIL_STEPS_F32 >= self.steps.len() {
+            return Form::F32;
+        }
+        match self.precision {
+            Precision::Bf16 => Form::Bf16,
+            Precision::Int8 => Form::Int8,
+            Precision::F32 | Precision::Reference => Form::F32,
+        }
+    }
+
     /// The whole chunk on thread `tid` of `threads`.
     unsafe fn program(&self, arena: Arena, barrier: &SpinBarrier, tid: usize, threads: usize) {
         unsafe {
             self.film_rows(arena, tid, threads);
             barrier.wait();
-            let first_tail = self.steps.len().saturating_sub(TAIL_STEPS_F32);
             for (k, step) in self.steps.iter().enumerate() {
-                let bf16 = self.precision == Precision::Bf16 && k < first_tail;
+                let form = self.step_form(k);
                 for stage in &self.stages {
-                    self.stage(stage, arena, k, bf16, barrier, tid, threads);
+                    self.stage(stage, arena, k, form, barrier, tid, threads);
                 }
                 if tid == 0 {
                     self.ddim_update(arena, step);
@@ -986,7 +1014,7 @@ impl NativeUnet {
                 out: arena.f.add(self.film_cond),
                 out_stride: self.film_stride,
             };
-            self.film_z.run(&io, panels.clone(), false, self.isa);
+            self.film_z.run(&io, panels.clone(), Form::F32, self.isa);
             let cond = arena.f.add(self.film_cond);
             let steps = self.film_steps.as_ptr();
             let all = arena.f.add(self.film_all);
@@ -1005,12 +1033,14 @@ impl NativeUnet {
         stage: &Stage,
         arena: Arena,
         k: usize,
-        bf16: bool,
+        form: Form,
         barrier: &SpinBarrier,
         tid: usize,
         threads: usize,
     ) {
         let isa = self.isa;
+        // bf16 activations: read and written where an AVX512-BF16 layer reads them.
+        let bf16 = form == Form::Bf16;
         unsafe {
             match stage {
                 Stage::Res(r) => {
@@ -1019,7 +1049,7 @@ impl NativeUnet {
                     r.conv0.run(
                         &self.io(arena, r.src, self.raw, bf16),
                         panels.clone(),
-                        bf16,
+                        form,
                         isa,
                     );
                     let film = arena.f.add(self.film_all + k * self.film_stride + r.film);
@@ -1030,13 +1060,13 @@ impl NativeUnet {
                     r.conv1.run(
                         &self.io(arena, r.hid, self.raw, bf16),
                         panels.clone(),
-                        bf16,
+                        form,
                         isa,
                     );
                     let mut e = self.epilogue(arena, r.rows, r.dst, bf16);
                     e.residual = match &r.residual {
                         Some(conv) => {
-                            conv.run(&self.io(arena, r.src, self.res, bf16), panels, bf16, isa);
+                            conv.run(&self.io(arena, r.src, self.res, bf16), panels, form, isa);
                             Residual::TimeMajor {
                                 ptr: arena.f.add(self.res),
                                 stride: self.raw_stride,
@@ -1061,7 +1091,7 @@ impl NativeUnet {
                         conv.run(
                             &self.io(arena, *src, self.raw, bf16),
                             panels.clone(),
-                            bf16,
+                            form,
                             isa,
                         );
                     }
@@ -1079,7 +1109,7 @@ impl NativeUnet {
                     conv.run(
                         &self.io(arena, *src, self.raw, bf16),
                         panels_of(&ch),
-                        bf16,
+                        form,
                         isa,
                     );
                     let e = self.epilogue(arena, conv.rows, *dst, false);
@@ -1096,7 +1126,7 @@ impl NativeUnet {
         unsafe {
             let io = self.io(arena, self.final_src, self.raw, false);
             self.final_conv
-                .run(&io, 0..self.final_conv.panels, false, self.isa);
+                .run(&io, 0..self.final_conv.panels, Form::F32, self.isa);
             let x = self.f32_ptr(arena, self.x_in);
             let lp = self.lp(self.x_in);
             let x0 = arena.f.add(self.raw);
@@ -1131,14 +1161,14 @@ impl NativeUnet {
             u: guard.u.as_mut_ptr(),
         };
         let barrier = SpinBarrier::new(1);
-        let bf16 = self.precision == Precision::Bf16;
+        let form = self.step_form(0);
         let mut out = Vec::new();
         for stage in &self.stages {
             let mut times: Vec<f64> = (0..reps.max(1))
                 .map(|_| {
                     let start = std::time::Instant::now();
                     // SAFETY: one thread, this plan's arena.
-                    unsafe { self.stage(stage, arena, 0, bf16, &barrier, 0, 1) };
+                    unsafe { self.stage(stage, arena, 0, form, &barrier, 0, 1) };
                     start.elapsed().as_secs_f64() * 1e6
                 })
                 .collect();

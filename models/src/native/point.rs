@@ -15,7 +15,7 @@ use tch::Tensor;
 
 use super::aligned::AlignedVec;
 use super::epilogue::{layer_norm_relu, RowsOut};
-use super::kernels::{ConvIo, ConvWeights, Isa, LANES};
+use super::kernels::{ConvIo, ConvWeights, Form, Isa, LANES};
 use super::projection::{LayerNorm, Projection};
 use super::team::{run_team, share, SpinBarrier};
 use super::values;
@@ -228,7 +228,9 @@ impl NativePointEncoder {
                     out: base.add(raw),
                     out_stride: raw_stride,
                 };
-                layer.conv.run(&io, 0..layer.conv.panels, false, self.isa);
+                layer
+                    .conv
+                    .run(&io, 0..layer.conv.panels, Form::F32, self.isa);
                 let out = if i == last {
                     RowsOut::Max {
                         ptr: base.add(maxima + step * self.last_width()),
