@@ -738,6 +738,9 @@ mod tests {
     use super::*;
     use crate::native::aligned::AlignedVec;
 
+    /// A layer's weight by (output channel, input channel, tap).
+    type Weight<'a> = dyn Fn(usize, usize, usize) -> f32 + 'a;
+
     /// Deterministic values in ±1.
     fn pseudo(seed: usize, n: usize) -> Vec<f32> {
         (0..n)
@@ -818,7 +821,7 @@ mod tests {
             let wv = pseudo(2, cout * cin * taps);
             let bias = pseudo(3, cout);
             // Rows whose taps read padding are skipped (at both ends for these geometries).
-            let pack = |bf16: bool, weight: &dyn Fn(usize, usize, usize) -> f32| {
+            let pack = |bf16: bool, weight: &Weight| {
                 ConvWeights::pack(
                     cout,
                     cin,
@@ -870,7 +873,7 @@ mod tests {
                 int8_values[(co / LANES) * per_panel + (t * cin + ci) * LANES + co % LANES]
             };
             let as_bf16 = |co: usize, ci: usize, t: usize| from_bf16(to_bf16(original(co, ci, t)));
-            let cases: [(Form, &ConvWeights, &dyn Fn(usize, usize, usize) -> f32); 2] =
+            let cases: [(Form, &ConvWeights, &Weight); 2] =
                 [(Form::Bf16, &bf16, &as_bf16), (Form::Int8, &int8, &as_int8)];
             for (form, reduced, represented) in cases {
                 let fast = run(reduced, cin, lp, form, avx2_only);

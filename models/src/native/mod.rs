@@ -234,7 +234,7 @@ enum Stage {
     },
     /// The final Conv1dBlock (no FiLM, no shortcut).
     Final {
-        conv: ConvWeights,
+        conv: Box<ConvWeights>,
         norm: SharedNorm,
         src: View,
         dst: View,
@@ -671,7 +671,7 @@ impl Builder {
         let dst = self.layout.buffer(conv.panels * LANES, rows);
         let norm = self.norm(&unet.final_block)?;
         self.stages.push(Stage::Final {
-            conv,
+            conv: Box::new(conv),
             norm,
             src: x,
             dst,
