@@ -470,9 +470,19 @@ fn realtime_episode(spec: EpisodeSpec, ep: &RealtimeEpisode) -> PolicyEpisode {
     }
 }
 
-/// `avp-hil eval`: the metric table (see [`run_eval`]).
+/// `avp-hil eval`: the metric table (see [`run_eval`]) and what its ms/chunk column measures.
 pub fn run_eval_command(args: &EvalArgs) -> Result<String, HilError> {
-    Ok(table(&run_eval(args)?))
+    let legend = if args.realtime {
+        "ms/chunk: observation → answer latency of `avp run` (includes the audio path)"
+    } else {
+        "ms/chunk: the policy's compute time per chunk (virtual-time loop)"
+    };
+    Ok(format!(
+        "{}
+{legend}
+",
+        table(&run_eval(args)?)
+    ))
 }
 
 /// Runs `avp-hil eval`: the baselines, then every checkpoint, per container.
@@ -724,11 +734,10 @@ pub mod fixtures {
         (obs, actions)
     }
 
-    /// For tests and smoke runs: an untrained tiny checkpoint whose normalisers span the first expert steps (so its random
-    /// actions stay near the start pose).
+    /// For tests and smoke runs: an untrained tiny checkpoint whose normalisers span the first
+    /// expert steps (so its random actions stay near the start pose).
     pub fn tiny_checkpoint(dir: &Path, fusion: FusionKind) -> PolicyConfig {
-        let cfg = PolicyConfig::tiny();
-        let (_, actions) = expert_steps(pour_spec(5), cfg.n_points, 20);
+        let (_, actions) = expert_steps(pour_spec(5), PolicyConfig::tiny().n_points, 20);
         let flat: Vec<f32> = actions.iter().flatten().copied().collect();
         let mut norm = LimitsNormaliser::fit(&flat, 10);
         // Constant dimensions (the closure) get a narrow span, kept inside the valid closure
@@ -741,12 +750,24 @@ pub mod fixtures {
         }
         norm.min[9] = norm.min[9].clamp(0.0, 1.0);
         norm.max[9] = norm.max[9].clamp(0.0, 1.0);
-        tch::manual_seed(3);
+        random_tiny_checkpoint(dir, fusion, norm, 3).expect("tiny checkpoint saved")
+    }
+
+    /// A `PolicyConfig::tiny` checkpoint with weights drawn from `seed` and `norm` as both
+    /// normalisers, so `norm` alone decides where its actions land.
+    pub fn random_tiny_checkpoint(
+        dir: &Path,
+        fusion: FusionKind,
+        norm: LimitsNormaliser,
+        seed: i64,
+    ) -> Result<PolicyConfig, avp_models::CheckpointError> {
+        let cfg = PolicyConfig::tiny();
+        tch::manual_seed(seed);
         let vs = tch::nn::VarStore::new(tch::Device::Cpu);
         let _net = PolicyNet::new(&vs.root(), &cfg, fusion);
         let manifest = Manifest::new(&cfg, fusion, norm.clone(), norm);
-        checkpoint::save(dir, &manifest, &vs, &[]).expect("tiny checkpoint saved");
-        cfg
+        checkpoint::save(dir, &manifest, &vs, &[])?;
+        Ok(cfg)
     }
 }
 

@@ -1,7 +1,7 @@
 //! The 10-D state/action layout of ARCHITECTURE.md: end-effector position (3, m), rotation as
 //! the first two columns of the rotation matrix (6), closure of the gripper or hand in [0, 1].
 
-use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{UnitQuaternion, Vector3};
 
 /// Width of a state or action vector.
 pub const POSE_DIM: usize = 10;
@@ -63,20 +63,11 @@ impl Pose {
     }
 }
 
-/// Rotation from its first two columns (Gram–Schmidt).
+/// Rotation from its first two columns (Gram–Schmidt, the host's conversion); the simulated
+/// world takes degenerate columns as the identity where the host's safety layer refuses them.
 pub fn six_d_to_rotation(a: Vector3<f64>, b: Vector3<f64>) -> UnitQuaternion<f64> {
-    let (Some(c1), true) = (
-        a.try_normalize(1e-9),
-        a.iter().chain(b.iter()).all(|x| x.is_finite()),
-    ) else {
-        return UnitQuaternion::identity();
-    };
-    let Some(c2) = (b - c1 * c1.dot(&b)).try_normalize(1e-9) else {
-        return UnitQuaternion::identity();
-    };
-    let c3 = c1.cross(&c2);
-    let m = Matrix3::from_columns(&[c1, c2, c3]);
-    UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(m))
+    avp_host::motion::rotation::six_d_to_rotation(a, b)
+        .unwrap_or_else(|_| UnitQuaternion::identity())
 }
 
 /// The gripper pointing straight down (tool z = −base z), fingers along base y.

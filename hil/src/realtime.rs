@@ -28,7 +28,7 @@ use avp_host::point_cloud::WorkspaceBox;
 use avp_host::run::cloud_stream::{spawn_server, StreamCloud};
 use avp_host::safety::Workspace;
 use avp_models::checkpoint::{self, Manifest};
-use avp_models::config::{FusionKind, PolicyConfig};
+use avp_models::config::FusionKind;
 use avp_models::normaliser::LimitsNormaliser;
 use avp_protocol::nuc_link::{ErrorFlags, Setpoint};
 use nalgebra::Vector3;
@@ -219,10 +219,6 @@ pub fn find_avp() -> Result<PathBuf, HilError> {
 /// every action within 5 cm of `around`, at its orientation (±1e-3 on the rotation columns),
 /// closure 0 … 1: a stand-in for a trained checkpoint in bench tests. Saved as `dir/policy`.
 pub fn random_policy(dir: &Path, around: &Pose, seed: i64) -> Result<PathBuf, HilError> {
-    tch::manual_seed(seed);
-    let cfg = PolicyConfig::tiny();
-    let vs = tch::nn::VarStore::new(tch::Device::Cpu);
-    let _net = avp_models::policy_net::PolicyNet::new(&vs.root(), &cfg, FusionKind::Hierarchical);
     let mut centre = around.to_vec10().map(f64::from);
     centre[9] = 0.5;
     let half = [0.05, 0.05, 0.05, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 0.5];
@@ -230,9 +226,14 @@ pub fn random_policy(dir: &Path, around: &Pose, seed: i64) -> Result<PathBuf, Hi
         min: centre.iter().zip(half).map(|(c, h)| c - h).collect(),
         max: centre.iter().zip(half).map(|(c, h)| c + h).collect(),
     };
-    let manifest = Manifest::new(&cfg, FusionKind::Hierarchical, norm.clone(), norm);
     let out = dir.join("policy");
-    checkpoint::save(&out, &manifest, &vs, &[]).map_err(|e| HilError::Runtime(e.to_string()))?;
+    crate::policy_eval::fixtures::random_tiny_checkpoint(
+        &out,
+        FusionKind::Hierarchical,
+        norm,
+        seed,
+    )
+    .map_err(|e| HilError::Runtime(e.to_string()))?;
     Ok(out)
 }
 

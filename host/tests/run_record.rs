@@ -150,6 +150,8 @@ fn check_store(path: &Path, episodes: usize) -> ReplayBuffer {
 fn enter_starts_the_next_episode_and_q_finishes() {
     let rig = rig();
     let mut rec = Recording::start(&rig.config, &[]);
+    // Time the first episode from its first step (sensors may take a while to come up).
+    rec.wait_for("episode 1 started");
     std::thread::sleep(Duration::from_millis(1200));
     rec.key("");
     std::thread::sleep(Duration::from_millis(1000));

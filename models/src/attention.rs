@@ -7,11 +7,11 @@ use crate::layers;
 /// Scaled dot-product multi-head attention with separate query/key/value/output projections.
 #[derive(Debug)]
 pub struct Attention {
-    q: nn::Linear,
-    k: nn::Linear,
-    v: nn::Linear,
-    o: nn::Linear,
-    heads: i64,
+    pub(crate) q: nn::Linear,
+    pub(crate) k: nn::Linear,
+    pub(crate) v: nn::Linear,
+    pub(crate) o: nn::Linear,
+    pub(crate) heads: i64,
 }
 
 impl Attention {
@@ -45,8 +45,8 @@ impl Attention {
 /// IMM prescribes, used for every attention in the fusion modules.
 #[derive(Debug)]
 pub struct AttnBlock {
-    attn: Attention,
-    norm: nn::LayerNorm,
+    pub(crate) attn: Attention,
+    pub(crate) norm: nn::LayerNorm,
 }
 
 impl AttnBlock {
@@ -66,8 +66,8 @@ impl AttnBlock {
 /// Two linear layers with a ReLU between (the paper's MLPs inside the fusion modules).
 #[derive(Debug)]
 pub struct Mlp2 {
-    l1: nn::Linear,
-    l2: nn::Linear,
+    pub(crate) l1: nn::Linear,
+    pub(crate) l2: nn::Linear,
 }
 
 impl Mlp2 {

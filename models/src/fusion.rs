@@ -13,12 +13,12 @@ use crate::config::{FusionKind, PolicyConfig};
 /// B-BFM (Section IV-B): audio-modulated self-attention per branch, then FiLM of the state
 /// branch by the audio-modulated point features.
 #[derive(Debug)]
-struct Bbfm {
-    sa_p: AttnBlock,
-    sa_s: AttnBlock,
-    a2p: Mlp2,
-    a2s: Mlp2,
-    p2s: Mlp2,
+pub(crate) struct Bbfm {
+    pub(crate) sa_p: AttnBlock,
+    pub(crate) sa_s: AttnBlock,
+    pub(crate) a2p: Mlp2,
+    pub(crate) a2s: Mlp2,
+    pub(crate) p2s: Mlp2,
 }
 
 impl Bbfm {
@@ -45,10 +45,10 @@ impl Bbfm {
 /// IMM (Section IV-C): each modality queries the other two concatenated along the step axis,
 /// with residual and LayerNorm; the three results are concatenated feature-wise.
 #[derive(Debug)]
-struct Imm {
-    ca_a: AttnBlock,
-    ca_p: AttnBlock,
-    ca_s: AttnBlock,
+pub(crate) struct Imm {
+    pub(crate) ca_a: AttnBlock,
+    pub(crate) ca_p: AttnBlock,
+    pub(crate) ca_s: AttnBlock,
 }
 
 impl Imm {
@@ -71,11 +71,11 @@ impl Imm {
 /// ManiWAV-style implicit fusion: one Transformer encoder layer over audio and point tokens,
 /// then per step [a' ‖ p' ‖ s] through an MLP.
 #[derive(Debug)]
-struct Maniwav {
-    tf1: AttnBlock,
-    ff1: Mlp2,
-    ff1_norm: nn::LayerNorm,
-    mlp: Mlp2,
+pub(crate) struct Maniwav {
+    pub(crate) tf1: AttnBlock,
+    pub(crate) ff1: Mlp2,
+    pub(crate) ff1_norm: nn::LayerNorm,
+    pub(crate) mlp: Mlp2,
 }
 
 impl Maniwav {
@@ -110,11 +110,11 @@ impl Maniwav {
 /// One fusion variant with its parameters.
 #[derive(Debug)]
 pub struct Fusion {
-    kind: FusionKind,
-    pos: Option<Tensor>,
-    bbfm: Option<Bbfm>,
-    imm: Option<Imm>,
-    maniwav: Option<Maniwav>,
+    pub(crate) kind: FusionKind,
+    pub(crate) pos: Option<Tensor>,
+    pub(crate) bbfm: Option<Bbfm>,
+    pub(crate) imm: Option<Imm>,
+    pub(crate) maniwav: Option<Maniwav>,
 }
 
 impl Fusion {

@@ -25,7 +25,7 @@ use crate::config::{FusionKind, PolicyConfig};
 use crate::ddim::Ddim;
 use crate::error::{ModelError, ObservationError};
 use crate::fast_unet::{Engine, FastUnet, Precision};
-use crate::native::{NativeAudioEncoder, NativePointEncoder, NativeUnet};
+use crate::native::{NativeAudioEncoder, NativeFusion, NativePointEncoder, NativeUnet};
 use crate::policy_net::{ObsTensors, PolicyNet};
 use crate::rng::SplitMix64;
 
@@ -142,12 +142,13 @@ enum Sampler {
     Native(Box<NativeParts>),
 }
 
-/// The native engine: the U-Net and the point encoder (the other encoders and the fusion are
-/// small libtorch calls that run on one thread).
+/// The native engine: the U-Net, the point and audio encoders and the fusion (the state
+/// encoder stays a small libtorch call on one thread).
 struct NativeParts {
     unet: NativeUnet,
     points: NativePointEncoder,
     audio: Option<NativeAudioEncoder>,
+    fusion: NativeFusion,
 }
 
 /// The native engine's threads: as many as libtorch is set to use
@@ -157,7 +158,7 @@ fn native_threads() -> usize {
 }
 
 /// Runs libtorch on one intra-op thread until dropped. On the native engine what is left to
-/// libtorch (audio and state encoders, fusion: ~0.8 ms of small operators) gains nothing from
+/// libtorch (the state encoder, tensor glue: a few small operators) gains nothing from
 /// OpenMP, whose workers would then spin for milliseconds against the native threads on a
 /// 2-core machine (measured: 2.0 → 4.0 ms per chunk and twice the CPU time).
 struct OneLibtorchThread(i32);
@@ -289,6 +290,7 @@ impl Policy {
                         .as_ref()
                         .map(NativeAudioEncoder::new)
                         .transpose()?,
+                    fusion: NativeFusion::new(&self.net.fusion)?,
                 }))
             }
         };
@@ -406,7 +408,7 @@ impl Policy {
             Sampler::Native(native) => {
                 let threads = native_threads();
                 let _one = OneLibtorchThread::new();
-                self.net.encode_with(
+                let (a, p, s) = self.net.encode_modalities_with(
                     obs,
                     |points| {
                         native
@@ -420,7 +422,11 @@ impl Policy {
                             .unwrap_or_else(|_| enc.forward(mel)),
                         None => enc.forward(mel),
                     },
-                )
+                );
+                native
+                    .fusion
+                    .forward(&a, &p, &s)
+                    .unwrap_or_else(|_| self.net.fusion.forward(&a, &p, &s))
             }
             _ => self.net.encode(obs),
         })

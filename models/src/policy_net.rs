@@ -103,18 +103,6 @@ impl PolicyNet {
         self.fusion.forward(&a, &p, &s)
     }
 
-    /// As [`encode`](Self::encode) with the point and audio encoders given (see
-    /// [`encode_modalities_with`](Self::encode_modalities_with)).
-    pub fn encode_with(
-        &self,
-        obs: &ObsTensors,
-        point: impl FnOnce(&Tensor) -> Tensor,
-        audio: impl FnOnce(&AudioEncoder, &Tensor) -> Tensor,
-    ) -> Tensor {
-        let (a, p, s) = self.encode_modalities_with(obs, point, audio);
-        self.fusion.forward(&a, &p, &s)
-    }
-
     /// The behaviour-cloning loss of Eq. (loss): MSE between the clean action chunk and the
     /// U-Net's sample prediction from its noised version at random steps `t`.
     pub fn loss(

@@ -4,7 +4,9 @@ use avp_models::checkpoint::{self, MANIFEST_FILE, WEIGHTS_FILE};
 use avp_models::config::{FusionKind, PolicyConfig};
 use avp_models::dataset::{Episode, EpisodeMeta, ReplayBufferWriter, Step};
 use avp_models::ddim::Ddim;
-use avp_models::native::{Bf16Rule, NativeAudioEncoder, NativePointEncoder, NativeUnet};
+use avp_models::native::{
+    Bf16Rule, NativeAudioEncoder, NativeFusion, NativePointEncoder, NativeUnet,
+};
 use avp_models::normaliser::LimitsNormaliser;
 use avp_models::policy::{Observation, Policy};
 use avp_models::policy_net::{parameter_count, ObsTensors, PolicyNet};
@@ -604,7 +606,11 @@ fn fast_paths_match_the_reference() {
             "{engine:?} f32 fast path differs by {f32_diff}"
         );
         let bf16_diff = max_diff_vs_reference(&mut policy, &obs, Precision::Bf16, engine);
-        let int8_diff = max_diff_vs_reference(&mut policy, &obs, Precision::Int8, engine);
+        let int8_diff = if engine == Engine::Native && !NativeUnet::has_int8_weights() {
+            0.0 // int8 needs AVX2
+        } else {
+            max_diff_vs_reference(&mut policy, &obs, Precision::Int8, engine)
+        };
         println!(
             "{engine:?} fast f32: {f32_diff:.2e}, bf16: {bf16_diff:.2e}, int8: {int8_diff:.2e} \
              (normalised units)"
@@ -638,6 +644,14 @@ fn native_engine_matches_the_reference_for_every_fusion() {
         tch::manual_seed(10 + i as i64);
         let vs = nn::VarStore::new(Device::Cpu);
         let net = PolicyNet::new(&vs.root(), &cfg, fusion);
+        // Position embeddings start at zero; random ones make the comparisons see them.
+        tch::no_grad(|| {
+            for (name, mut t) in vs.variables() {
+                if name.ends_with("fusion.pos") {
+                    t.copy_(&Tensor::randn_like(&t));
+                }
+            }
+        });
         let mut policy =
             Policy::from_parts(vs, net, unit_manifest(&cfg, fusion), Precision::Reference);
         let obs = policy
@@ -706,6 +720,18 @@ fn native_engine_matches_the_reference_for_every_fusion() {
             let wrong = mel.narrow(1, 0, mel.size()[1] - 1);
             assert!(native_audio.forward(&wrong, 1).is_err(), "a short window");
         }
+        // The fusion on a batch of two observations (the second scaled, so rows differ).
+        let (a, p, s) = tch::no_grad(|| net.encode_modalities(&obs));
+        let two = |x: &Tensor| Tensor::cat(&[x.shallow_clone(), x * 0.5], 0);
+        let (a, p, s) = (two(&a), two(&p), two(&s));
+        let z_ref = tch::no_grad(|| net.fusion.forward(&a, &p, &s));
+        let z = NativeFusion::new(&net.fusion)
+            .unwrap()
+            .forward(&a, &p, &s)
+            .unwrap();
+        assert_eq!(z.size(), z_ref.size());
+        let d = (z - &z_ref).abs().max().double_value(&[]);
+        assert!(d < 1e-4, "{fusion}: native fusion differs by {d}");
         println!(
             "{fusion}: native f32 {f32_diff:.1e}, bf16 {bf16_diff:.1e}, all-bf16 {all_bf16:.1e}, \
              int8 {int8_diff:.1e}"
@@ -726,10 +752,22 @@ fn native_engine_matches_the_reference_on_the_cpu_config() {
     let obs = policy
         .observation_tensors(&observation(&policy, 1.0))
         .unwrap();
+    assert_reduced_precisions_within_tolerance(&mut policy, &obs, "cpu config");
+}
+
+/// bf16 and int8 on the native engine within 1e-2 of the f32 reference.
+fn assert_reduced_precisions_within_tolerance(policy: &mut Policy, obs: &ObsTensors, what: &str) {
     for precision in [Precision::Bf16, Precision::Int8] {
-        let diff = max_diff_vs_reference(&mut policy, &obs, precision, Engine::Native);
-        println!("cpu config, native {precision:?}: {diff:.2e} (normalised units)");
-        assert!(diff <= 1e-2, "native {precision:?} differs by {diff}");
+        if precision == Precision::Int8 && !NativeUnet::has_int8_weights() {
+            println!("{what}: int8 SKIPPED (no AVX2)");
+            continue;
+        }
+        let diff = max_diff_vs_reference(policy, obs, precision, Engine::Native);
+        println!("{what}, native {precision:?}: {diff:.2e} (normalised units)");
+        assert!(
+            diff <= 1e-2,
+            "{what}: native {precision:?} differs by {diff}"
+        );
     }
 }
 
@@ -740,18 +778,10 @@ fn reduced_precisions_keep_the_trained_pour_policy_within_tolerance() {
     let _serial = init();
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/policy/pour_small");
     let mut policy = Policy::load_with(&dir, Device::Cpu, Precision::Reference).unwrap();
-    if !NativeUnet::supports(policy.config(), Device::Cpu) || !NativeUnet::has_int8_weights() {
-        println!("SKIPPED: no AVX2 for the native engine's reduced precisions");
-        return;
-    }
     let obs = policy
         .observation_tensors(&observation(&policy, 3.0))
         .unwrap();
-    for precision in [Precision::Bf16, Precision::Int8] {
-        let diff = max_diff_vs_reference(&mut policy, &obs, precision, Engine::Native);
-        println!("pour_small, native {precision:?}: {diff:.2e} (normalised units)");
-        assert!(diff <= 1e-2, "{precision:?} differs by {diff}");
-    }
+    assert_reduced_precisions_within_tolerance(&mut policy, &obs, "pour_small");
 }
 
 #[test]

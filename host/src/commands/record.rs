@@ -105,6 +105,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut failed: Option<String> = None;
     let mut last_seq = None;
     let mut status_at = Instant::now();
+    // The episode whose first step was announced: steps begin once every sensor delivers.
+    let mut announced = None;
     let interrupted = loop {
         for event in samples.try_iter() {
             match event {
@@ -135,6 +137,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         if recorder.advance(Seconds::now())? == Progress::Done {
             break false;
+        }
+        let episode = recorder.episodes_in_store() + 1;
+        if recorder.current_steps() > 0 && announced != Some(episode) {
+            announced = Some(episode);
+            // Over the status line, which ends in a carriage return.
+            let (start, end) = if args.quiet {
+                ("", "")
+            } else {
+                ("\r", "\x1b[K")
+            };
+            eprintln!("{start}avp: episode {episode} started{end}");
         }
         if !args.quiet && status_at.elapsed() >= Duration::from_secs(1) {
             status_at = Instant::now();

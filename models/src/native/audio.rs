@@ -9,7 +9,7 @@ use std::sync::Mutex;
 use tch::Tensor;
 
 use super::kernels::{ConvIo, ConvWeights, Form, Isa, LANES};
-use super::projection::Projection;
+use super::linear::Projection;
 use super::team::{run_team, share, SpinBarrier};
 use super::{bias_values, values};
 use crate::audio_encoder::AudioEncoder;

@@ -28,18 +28,21 @@
 //!   bounds the U-Net (~17 GB/s for the 2-core box's two cores), so a quarter of the bytes is
 //!   the lever: the `cpu` chunk went 35 ms (f32) → 25 (widened bf16) → 23 (int8) there.
 //!
-//! [`NativePointEncoder`] and [`NativeAudioEncoder`] do the same for the point and audio
-//! encoders, which libtorch ran in ~2.7 and ~1 ms per chunk on this engine's machines.
+//! [`NativePointEncoder`], [`NativeAudioEncoder`] and [`NativeFusion`] do the same for the
+//! point and audio encoders and the fusion, which libtorch ran in ~2.7, ~1 and ~0.8 ms per
+//! chunk on the 2-core AVX2 box.
 mod aligned;
 mod audio;
 mod epilogue;
+mod fusion;
 mod kernels;
+mod linear;
 mod point;
 mod pool;
-mod projection;
 mod team;
 
 pub use audio::NativeAudioEncoder;
+pub use fusion::NativeFusion;
 pub use point::NativePointEncoder;
 
 use std::sync::atomic::{AtomicUsize, Ordering};

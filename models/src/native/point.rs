@@ -16,7 +16,7 @@ use tch::Tensor;
 use super::aligned::AlignedVec;
 use super::epilogue::{layer_norm_relu, RowsOut};
 use super::kernels::{ConvIo, ConvWeights, Form, Isa, LANES};
-use super::projection::{LayerNorm, Projection};
+use super::linear::{LayerNorm, Projection};
 use super::team::{run_team, share, SpinBarrier};
 use super::values;
 use crate::error::ModelError;
