@@ -104,6 +104,8 @@ pub struct PolicySection {
     pub device: String,
     /// libtorch threads for inference.
     pub threads: usize,
+    /// Sampling precision; None: the fastest for the device ([`avp_models::Precision::fastest_for`]).
+    pub precision: Option<avp_models::Precision>,
     /// Base seed of the diffusion noise (chunk k uses seed + k).
     pub seed: u64,
 }
@@ -474,6 +476,13 @@ fn policy(s: &Section) -> Result<PolicySection, ConfigError> {
         checkpoint: s.required_path("checkpoint")?,
         device: s.str_or("device", "cpu")?,
         threads: s.int("threads", 2)?.max(1) as usize,
+        precision: s
+            .opt_str("precision")?
+            .map(|name| {
+                name.parse()
+                    .map_err(|e: avp_models::ModelError| s.err("precision", e.to_string()))
+            })
+            .transpose()?,
         seed: s.int("seed", 0)?,
     };
     s.finish()?;
@@ -739,6 +748,18 @@ mod tests {
         assert_eq!(c.robot.workspace, Workspace::default());
         assert_eq!(c.robot.limits, Limits::default());
         assert_eq!(c.watchdog(), WatchdogConfig::default());
+    }
+
+    #[test]
+    fn the_policy_precision_is_parsed_or_refused() {
+        let c = parse("[policy]\ncheckpoint = \"p\"\nprecision = \"bf16\"\n").unwrap();
+        let p = c.require_policy().unwrap();
+        assert_eq!(p.precision, Some(avp_models::Precision::Bf16));
+        let c = parse("[policy]\ncheckpoint = \"p\"\n").unwrap();
+        assert_eq!(c.require_policy().unwrap().precision, None);
+        let e = parse("[policy]\ncheckpoint = \"p\"\nprecision = \"fp8\"\n").unwrap_err();
+        assert_eq!(e.key, "policy.precision");
+        assert!(e.to_string().contains("int8"), "names the known ones: {e}");
     }
 
     #[test]

@@ -191,10 +191,14 @@ pub fn policy_factory(config: &RunConfig) -> Result<PolicyFactory, ConfigError> 
     }
     let device = avp_models::policy::parse_device(&p.device)
         .map_err(|e| config.error("policy.device", e.to_string()))?;
-    let (dir, threads) = (p.checkpoint.clone(), p.threads);
+    let (dir, threads, precision) = (p.checkpoint.clone(), p.threads, p.precision);
     Ok(Box::new(move || {
         avp_models::set_num_threads(threads);
-        let policy = Policy::load(&dir, device).map_err(|e| e.to_string())?;
+        let policy = match precision {
+            Some(precision) => Policy::load_with(&dir, device, precision),
+            None => Policy::load(&dir, device),
+        }
+        .map_err(|e| e.to_string())?;
         Ok(Box::new(policy) as Box<dyn ActionSource>)
     }))
 }
