@@ -606,23 +606,21 @@ fn fast_paths_match_the_reference() {
             "{engine:?} f32 fast path differs by {f32_diff}"
         );
         let bf16_diff = max_diff_vs_reference(&mut policy, &obs, Precision::Bf16, engine);
-        let int8_diff = if engine == Engine::Native && !NativeUnet::has_int8_weights() {
-            0.0 // int8 needs AVX2
-        } else {
-            max_diff_vs_reference(&mut policy, &obs, Precision::Int8, engine)
-        };
+        // int8 on the native engine needs AVX2 (libtorch runs it as f32).
+        let int8_diff = (engine == Engine::Libtorch || NativeUnet::has_int8_weights())
+            .then(|| max_diff_vs_reference(&mut policy, &obs, Precision::Int8, engine));
+        let int8 = int8_diff.map_or("skipped (no AVX2)".into(), |d| format!("{d:.2e}"));
         println!(
-            "{engine:?} fast f32: {f32_diff:.2e}, bf16: {bf16_diff:.2e}, int8: {int8_diff:.2e} \
+            "{engine:?} fast f32: {f32_diff:.2e}, bf16: {bf16_diff:.2e}, int8: {int8} \
              (normalised units)"
         );
         assert!(
             bf16_diff <= 1e-2,
             "{engine:?} bf16 fast path differs by {bf16_diff}"
         );
-        assert!(
-            int8_diff <= 1e-2,
-            "{engine:?} int8 fast path differs by {int8_diff}"
-        );
+        if let Some(d) = int8_diff {
+            assert!(d <= 1e-2, "{engine:?} int8 fast path differs by {d}");
+        }
     }
     // Policy::load / from_parts pick the native engine on an AVX-512 CPU for this width.
     policy.set_precision(Precision::fastest_for(Device::Cpu));

@@ -97,11 +97,12 @@ impl NativeAttnBlock {
                 let max = p.iter().copied().fold(f32::NEG_INFINITY, f32::max);
                 p.iter_mut().for_each(|x| *x = (*x - max).exp());
                 let total: f32 = p.iter().sum();
+                p.iter_mut().for_each(|x| *x /= total);
                 let out = &mut mixed[i * d..][cols.clone()];
                 for (j, &pj) in p.iter().enumerate() {
                     let vj = &v[j * d..][cols.clone()];
                     for (o, &x) in out.iter_mut().zip(vj) {
-                        *o += pj / total * x;
+                        *o += pj * x;
                     }
                 }
             }

@@ -209,21 +209,15 @@ impl ConvWeights {
     pub(crate) fn add_int8(&mut self) {
         let w = self.w32.as_slice();
         let lanes = self.panels * LANES;
-        let mut scale = super::aligned::AlignedVec::zeroed(lanes);
-        let per_panel = w.len() / self.panels.max(1);
-        for (c, sc) in scale.as_mut_slice().iter_mut().enumerate() {
-            let (p, j) = (c / LANES, c % LANES);
-            let panel = &w[p * per_panel..(p + 1) * per_panel];
-            let max = panel
-                .iter()
-                .skip(j)
-                .step_by(LANES)
-                .fold(0f32, |m, v| m.max(v.abs()));
-            *sc = max / 127.0;
+        let mut scale = super::aligned::AlignedVec::<f32>::zeroed(lanes);
+        let sc = scale.as_mut_slice();
+        for (i, &v) in w.iter().enumerate() {
+            let c = self.channel_of(i);
+            sc[c] = sc[c].max(v.abs() / 127.0);
         }
         let mut q = super::aligned::AlignedVec::zeroed(w.len());
         for (i, (d, &v)) in q.as_mut_slice().iter_mut().zip(w).enumerate() {
-            let sc = scale.as_slice()[(i / per_panel) * LANES + i % LANES];
+            let sc = scale.as_slice()[self.channel_of(i)];
             *d = if sc > 0.0 {
                 (v / sc).round().clamp(-127.0, 127.0) as i8
             } else {
@@ -237,14 +231,19 @@ impl ConvWeights {
     #[cfg(test)]
     pub(crate) fn int8_values(&self) -> Option<Vec<f32>> {
         let Int8Weights { q, scale } = self.wq.as_ref()?;
-        let per_panel = q.len() / self.panels.max(1);
         Some(
             q.as_slice()
                 .iter()
                 .enumerate()
-                .map(|(i, &v)| v as f32 * scale.as_slice()[(i / per_panel) * LANES + i % LANES])
+                .map(|(i, &v)| v as f32 * scale.as_slice()[self.channel_of(i)])
                 .collect(),
         )
+    }
+
+    /// The output channel of packed weight `i` ([panel][tap][c_in][16] order).
+    fn channel_of(&self, i: usize) -> usize {
+        let per_panel = self.w32.len() / self.panels.max(1);
+        (i / per_panel) * LANES + i % LANES
     }
 
     /// Marks the input columns `first..first + len` as the only ones holding data.
@@ -284,8 +283,8 @@ impl ConvWeights {
         self.wb = Some(b);
     }
 
-    /// Compute output panels `panels` (all rows), bias included, in bf16 when `bf16` and the
-    /// layer has that form.
+    /// Compute output panels `panels` (all rows), bias included, on the weights of `form` when
+    /// the layer has that form and the CPU its kernel (else f32).
     ///
     /// # Safety
     /// `io` must address an input of `cin` channels with every column in `cols` (+ row steps) in
@@ -307,8 +306,7 @@ impl ConvWeights {
                 return unsafe { avx2::run::<{ avx2::BF16 }>(self, io, panels) };
             }
         }
-        let bf16 = form == Form::Bf16;
-        let bf16 = bf16 && self.w16.is_some() && !io.src_bf.is_null();
+        let bf16 = form == Form::Bf16 && self.w16.is_some() && !io.src_bf.is_null();
         #[cfg(target_arch = "x86_64")]
         {
             if bf16 && isa.avx512_bf16 {

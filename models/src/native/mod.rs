@@ -399,8 +399,8 @@ impl Builder {
             .is_some_and(|r| weights >= r.min_weights && rows <= r.max_rows)
     }
 
-    /// Records a packed layer's output width, and gives it its widened-bf16 form when the plan
-    /// runs reduced precision that way.
+    /// Records a packed layer's output width, and gives it the AVX2 reduced form (widened bf16
+    /// or int8) that the plan runs.
     fn track(&mut self, conv: &mut ConvWeights) {
         self.raw_stride = self.raw_stride.max(conv.panels * LANES);
         match self.avx2_form {
