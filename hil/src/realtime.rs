@@ -544,15 +544,16 @@ impl Session {
         let new = &world.recorded_audio()[self.audio_sent..];
         self.audio_sent += new.len();
         // The 1 ms path pushes the world's samples as they are; only the click copies them.
-        if self.click_tick.is_some_and(|at| self.clock.ticks >= at) {
+        let audio = if self.click_tick.is_some_and(|at| self.clock.ticks >= at) {
             self.click_tick = None;
             let mut audio = new.to_vec();
             self.click_us = Some(add_click(&mut audio));
-            if self.bench.is_some() {
-                self.mic.push(&audio);
-            }
-        } else if self.bench.is_some() {
-            self.mic.push(new);
+            std::borrow::Cow::Owned(audio)
+        } else {
+            std::borrow::Cow::Borrowed(new)
+        };
+        if self.bench.is_some() {
+            self.mic.push(&audio);
         }
         let mut sent = 0;
         if self.clock.cloud_due() {

@@ -69,9 +69,9 @@ pub enum BenchError {
 const BACKLOG_LIMIT: usize = 24;
 /// Chunks written to the pty that are remembered, to tell which the host never read.
 const WRITTEN_HISTORY: usize = 256;
-/// The loop's tick.
 /// How long the device stays after the last byte was read.
 const LINGER: Duration = Duration::from_millis(200);
+/// The loop's tick.
 const TICK: Duration = Duration::from_micros(500);
 
 /// A running bench; the loop runs on its own thread.
