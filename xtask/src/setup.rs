@@ -142,6 +142,8 @@ fn python_env() -> Result<PathBuf> {
             "install",
             "-q",
             "--disable-pip-version-check",
+            // A cached copy of the wheels would double the ~4 GB on disk.
+            "--no-cache-dir",
             "-r",
             req,
         ],
