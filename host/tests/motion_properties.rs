@@ -248,7 +248,11 @@ fn run_episode(specs: &[ChunkSpec]) -> Result<(usize, Worst), TestCaseError> {
 
 #[test]
 fn smoothed_setpoints_respect_limits_for_adversarial_chunks() {
-    let cases = 48;
+    // 48 episodes keep CI short; `PROPTEST_CASES=2000` soaks.
+    let cases = std::env::var("PROPTEST_CASES")
+        .ok()
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(48);
     let mut runner = TestRunner::new(Config {
         cases,
         failure_persistence: None,

@@ -257,13 +257,51 @@ impl<const N: usize> Group<N> {
         Ok(self.sample_at(dt))
     }
 
-    /// Where braking from `from` now comes to rest.
-    pub fn stop_position(&mut self, from: &State<N>) -> Result<[f64; N], PlanFailed> {
+    /// The lowest and the highest position of each axis while braking from `from` to rest.
+    ///
+    /// Not just where it comes to rest: an axis already decelerating hard from a slow speed
+    /// stops, reverses while its acceleration ramps out, and comes to rest short of the point
+    /// where it turned.
+    pub fn braking_span(&mut self, from: &State<N>) -> Result<([f64; N], [f64; N]), PlanFailed> {
+        let (mut low, mut high) = (from.p, from.p);
         if from.is_at_rest() {
-            return Ok(from.p);
+            return Ok((low, high));
         }
         self.plan_brake(from)?;
-        Ok(self.sample_at(self.trajectory.get_duration()).p)
+        let duration = self.trajectory.get_duration();
+        // Extremes lie at the ends or where a velocity changes sign. Each axis brakes on its
+        // own time-optimal profile, which changes sign at most once and long before its end,
+        // so a grid this fine brackets every change.
+        const SAMPLES: usize = 32;
+        let mut before = (0.0, *from);
+        for k in 1..=SAMPLES {
+            let t = duration * k as f64 / SAMPLES as f64;
+            let now = self.sample_at(t);
+            for i in 0..N {
+                let mut cover = |p: f64| (low[i], high[i]) = (low[i].min(p), high[i].max(p));
+                cover(now.p[i]);
+                if before.1.v[i] * now.v[i] < 0.0 {
+                    cover(self.turning_position(i, before.0, t));
+                }
+            }
+            before = (t, now);
+        }
+        Ok((low, high))
+    }
+
+    /// Axis `i`'s position where its velocity changes sign inside `(t0, t1)` of the planned
+    /// trajectory, by bisection (the velocity is ~0 there, so the position error is second order).
+    fn turning_position(&self, i: usize, mut t0: f64, mut t1: f64) -> f64 {
+        let sign0 = self.sample_at(t0).v[i].signum();
+        for _ in 0..48 {
+            let mid = 0.5 * (t0 + t1);
+            if self.sample_at(mid).v[i].signum() == sign0 {
+                t0 = mid;
+            } else {
+                t1 = mid;
+            }
+        }
+        self.sample_at(0.5 * (t0 + t1)).p[i]
     }
 
     fn plan_brake(&mut self, from: &State<N>) -> Result<(), PlanFailed> {
@@ -324,13 +362,42 @@ mod tests {
             v: [0.4, -0.2],
             a: [1.0, 0.5],
         };
-        let stop = g.stop_position(&s).unwrap();
+        let (_, high) = g.braking_span(&s).unwrap();
         for _ in 0..1000 {
             s = g.brake_step(&s, 1e-3).unwrap();
         }
         assert!(s.is_at_rest());
-        assert!((s.p[0] - stop[0]).abs() < 1e-9 && (s.p[1] - stop[1]).abs() < 1e-9);
+        // Accelerating along the motion: the farthest point is where it comes to rest.
+        assert!((s.p[0] - high[0]).abs() < 1e-9, "{} vs {}", s.p[0], high[0]);
         // The conservative bound is indeed an upper bound.
-        assert!(stop[0] <= l.stopping_distance_from(0.4, 1.0) + 1e-12);
+        assert!(high[0] <= l.stopping_distance_from(0.4, 1.0) + 1e-12);
+    }
+
+    /// The state a CI property run found (gripper limits): still moving down at 7 mm/s but
+    /// decelerating at 4 /s², so it turns 0.8 µ below where it started from 7 µ and comes to
+    /// rest above the turning point. The span must reach down to the turn.
+    #[test]
+    fn braking_span_covers_the_turn_of_a_hard_deceleration() {
+        let l = AxisLimits::new(1.0, 10.0, 1000.0);
+        let mut g = Group::<1>::new(&l, 1000.0);
+        let mut s = State {
+            p: [7.0e-6],
+            v: [-0.007056],
+            a: [4.0287],
+        };
+        let (low, high) = g.braking_span(&s).unwrap();
+        let mut lowest = s.p[0];
+        while !s.is_at_rest() {
+            s = g.brake_step(&s, 1e-6).unwrap();
+            lowest = lowest.min(s.p[0]);
+        }
+        assert!(
+            lowest < s.p[0] - 1e-7,
+            "no turn: {lowest} vs rest {}",
+            s.p[0]
+        );
+        assert!((low[0] - lowest).abs() < 1e-12, "{} vs {lowest}", low[0]);
+        assert!(high[0] == 7.0e-6);
+        assert!(s.p[0] - low[0] <= l.stopping_distance_from(0.007056, 4.0287));
     }
 }

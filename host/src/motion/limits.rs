@@ -58,12 +58,17 @@ impl AxisLimits {
         0.5 * (-k + (k * k + 8.0 * a * d.max(0.0)).sqrt())
     }
 
-    /// A conservative bound on the distance travelled while stopping from speed `v` and
-    /// acceleration `acc` along the motion (either sign): first the acceleration is ramped
-    /// to zero (raising the speed by at most `acc²/(2j)`), then the stop above.
+    /// A conservative bound on how far from where it starts, either way, an axis moves while
+    /// braking to rest from speed `v` (≥ 0) with acceleration `acc` of either sign.
+    ///
+    /// Ramping the acceleration out takes at most `|acc|/j` and changes the speed by at most
+    /// `acc²/(2j)`. Along the motion that raises the speed; against a slow motion it reverses
+    /// it, and the reverse stop then lies behind the start. Either way no speed exceeds
+    /// `v_peak = v + acc²/(2j)`, so the ramp covers at most `v_peak·|acc|/j` and the stop after
+    /// it at most the stop from `v_peak`.
     pub fn stopping_distance_from(&self, v: f64, acc: f64) -> f64 {
-        let ramp = acc.max(0.0) / self.jerk;
-        let v_peak = v + acc.max(0.0).powi(2) / (2.0 * self.jerk);
+        let ramp = acc.abs() / self.jerk;
+        let v_peak = v + acc * acc / (2.0 * self.jerk);
         v_peak * ramp + self.stopping_distance(v_peak)
     }
 }
@@ -180,9 +185,10 @@ mod tests {
             let v = l.speed_to_stop_within(d);
             assert!((l.stopping_distance(v) - d).abs() < 1e-12, "{d}");
         }
+        assert_eq!(l.stopping_distance_from(0.2, 0.0), l.stopping_distance(0.2));
         assert_eq!(
             l.stopping_distance_from(0.2, -1.0),
-            l.stopping_distance(0.2)
+            l.stopping_distance_from(0.2, 1.0)
         );
     }
 }

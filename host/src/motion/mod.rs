@@ -33,7 +33,8 @@
 //! 4. **Safety inside the loop** ([`crate::safety`]): actions are validated (finite, in range,
 //!    a proper 6-D rotation) before anything is planned; targets are clamped into the workspace
 //!    box with their outward velocity capped to what can still stop at the wall; and a governor
-//!    checks every cycle that the next setpoint can still brake to rest inside the box, braking
+//!    checks every cycle that the next setpoint can still brake to rest without leaving the box
+//!    on the way (a hard deceleration from a slow speed turns back before it rests), braking
 //!    now otherwise. The final clamp of the setpoint into the box is a net that the tests show
 //!    never catches anything.
 //!

@@ -688,9 +688,9 @@ fn governed_step<const N: usize>(
     }
 }
 
-/// Whether `s` is inside `[lo, hi]` and braking from it now stops inside: a conservative closed-form bound
-/// first (cheap, decides almost every cycle away from the walls), Ruckig's exact braking
-/// trajectory otherwise.
+/// Whether `s` is inside `[lo, hi]` and braking from it now stays inside all the way to rest:
+/// a conservative closed-form bound first (cheap, decides almost every cycle away from the
+/// walls), the span of Ruckig's exact braking trajectory otherwise.
 fn can_stop_inside<const N: usize>(
     group: &mut Group<N>,
     s: &State<N>,
@@ -704,19 +704,14 @@ fn can_stop_inside<const N: usize>(
         return false;
     }
     let clearly = (0..N).all(|i| {
-        let dir = if s.v[i] != 0.0 {
-            s.v[i].signum()
-        } else {
-            s.a[i].signum()
-        };
-        let d = limits.stopping_distance_from(s.v[i].abs(), dir * s.a[i]);
+        let d = limits.stopping_distance_from(s.v[i].abs(), s.a[i]);
         s.p[i] - d >= lo[i] && s.p[i] + d <= hi[i]
     });
     if clearly {
         return true;
     }
-    match group.stop_position(s) {
-        Ok(stop) => (0..N).all(|i| stop[i] >= lo[i] - BOX_TOL && stop[i] <= hi[i] + BOX_TOL),
+    match group.braking_span(s) {
+        Ok((low, high)) => (0..N).all(|i| low[i] >= lo[i] - BOX_TOL && high[i] <= hi[i] + BOX_TOL),
         Err(_) => false,
     }
 }

@@ -36,6 +36,8 @@ pub const REL_TOL: f64 = 1e-6;
 /// Absolute floors: (velocity, acceleration, jerk) for translation/gripper and for rotation.
 pub const ABS_TOL_LINEAR: [f64; 3] = [1e-9, 1e-6, 1e-3];
 pub const ABS_TOL_ROTATION: [f64; 3] = [1e-6, 1e-2, 5.0];
+/// Rounding allowed in a finite difference, in ulps of the values differenced.
+pub const ROUNDING_ULPS: f64 = 8.0;
 
 /// The worst ratio of a measured quantity to its limit (≤ 1 within tolerance is good).
 #[derive(Debug, Clone, Copy, Default)]
@@ -66,114 +68,99 @@ pub fn check_step(
         if x.abs() <= lim * (1.0 + REL_TOL) + abs {
             Ok(())
         } else {
-            Err(format!("{name} = {x} exceeds {lim} at t = {:.6}", b.t.0))
+            Err(format!(
+                "{name} = {x} exceeds {lim} at t = {:.6} (dt = {dt:e})",
+                b.t.0
+            ))
         }
     };
+    // A clock that steps back and forth can leave a step of a few ulps of t (1e-15 s): then a
+    // difference of values of magnitude `scale` is all rounding, which this much covers.
+    let rounding = |scale: f64| ROUNDING_ULPS * f64::EPSILON * scale.abs().max(1.0) / dt;
+    // The rate of change from `before` to `after` over the step, within `lim`.
+    let diff = |name: &str, before: f64, after: f64, lim: f64, abs: f64, w: &mut f64| {
+        let scale = before.abs().max(after.abs());
+        lin(name, (after - before) / dt, lim, abs + rounding(scale), w)
+    };
+    let relative = b.pose.orientation * a.pose.orientation.inverse();
+    let (va, vb) = (&a.velocity, &b.velocity);
+    let (aa, ab) = (&a.acceleration, &b.acceleration);
+    let (t, r, g) = (&l.translation, &l.rotation, &l.gripper);
+    let (tl, tr) = (ABS_TOL_LINEAR, ABS_TOL_ROTATION);
     for i in 0..3 {
-        let t = &l.translation;
-        lin(
-            "v",
-            b.velocity.linear[i],
-            t.velocity,
-            ABS_TOL_LINEAR[0],
-            &mut worst.velocity,
-        )?;
+        lin("v", vb.linear[i], t.velocity, tl[0], &mut worst.velocity)?;
         lin(
             "a",
-            b.acceleration.linear[i],
+            ab.linear[i],
             t.acceleration,
-            ABS_TOL_LINEAR[1],
+            tl[1],
             &mut worst.acceleration,
         )?;
-        let dp = (b.pose.position[i] - a.pose.position[i]) / dt;
-        lin(
-            "Δp/dt",
-            dp,
-            t.velocity,
-            ABS_TOL_LINEAR[0],
-            &mut worst.velocity,
-        )?;
-        let dv = (b.velocity.linear[i] - a.velocity.linear[i]) / dt;
-        lin(
+        let (pa, pb) = (a.pose.position[i], b.pose.position[i]);
+        diff("Δp/dt", pa, pb, t.velocity, tl[0], &mut worst.velocity)?;
+        let (x, y) = (va.linear[i], vb.linear[i]);
+        diff(
             "Δv/dt",
-            dv,
+            x,
+            y,
             t.acceleration,
-            ABS_TOL_LINEAR[1],
+            tl[1],
             &mut worst.acceleration,
         )?;
-        let da = (b.acceleration.linear[i] - a.acceleration.linear[i]) / dt;
-        lin("Δa/dt", da, t.jerk, ABS_TOL_LINEAR[2], &mut worst.jerk)?;
+        let (x, y) = (aa.linear[i], ab.linear[i]);
+        diff("Δa/dt", x, y, t.jerk, tl[2], &mut worst.jerk)?;
 
-        let r = &l.rotation;
-        lin(
-            "ω",
-            b.velocity.angular[i],
-            r.velocity,
-            ABS_TOL_ROTATION[0],
-            &mut worst.velocity,
-        )?;
+        lin("ω", vb.angular[i], r.velocity, tr[0], &mut worst.velocity)?;
         lin(
             "ω̇",
-            b.acceleration.angular[i],
+            ab.angular[i],
             r.acceleration,
-            ABS_TOL_ROTATION[1],
+            tr[1],
             &mut worst.acceleration,
         )?;
-        let dphi = (b.pose.orientation * a.pose.orientation.inverse()).scaled_axis()[i] / dt;
-        lin(
-            "Δφ/dt",
-            dphi,
-            r.velocity,
-            ABS_TOL_ROTATION[0],
-            &mut worst.velocity,
-        )?;
-        let dw = (b.velocity.angular[i] - a.velocity.angular[i]) / dt;
-        lin(
+        // The relative rotation of two unit quaternions: an angle from values of magnitude 1.
+        let turned = relative.scaled_axis()[i];
+        diff("Δφ/dt", 0.0, turned, r.velocity, tr[0], &mut worst.velocity)?;
+        let (x, y) = (va.angular[i], vb.angular[i]);
+        diff(
             "Δω/dt",
-            dw,
+            x,
+            y,
             r.acceleration,
-            ABS_TOL_ROTATION[1],
+            tr[1],
             &mut worst.acceleration,
         )?;
-        let dal = (b.acceleration.angular[i] - a.acceleration.angular[i]) / dt;
-        lin("Δω̇/dt", dal, r.jerk, ABS_TOL_ROTATION[2], &mut worst.jerk)?;
+        let (x, y) = (aa.angular[i], ab.angular[i]);
+        diff("Δω̇/dt", x, y, r.jerk, tr[2], &mut worst.jerk)?;
     }
-    let g = &l.gripper;
     lin(
         "ġ",
         b.gripper_velocity,
         g.velocity,
-        ABS_TOL_LINEAR[0],
+        tl[0],
         &mut worst.velocity,
     )?;
-    lin(
-        "g̈",
-        b.gripper_acceleration,
-        g.acceleration,
-        ABS_TOL_LINEAR[1],
-        &mut worst.acceleration,
-    )?;
-    lin(
+    let g2 = b.gripper_acceleration;
+    lin("g̈", g2, g.acceleration, tl[1], &mut worst.acceleration)?;
+    diff(
         "Δg/dt",
-        (b.gripper - a.gripper) / dt,
+        a.gripper,
+        b.gripper,
         g.velocity,
-        ABS_TOL_LINEAR[0],
+        tl[0],
         &mut worst.velocity,
     )?;
-    lin(
+    let (x, y) = (a.gripper_velocity, b.gripper_velocity);
+    diff(
         "Δġ/dt",
-        (b.gripper_velocity - a.gripper_velocity) / dt,
+        x,
+        y,
         g.acceleration,
-        ABS_TOL_LINEAR[1],
+        tl[1],
         &mut worst.acceleration,
     )?;
-    lin(
-        "Δg̈/dt",
-        (b.gripper_acceleration - a.gripper_acceleration) / dt,
-        g.jerk,
-        ABS_TOL_LINEAR[2],
-        &mut worst.jerk,
-    )?;
+    let (x, y) = (a.gripper_acceleration, b.gripper_acceleration);
+    diff("Δg̈/dt", x, y, g.jerk, tl[2], &mut worst.jerk)?;
     if !config.workspace.contains(&b.pose.position, 1e-9) {
         return Err(format!(
             "position {:?} outside the workspace",
