@@ -11,9 +11,10 @@
 //! (seed, step), and checkpoints hold the raw weights, EMA weights and AdamW moments, so a resumed
 //! run continues exactly where the interrupted one was.
 use std::collections::HashMap;
+use std::io::IsTerminal;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use tch::{nn, nn::Module, Device, Tensor};
 
@@ -386,6 +387,15 @@ fn progress_bar(total: u64, start: u64, enabled: bool) -> indicatif::ProgressBar
     bar
 }
 
+/// Where a run stands: step, loss, learning rate and the time left at `per_step_s`.
+fn progress_line(done: u64, total: u64, loss: f64, lr: f64, per_step_s: f64) -> String {
+    let left = Duration::from_secs_f64(per_step_s * total.saturating_sub(done) as f64);
+    format!(
+        "step {done}/{total} loss {loss:.5} lr {lr:.2e} ETA {}",
+        indicatif::HumanDuration(left)
+    )
+}
+
 /// Per-step generator: the same (seed, step) always draws the same batch, t and noise.
 fn step_rng(seed: u64, step: u64) -> SplitMix64 {
     let mut r = SplitMix64::new(seed ^ step.wrapping_mul(0xD1B5_4A32_D192_ED03));
@@ -658,6 +668,9 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport, ModelError> {
         }
     })?;
     let bar = progress_bar(opts.steps, trainer.step, opts.progress);
+    // The bar draws nothing when stderr is not a terminal (a log file, a batch job): then each
+    // checkpoint writes a line instead.
+    let log_lines = opts.progress && !std::io::stderr().is_terminal();
     let warmup = opts.warmup_steps.min(opts.steps / 10);
     let started = Instant::now();
     let first_step = trainer.step;
@@ -683,6 +696,13 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport, ModelError> {
                 &[(checkpoint::TRAIN_STATE_FILE, trainer.train_state())],
             )?;
             prune_checkpoints(&opts.out, 2);
+            if log_lines {
+                let per_step = started.elapsed().as_secs_f64() / (done - first_step) as f64;
+                eprintln!(
+                    "{}",
+                    progress_line(done, opts.steps, last_loss, lr, per_step)
+                );
+            }
         }
     }
     bar.finish_and_clear();
@@ -829,4 +849,19 @@ pub fn pretrain_audio(opts: &PretrainOptions) -> Result<(f64, f64), ModelError> 
     }
     checkpoint::write_weights(&vs, &opts.out_file)?;
     Ok((first, last))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn progress_line_reports_step_loss_rate_and_time_left() {
+        let line = progress_line(1000, 16_000, 0.001234, 2.5e-4, 0.2);
+        assert_eq!(
+            line,
+            "step 1000/16000 loss 0.00123 lr 2.50e-4 ETA 50 minutes"
+        );
+        assert!(progress_line(16_000, 16_000, 0.0, 0.0, 0.2).ends_with("ETA 0 seconds"));
+    }
 }
