@@ -77,10 +77,22 @@ pub fn check_step(
     // A clock that steps back and forth can leave a step of a few ulps of t (1e-15 s): then a
     // difference of values of magnitude `scale` is all rounding, which this much covers.
     let rounding = |scale: f64| ROUNDING_ULPS * f64::EPSILON * scale.abs().max(1.0) / dt;
-    // The rate of change from `before` to `after` over the step, within `lim`.
-    let diff = |name: &str, before: f64, after: f64, lim: f64, abs: f64, w: &mut f64| {
-        let scale = before.abs().max(after.abs());
-        lin(name, (after - before) / dt, lim, abs + rounding(scale), w)
+    // The rate of change from `before` to `after` over the step, within `lim`; the worst
+    // fraction counts what exceeds the rounding, so that tiny steps do not inflate it.
+    let diff = |name: &str,
+                before: f64,
+                after: f64,
+                lim: f64,
+                abs: f64,
+                w: &mut f64|
+     -> Result<(), String> {
+        let (rate, noise) = (
+            (after - before) / dt,
+            rounding(before.abs().max(after.abs())),
+        );
+        lin(name, rate, lim, abs + noise, &mut 0.0)?;
+        *w = w.max((rate.abs() - noise).max(0.0) / lim);
+        Ok(())
     };
     let relative = b.pose.orientation * a.pose.orientation.inverse();
     let (va, vb) = (&a.velocity, &b.velocity);
