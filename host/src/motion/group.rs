@@ -362,20 +362,23 @@ mod tests {
             v: [0.4, -0.2],
             a: [1.0, 0.5],
         };
-        let (_, high) = g.braking_span(&s).unwrap();
+        let (low, high) = g.braking_span(&s).unwrap();
         for _ in 0..1000 {
             s = g.brake_step(&s, 1e-3).unwrap();
         }
         assert!(s.is_at_rest());
-        // Accelerating along the motion: the farthest point is where it comes to rest.
+        // Accelerating along the motion, or decelerating gently: the farthest point is where
+        // the axis comes to rest.
         assert!((s.p[0] - high[0]).abs() < 1e-9, "{} vs {}", s.p[0], high[0]);
+        assert!((s.p[1] - low[1]).abs() < 1e-9, "{} vs {}", s.p[1], low[1]);
         // The conservative bound is indeed an upper bound.
         assert!(high[0] <= l.stopping_distance_from(0.4, 1.0) + 1e-12);
     }
 
-    /// The state a CI property run found (gripper limits): still moving down at 7 mm/s but
-    /// decelerating at 4 /s², so it turns 0.8 µ below where it started from 7 µ and comes to
-    /// rest above the turning point. The span must reach down to the turn.
+    /// The state a CI property run found (gripper limits, closure units): still opening at
+    /// 0.007 /s but decelerating at 4 /s², so it turns about 7.8e-6 below where it started,
+    /// just under the lower bound 0, and comes to rest above the turn. The span must reach
+    /// down to the turn.
     #[test]
     fn braking_span_covers_the_turn_of_a_hard_deceleration() {
         let l = AxisLimits::new(1.0, 10.0, 1000.0);
@@ -397,7 +400,9 @@ mod tests {
             s.p[0]
         );
         assert!((low[0] - lowest).abs() < 1e-12, "{} vs {lowest}", low[0]);
+        assert!(low[0] < 0.0, "the turn {} is inside the bound 0", low[0]);
         assert!(high[0] == 7.0e-6);
-        assert!(s.p[0] - low[0] <= l.stopping_distance_from(0.007056, 4.0287));
+        // The closed-form bound covers the excursion back past the start too.
+        assert!(7.0e-6 - low[0] <= l.stopping_distance_from(0.007056, 4.0287));
     }
 }
