@@ -270,8 +270,16 @@ impl<const N: usize> Group<N> {
         self.plan_brake(from)?;
         let duration = self.trajectory.get_duration();
         // Extremes lie at the ends or where a velocity changes sign. Each axis brakes on its
-        // own time-optimal profile, which changes sign at most once and long before its end,
-        // so a grid this fine brackets every change.
+        // own time-optimal profile, which changes sign at most once, long before its end, and
+        // only when its acceleration opposes its velocity: otherwise the ends are enough (one
+        // sample, the common case near a wall).
+        let rest = self.sample_at(duration);
+        if (0..N).all(|i| from.v[i] * from.a[i] >= 0.0) {
+            for i in 0..N {
+                (low[i], high[i]) = (low[i].min(rest.p[i]), high[i].max(rest.p[i]));
+            }
+            return Ok((low, high));
+        }
         const SAMPLES: usize = 32;
         let mut before = (0.0, *from);
         for k in 1..=SAMPLES {

@@ -191,14 +191,13 @@ pub fn policy_factory(config: &RunConfig) -> Result<PolicyFactory, ConfigError> 
     }
     let device = avp_models::policy::parse_device(&p.device)
         .map_err(|e| config.error("policy.device", e.to_string()))?;
-    let (dir, threads, precision) = (p.checkpoint.clone(), p.threads, p.precision);
+    let precision = p
+        .precision
+        .unwrap_or_else(|| avp_models::Precision::fastest_for(device));
+    let (dir, threads) = (p.checkpoint.clone(), p.threads);
     Ok(Box::new(move || {
         avp_models::set_num_threads(threads);
-        let policy = match precision {
-            Some(precision) => Policy::load_with(&dir, device, precision),
-            None => Policy::load(&dir, device),
-        }
-        .map_err(|e| e.to_string())?;
+        let policy = Policy::load_with(&dir, device, precision).map_err(|e| e.to_string())?;
         Ok(Box::new(policy) as Box<dyn ActionSource>)
     }))
 }
