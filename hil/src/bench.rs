@@ -137,6 +137,7 @@ fn collect_bench(args: &BenchArgs) -> Result<String, HilError> {
         controller: ControllerKind::Expert,
         points: 1024,
         threads: args.threads,
+        noise: 0.0,
     };
     let summary = collect::run(&cargs);
     let _ = std::fs::remove_dir_all(&out);

@@ -125,12 +125,21 @@ pub struct CabinetOutcome {
     /// Rotation of the base (rad).
     pub theta_rot_rad: f64,
     pub latched: bool,
+    /// The widest the door was opened during the episode (rad): a door that was never opened
+    /// and is still latched has not done the task.
+    pub max_opening_rad: f64,
     /// S = 0.3·d_slide[cm] + 0.3·d_disp[cm] + 0.4·θ_rot[deg].
     pub score: f64,
 }
 
 impl CabinetOutcome {
-    fn new(d_slide_m: f64, d_disp_m: f64, theta_rot_rad: f64, latched: bool) -> Self {
+    pub(crate) fn new(
+        d_slide_m: f64,
+        d_disp_m: f64,
+        theta_rot_rad: f64,
+        latched: bool,
+        max_opening_rad: f64,
+    ) -> Self {
         let score = 0.3 * d_slide_m * 100.0
             + 0.3 * d_disp_m * 100.0
             + 0.4 * theta_rot_rad.abs().to_degrees();
@@ -139,6 +148,7 @@ impl CabinetOutcome {
             d_disp_m,
             theta_rot_rad,
             latched,
+            max_opening_rad,
             score,
         }
     }
@@ -175,6 +185,7 @@ pub struct Cabinet {
     yaw0: f64,
     theta: f64,
     theta_dot: f64,
+    max_theta: f64,
     latched: bool,
     grasped: bool,
     seal_touching: bool,
@@ -220,6 +231,7 @@ impl Cabinet {
             yaw0: yaw,
             theta: 0.0,
             theta_dot: 0.0,
+            max_theta: 0.0,
             latched: true,
             grasped: true,
             seal_touching: true,
@@ -357,6 +369,7 @@ impl Task for Cabinet {
         // negative z moment.
         let tau_grip = -cross2(h2 - hinge, self.force);
         self.step_door(tau_grip, dt);
+        self.max_theta = self.max_theta.max(self.theta);
         self.step_base(self.force, h2, dt);
         if self.grasped {
             robot.hold(Some(handle_world(self.base_arr(), self.yaw, self.theta)));
@@ -428,7 +441,13 @@ impl Task for Cabinet {
         let d_slide = DOOR * self.theta.max(0.0);
         let d_disp = (self.base - self.base0).norm();
         let rot = wrap(self.yaw - self.yaw0);
-        Outcome::Cabinet(CabinetOutcome::new(d_slide, d_disp, rot, self.latched))
+        Outcome::Cabinet(CabinetOutcome::new(
+            d_slide,
+            d_disp,
+            rot,
+            self.latched,
+            self.max_theta,
+        ))
     }
 
     fn trace_value(&self) -> f64 {
@@ -539,7 +558,7 @@ mod tests {
 
     #[test]
     fn score_units() {
-        let o = CabinetOutcome::new(0.01, 0.02, 1f64.to_radians(), false);
+        let o = CabinetOutcome::new(0.01, 0.02, 1f64.to_radians(), false, 1.0);
         assert!((o.score - (0.3 + 0.6 + 0.4)).abs() < 1e-9);
     }
 }

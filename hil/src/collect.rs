@@ -16,7 +16,7 @@ use serde_json::json;
 use crate::container::ContainerId;
 use crate::controller::ControllerKind;
 use crate::diagnose::Stats;
-use crate::episode::{run_episode, EpisodeResult};
+use crate::episode::{run_noisy_episode, EpisodeResult};
 use crate::error::HilError;
 use crate::parallel::{default_threads, episode_seed, ordered_map};
 use crate::task::{Outcome, TaskKind};
@@ -52,6 +52,11 @@ pub struct CollectArgs {
     /// Points per cloud.
     #[arg(long, default_value_t = 1024)]
     pub points: usize,
+    /// DART noise injection: the controller's targets are perturbed at this level on their way
+    /// to the robot while the dataset keeps the clean ones, so demonstrations show
+    /// recoveries (0 = none, 1 = the recipe's; see `avp_hil::injection`).
+    #[arg(long, default_value_t = 0.0)]
+    pub noise: f64,
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -74,7 +79,7 @@ impl std::fmt::Display for CollectSummary {
         let rate = self.newly_collected as f64 / self.seconds.max(1e-9);
         write!(
             f,
-            "collected {} episodes ({} steps) in {:.1} s ({:.2} episodes/s) → {}; metric {:.3} ± {:.3} (printed units), {} failed",
+            "collected {} episodes ({} steps) in {:.1} s ({:.2} episodes/s) → {}; score {:.3} ± {:.3} (cm or S), {} failed",
             self.newly_collected,
             self.steps,
             self.seconds,
@@ -105,6 +110,12 @@ fn open_writer(args: &CollectArgs) -> Result<ReplayBufferWriter, HilError> {
     }
     if args.points == 0 {
         return Err(HilError::BadInput("--points must be at least 1".into()));
+    }
+    if !(args.noise.is_finite() && (0.0..=10.0).contains(&args.noise)) {
+        return Err(HilError::BadInput(format!(
+            "--noise must be a level between 0 and 10, got {}",
+            args.noise
+        )));
     }
     let out = &args.out;
     let partial = partial_path(out);
@@ -178,6 +189,19 @@ fn check_resumed(args: &CollectArgs, done: usize) -> Result<(), HilError> {
             )));
         }
     }
+    let side = sidecar_path(&partial, 0);
+    let noise = std::fs::read_to_string(&side)
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v["noise"].as_f64())
+        .unwrap_or(0.0);
+    if noise != args.noise {
+        return Err(HilError::BadInput(format!(
+            "{}: was collected with --noise {noise}, not {}",
+            partial.display(),
+            args.noise
+        )));
+    }
     if buf.n_points() != args.points {
         return Err(HilError::BadInput(format!(
             "{}: has {} points per cloud, not {}",
@@ -221,15 +245,15 @@ pub fn to_dataset_episode(r: &EpisodeResult, n_points: usize) -> Result<Episode,
 }
 
 /// The simulator's record of an episode (kept beside the arrays under `hil/`).
-pub fn sidecar(index: usize, r: &EpisodeResult) -> serde_json::Value {
-    let (trace_name, outcome) = match r.outcome {
+pub fn sidecar(index: usize, r: &EpisodeResult, noise: f64) -> serde_json::Value {
+    let (trace_name, outcome) = match r.verdict.outcome {
         Outcome::Pour(p) => (
             "air_column_m",
             json!({"air_column_m": p.air_column_m, "spilled_m3": p.spilled_m3, "spilled": p.spilled, "poured_m3": p.poured_m3}),
         ),
         Outcome::Cabinet(c) => (
             "door_angle_rad",
-            json!({"d_slide_m": c.d_slide_m, "d_disp_m": c.d_disp_m, "theta_rot_rad": c.theta_rot_rad, "latched": c.latched, "score": c.score}),
+            json!({"d_slide_m": c.d_slide_m, "d_disp_m": c.d_disp_m, "theta_rot_rad": c.theta_rot_rad, "latched": c.latched, "max_opening_rad": c.max_opening_rad, "score": c.score}),
         ),
     };
     json!({
@@ -238,7 +262,10 @@ pub fn sidecar(index: usize, r: &EpisodeResult) -> serde_json::Value {
         "container": container_name(r.spec.task, r.spec.container),
         "seed": r.spec.seed,
         "controller": r.controller.name(),
-        "metric": r.outcome.metric(),
+        "noise": noise,
+        "metric": r.verdict.metric(),
+        "failed": r.verdict.failed(),
+        "timed_out": r.verdict.timed_out,
         "outcome": outcome,
         "trace_name": trace_name,
         "trace": r.steps.iter().map(|s| s.trace).collect::<Vec<_>>(),
@@ -282,7 +309,7 @@ pub fn run(args: &CollectArgs) -> Result<CollectSummary, HilError> {
             container: args.container,
             seed: episode_seed(args.seed, i),
         };
-        run_episode(spec, args.controller, args.points, true)
+        run_noisy_episode(spec, args.controller, args.points, true, args.noise)
     };
     ordered_map(todo, threads, simulate, |k, r| -> Result<(), HilError> {
         let i = done + k;
@@ -291,13 +318,14 @@ pub fn run(args: &CollectArgs) -> Result<CollectSummary, HilError> {
             task: args.task.name().into(),
             container: container_name(args.task, args.container),
             seed: r.spec.seed,
-            outcome: r.outcome.metric(),
+            outcome: r.verdict.metric(),
         };
         let side = sidecar_path(&partial, i);
-        std::fs::write(&side, sidecar(i, &r).to_string()).map_err(|e| HilError::io(&side, e))?;
+        std::fs::write(&side, sidecar(i, &r, args.noise).to_string())
+            .map_err(|e| HilError::io(&side, e))?;
         writer.append_episode(&ep, &meta)?;
-        metrics.push(r.outcome.metric_printed());
-        failures += r.outcome.failed() as usize;
+        metrics.push(r.verdict.score());
+        failures += r.verdict.failed() as usize;
         steps += ep.len();
         bar.inc(1);
         Ok(())

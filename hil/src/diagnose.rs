@@ -7,6 +7,7 @@ use crate::container::ContainerId;
 use crate::controller::ControllerKind;
 use crate::episode::run_episode;
 use crate::parallel::{episode_seed, ordered_map};
+use crate::score::{Rate, Verdict};
 use crate::task::{Outcome, TaskKind};
 use crate::world::EpisodeSpec;
 
@@ -48,10 +49,15 @@ pub struct Row {
     pub task: TaskKind,
     pub container: Option<ContainerId>,
     pub controller: ControllerKind,
-    /// Printed metric: air column (cm) or S.
-    pub metric: Stats,
-    /// Spills (pouring) or unlatched doors (cabinet).
-    pub failures: usize,
+    /// The headline score ([`Verdict::score`]): cm for pouring, S for the cabinet.
+    pub score: Stats,
+    /// The paper's metric where it applies: the air column (cm) of unspilled pours, S of
+    /// every cabinet episode.
+    pub paper: Stats,
+    /// Failed episodes (spills; doors not opened or left unlatched; time-outs).
+    pub failures: Rate,
+    /// Episodes cut off by the time limit (counted among the failures).
+    pub timed_out: usize,
     /// Pouring: spilled volume (mL); cabinet: d_slide (cm).
     pub extra1: Stats,
     /// Cabinet: d_disp (cm); pouring: poured volume (mL).
@@ -60,14 +66,14 @@ pub struct Row {
     pub extra3: Stats,
 }
 
-/// Outcomes of `episodes` episodes of one controller.
-pub fn outcomes(
+/// Verdicts of `episodes` episodes of one controller.
+pub fn verdicts(
     spec: (TaskKind, ContainerId),
     kind: ControllerKind,
     episodes: usize,
     seed: u64,
     threads: usize,
-) -> Vec<Outcome> {
+) -> Vec<Verdict> {
     let mut out = Vec::with_capacity(episodes);
     let run = |i: usize| {
         let spec = EpisodeSpec {
@@ -75,124 +81,121 @@ pub fn outcomes(
             container: spec.1,
             seed: episode_seed(seed, i),
         };
-        run_episode(spec, kind, N_POINTS, false).outcome
+        run_episode(spec, kind, N_POINTS, false).verdict
     };
-    let _ = ordered_map(episodes, threads, run, |_, o| -> Result<(), ()> {
-        out.push(o);
+    let _ = ordered_map(episodes, threads, run, |_, v| -> Result<(), ()> {
+        out.push(v);
         Ok(())
     });
     out
 }
 
-/// Summarises outcomes into a row.
+/// The per-task columns of a row: pouring (spilled mL, poured mL, -), cabinet (d_slide cm,
+/// d_disp cm, θ_rot deg).
+fn details(o: &Outcome) -> [Option<f64>; 3] {
+    match o {
+        Outcome::Pour(p) => [Some(p.spilled_m3 * 1e6), Some(p.poured_m3 * 1e6), None],
+        Outcome::Cabinet(c) => [
+            Some(c.d_slide_m * 100.0),
+            Some(c.d_disp_m * 100.0),
+            Some(c.theta_rot_rad.abs().to_degrees()),
+        ],
+    }
+}
+
+/// Summarises verdicts into a row.
 pub fn summarise(
     task: TaskKind,
     container: Option<ContainerId>,
     controller: ControllerKind,
-    os: &[Outcome],
+    vs: &[Verdict],
 ) -> Row {
-    let metric = Stats::of(&os.iter().map(Outcome::metric_printed).collect::<Vec<_>>());
-    let failures = os.iter().filter(|o| o.failed()).count();
-    let pick = |f: &dyn Fn(&Outcome) -> Option<f64>| {
-        Stats::of(&os.iter().filter_map(f).collect::<Vec<_>>())
+    let stats = |f: &dyn Fn(&Verdict) -> Option<f64>| {
+        Stats::of(&vs.iter().filter_map(f).collect::<Vec<_>>())
     };
-    let (extra1, extra2, extra3) = match task {
-        TaskKind::Pour => (
-            pick(&|o| {
-                if let Outcome::Pour(p) = o {
-                    Some(p.spilled_m3 * 1e6)
-                } else {
-                    None
-                }
-            }),
-            pick(&|o| {
-                if let Outcome::Pour(p) = o {
-                    Some(p.poured_m3 * 1e6)
-                } else {
-                    None
-                }
-            }),
-            Stats::of(&[]),
-        ),
-        TaskKind::Cabinet => (
-            pick(&|o| {
-                if let Outcome::Cabinet(c) = o {
-                    Some(c.d_slide_m * 100.0)
-                } else {
-                    None
-                }
-            }),
-            pick(&|o| {
-                if let Outcome::Cabinet(c) = o {
-                    Some(c.d_disp_m * 100.0)
-                } else {
-                    None
-                }
-            }),
-            pick(&|o| {
-                if let Outcome::Cabinet(c) = o {
-                    Some(c.theta_rot_rad.abs().to_degrees())
-                } else {
-                    None
-                }
-            }),
-        ),
-    };
+    let detail = |k: usize| stats(&|v: &Verdict| details(&v.outcome)[k]);
     Row {
         task,
         container,
         controller,
-        metric,
-        failures,
-        extra1,
-        extra2,
-        extra3,
+        score: stats(&|v| Some(v.score())),
+        paper: stats(&Verdict::paper_metric),
+        failures: Rate::new(vs.iter().filter(|v| v.failed()).count(), vs.len()),
+        timed_out: vs.iter().filter(|v| v.timed_out).count(),
+        extra1: detail(0),
+        extra2: detail(1),
+        extra3: detail(2),
     }
+}
+
+/// `mean ± std`.
+pub fn pm(st: &Stats) -> String {
+    format!("{:.2} ± {:.2}", st.mean, st.std)
+}
+
+/// `mean ± std (n)`, for a column over a subset of the episodes.
+pub fn pm_n(st: &Stats) -> String {
+    format!("{} (n={})", pm(st), st.n)
+}
+
+/// The header of a table's task-specific columns.
+pub fn task_columns(task: TaskKind) -> &'static str {
+    match task {
+        TaskKind::Pour => "score (cm) | air column, unspilled (cm) | failed (95 % CI) | timed out | spilled (mL) | poured (mL)",
+        TaskKind::Cabinet => "score | S, paper | failed (95 % CI) | timed out | d_slide (cm) | d_disp (cm) | θ_rot (deg)",
+    }
+}
+
+/// A row's task-specific cells, matching [`task_columns`].
+pub fn task_cells(r: &Row) -> String {
+    let head = format!(
+        "{} | {} | {} | {}",
+        pm(&r.score),
+        pm_n(&r.paper),
+        r.failures,
+        r.timed_out
+    );
+    match r.task {
+        TaskKind::Pour => format!("{head} | {} | {}", pm(&r.extra1), pm(&r.extra2)),
+        TaskKind::Cabinet => format!(
+            "{head} | {} | {} | {}",
+            pm(&r.extra1),
+            pm(&r.extra2),
+            pm(&r.extra3)
+        ),
+    }
+}
+
+/// The Markdown separator line under `header`.
+pub fn separator(header: &str) -> String {
+    let n = header.matches('|').count() - 1;
+    format!("|{}", "---|".repeat(n))
 }
 
 /// The table as Markdown.
 pub fn table(rows: &[Row]) -> String {
     let mut s = String::new();
-    let pm = |st: &Stats| format!("{:.2} ± {:.2}", st.mean, st.std);
-    if rows.iter().any(|r| r.task == TaskKind::Pour) {
-        let _ = writeln!(s, "| task | container | controller | air column (cm) | spills | spilled (mL) | poured (mL) | n |");
-        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
-        for r in rows.iter().filter(|r| r.task == TaskKind::Pour) {
-            let c = r
-                .container
-                .map_or("-".to_string(), |c| c.numeral().to_string());
-            let _ = writeln!(
-                s,
-                "| pour | {c} | {} | {} | {} | {} | {} | {} |",
-                r.controller,
-                pm(&r.metric),
-                r.failures,
-                pm(&r.extra1),
-                pm(&r.extra2),
-                r.metric.n
-            );
+    for task in [TaskKind::Pour, TaskKind::Cabinet] {
+        let rows: Vec<&Row> = rows.iter().filter(|r| r.task == task).collect();
+        if rows.is_empty() {
+            continue;
         }
-    }
-    if rows.iter().any(|r| r.task == TaskKind::Cabinet) {
         if !s.is_empty() {
             s.push('\n');
         }
-        let _ = writeln!(
-            s,
-            "| task | controller | S | unlatched | d_slide (cm) | d_disp (cm) | θ_rot (deg) | n |"
+        let header = format!(
+            "| task | container | controller | {} | n |",
+            task_columns(task)
         );
-        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
-        for r in rows.iter().filter(|r| r.task == TaskKind::Cabinet) {
+        let _ = writeln!(s, "{header}\n{}", separator(&header));
+        for r in rows {
+            let c = r.container.map_or("-", |c| c.numeral());
             let _ = writeln!(
                 s,
-                "| cabinet | {} | {} | {} | {} | {} | {} | {} |",
+                "| {task} | {c} | {} | {} | {} |",
                 r.controller,
-                pm(&r.metric),
-                r.failures,
-                pm(&r.extra1),
-                pm(&r.extra2),
-                pm(&r.extra3),
-                r.metric.n
+                task_cells(r),
+                r.score.n
             );
         }
     }
@@ -255,10 +258,10 @@ pub fn run(args: &DiagnoseArgs) -> Result<Vec<Row>, crate::error::HilError> {
     for &c in &containers {
         for &k in &args.controllers {
             let t = std::time::Instant::now();
-            let os = outcomes((args.task, c), k, args.episodes, args.seed, threads);
+            let vs = verdicts((args.task, c), k, args.episodes, args.seed, threads);
             let container = (args.task == TaskKind::Pour).then_some(c);
-            let row = summarise(args.task, container, k, &os);
-            tracing::info!(task = %args.task, container = %c, controller = %k, mean = row.metric.mean, seconds = t.elapsed().as_secs_f64(), "done");
+            let row = summarise(args.task, container, k, &vs);
+            tracing::info!(task = %args.task, container = %c, controller = %k, score = row.score.mean, seconds = t.elapsed().as_secs_f64(), "done");
             rows.push(row);
         }
     }

@@ -1,7 +1,9 @@
 //! One episode: a world, a controller, the 10 Hz loop between them, and what a dataset keeps.
 
 use crate::controller::{Controller, ControllerKind};
-use crate::task::{Outcome, TaskKind};
+use crate::injection::Injector;
+use crate::score::Verdict;
+use crate::task::TaskKind;
 use crate::world::{EpisodeSpec, Observation, StepAudio, World, CONTROL_HZ};
 
 /// Longest episode (s) before the controller is cut off.
@@ -15,6 +17,13 @@ pub fn max_duration_s(task: TaskKind) -> f64 {
 /// Time simulated after the controller finishes, before the outcome is measured (s): liquid in
 /// flight lands, an unlatched door drifts open.
 pub const SETTLE_S: f64 = 1.5;
+
+/// The seed of a learned policy's diffusion noise in an episode, the same in every loop
+/// (direct, host, realtime). Kept below 2⁶³: `avp run` reads it from TOML, whose integers are
+/// signed 64-bit.
+pub fn noise_seed(spec: &EpisodeSpec) -> u64 {
+    (spec.seed ^ 0x005E_ED0F_D1FF) >> 1
+}
 
 /// One recorded control step.
 #[derive(Debug, Clone)]
@@ -32,7 +41,7 @@ pub struct StepRecord {
 pub struct EpisodeResult {
     pub spec: EpisodeSpec,
     pub controller: ControllerKind,
-    pub outcome: Outcome,
+    pub verdict: Verdict,
     /// Control steps run.
     pub n_steps: usize,
     /// The steps, when recorded.
@@ -47,24 +56,50 @@ pub fn run_episode(
     n_points: usize,
     record: bool,
 ) -> EpisodeResult {
+    run_noisy_episode(spec, kind, n_points, record, 0.0)
+}
+
+/// [`run_episode`] with the controller's targets perturbed at `noise` level on their way to
+/// the robot ([`Injector`]); recorded actions stay the controller's own.
+pub fn run_noisy_episode(
+    spec: EpisodeSpec,
+    kind: ControllerKind,
+    n_points: usize,
+    record: bool,
+    noise: f64,
+) -> EpisodeResult {
     let mut controller = kind.build(spec.task, spec.seed);
     let mut world = World::new(spec, n_points);
-    let steps = run_loop(&mut world, controller.as_mut(), record);
+    let mut injector = Injector::new(noise, spec.task, spec.seed);
+    let ran = run_loop(&mut world, controller.as_mut(), record, Some(&mut injector));
     EpisodeResult {
         spec,
         controller: kind,
-        outcome: world.outcome(),
-        n_steps: steps.1,
-        steps: steps.0,
+        verdict: Verdict::new(world.outcome(), ran.timed_out),
+        n_steps: ran.n_steps,
+        steps: ran.steps,
     }
 }
 
-/// The control loop on an existing world; returns the recorded steps and the step count.
+/// What [`run_loop`] did.
+#[derive(Debug, Clone)]
+pub struct Ran {
+    /// The recorded steps (empty unless recording).
+    pub steps: Vec<StepRecord>,
+    /// Control steps run.
+    pub n_steps: usize,
+    /// The time limit stopped a controller that had not finished.
+    pub timed_out: bool,
+}
+
+/// The control loop on an existing world, then [`SETTLE_S`] of settling. An `injector`
+/// perturbs what the robot is told; the record keeps the controller's clean action.
 pub fn run_loop(
     world: &mut World,
     controller: &mut dyn Controller,
     record: bool,
-) -> (Vec<StepRecord>, usize) {
+    mut injector: Option<&mut Injector>,
+) -> Ran {
     let dt = 1.0 / CONTROL_HZ as f64;
     let max_steps = (max_duration_s(world.spec().task) * CONTROL_HZ as f64) as usize;
     let mut steps = Vec::new();
@@ -75,7 +110,10 @@ pub fn run_loop(
         let action = controller.act(&obs, &privileged);
         let trace = world.trace_value();
         tracing::debug!(step = n, trace, "episode");
-        world.set_target(action);
+        let executed = injector
+            .as_deref_mut()
+            .map_or(action, |inj| inj.perturb(&action));
+        world.set_target(executed);
         if record {
             steps.push(StepRecord {
                 state: obs.state,
@@ -89,5 +127,9 @@ pub fn run_loop(
         n += 1;
     }
     world.step(SETTLE_S);
-    (steps, n)
+    Ran {
+        steps,
+        n_steps: n,
+        timed_out: !controller.done(),
+    }
 }

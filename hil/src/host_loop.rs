@@ -23,7 +23,7 @@ use avp_host::safety::Workspace;
 use avp_models::policy::Policy;
 use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
 
-use crate::episode::max_duration_s;
+use crate::episode::{max_duration_s, SETTLE_S};
 use crate::episode_end::{DoneRule, EpisodeEnd};
 use crate::error::HilError;
 use crate::policy_controller::PolicyStats;
@@ -34,8 +34,6 @@ use crate::world::{World, PHYSICS_HZ, TICKS_PER_STEP};
 pub const CLOUD_PERIOD_MS: u64 = 33;
 /// Host time of the episode's start (s): the primed audio frames before it keep positive times.
 const T0_S: f64 = 1.0;
-/// Time the arm gets to settle after the episode before its outcome is read (s).
-const SETTLE_S: f64 = 1.0;
 
 /// How a host-loop episode runs.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -55,6 +53,8 @@ pub struct HostLoopSettings {
 pub struct HostLoopEpisode {
     /// Episode time simulated (s), settling excluded.
     pub duration_s: f64,
+    /// The time limit ended the episode before its done rule did.
+    pub timed_out: bool,
     /// The controller's counters (chunks accepted, refused, late, stale actions …).
     pub controller: ControllerStats,
     /// Chunks computed and wall time in the policy.
@@ -195,6 +195,7 @@ pub fn run_episode(
     world.step(SETTLE_S);
     Ok(HostLoopEpisode {
         duration_s,
+        timed_out: !end.done(),
         controller: *ctrl.stats(),
         policy: stats,
         setpoints,

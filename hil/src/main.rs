@@ -34,6 +34,8 @@ enum Command {
     Eval(avp_hil::policy_eval::EvalArgs),
     /// Checkpoint tools (export-f16).
     Policy(avp_hil::policy_eval::PolicyArgs),
+    /// Does a policy's audio embedding hear the level (or the latch)? Linear read-out, R².
+    Probe(avp_hil::probe::ProbeArgs),
 }
 
 fn dispatch(command: Command) -> anyhow::Result<()> {
@@ -49,6 +51,7 @@ fn dispatch(command: Command) -> anyhow::Result<()> {
         Command::Mcu(a) => avp_hil::mcu::command::run(&a, &mut std::io::stdout().lock())?,
         Command::Eval(a) => print!("{}", avp_hil::policy_eval::run_eval_command(&a)?),
         Command::Policy(a) => print!("{}", avp_hil::policy_eval::run(&a)?),
+        Command::Probe(a) => print!("{}", avp_hil::probe::run(&a)?),
     }
     Ok(())
 }

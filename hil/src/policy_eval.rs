@@ -29,13 +29,14 @@ use serde_json::json;
 use crate::container::ContainerId;
 use crate::controller::ControllerKind;
 use crate::diagnose::{self, parse_containers, Row, Stats};
-use crate::episode::{run_loop, StepRecord};
+use crate::episode::{noise_seed, run_loop, StepRecord};
 use crate::episode_end::DoneRule;
 use crate::error::HilError;
 use crate::host_loop::{self, HostLoopSettings};
 use crate::parallel::{default_threads, episode_seed, ordered_map};
 use crate::policy_controller::{PolicyController, PolicySettings, PolicyStats};
 use crate::realtime::{self, RealtimeEpisode, RealtimeOptions};
+use crate::score::Verdict;
 use crate::task::{Outcome, TaskKind};
 use crate::world::{EpisodeSpec, World};
 
@@ -52,7 +53,7 @@ pub fn model_error(e: ModelError) -> HilError {
 #[derive(Debug, Clone)]
 pub struct PolicyEpisode {
     pub spec: EpisodeSpec,
-    pub outcome: Outcome,
+    pub verdict: Verdict,
     /// Control steps run.
     pub n_steps: usize,
     pub stats: PolicyStats,
@@ -64,7 +65,7 @@ pub struct PolicyEpisode {
 pub fn settings_for(spec: &EpisodeSpec, replan_every: usize) -> PolicySettings {
     PolicySettings {
         replan_every,
-        seed: spec.seed ^ 0x005E_ED0F_D1FF,
+        seed: noise_seed(spec),
         done_rule: DoneRule::for_task(spec.task),
         max_steps: None,
     }
@@ -79,13 +80,13 @@ pub fn run_policy_episode(
 ) -> Result<PolicyEpisode, ModelError> {
     let mut controller = PolicyController::new(policy, settings)?;
     let mut world = World::new(spec, policy.config().n_points);
-    let (steps, n_steps) = run_loop(&mut world, &mut controller, record);
+    let ran = run_loop(&mut world, &mut controller, record, None);
     Ok(PolicyEpisode {
         spec,
-        outcome: world.outcome(),
-        n_steps,
+        verdict: Verdict::new(world.outcome(), ran.timed_out),
+        n_steps: ran.n_steps,
         stats: controller.stats().clone(),
-        steps,
+        steps: ran.steps,
     })
 }
 
@@ -130,7 +131,7 @@ pub fn run_host_episode(
     }
     Ok(PolicyEpisode {
         spec,
-        outcome: world.outcome(),
+        verdict: Verdict::new(world.outcome(), ep.timed_out),
         n_steps: (ep.duration_s * f64::from(crate::world::CONTROL_HZ)).round() as usize,
         stats,
         steps: Vec::new(),
@@ -194,7 +195,7 @@ pub fn evaluate(
         let e = r?;
         tracing::info!(
             episode = i,
-            metric = e.outcome.metric_printed(),
+            score = e.verdict.score(),
             steps = e.n_steps,
             "policy episode"
         );
@@ -225,13 +226,13 @@ pub fn summarise(
     container: ContainerId,
     eps: &[PolicyEpisode],
 ) -> PolicyRow {
-    let outcomes: Vec<Outcome> = eps.iter().map(|e| e.outcome).collect();
+    let verdicts: Vec<Verdict> = eps.iter().map(|e| e.verdict).collect();
     let c = (task == TaskKind::Pour).then_some(container);
     let chunks: usize = eps.iter().map(|e| e.stats.chunks).sum();
     let secs: f64 = eps.iter().map(|e| e.stats.inference_s).sum();
     PolicyRow {
         name: name.to_string(),
-        row: diagnose::summarise(task, c, ControllerKind::Expert, &outcomes),
+        row: diagnose::summarise(task, c, ControllerKind::Expert, &verdicts),
         steps: Stats::of(&eps.iter().map(|e| e.n_steps as f64).collect::<Vec<_>>()),
         ms_per_chunk: if chunks > 0 {
             1e3 * secs / chunks as f64
@@ -245,7 +246,6 @@ pub fn summarise(
 /// The table as Markdown.
 pub fn table(rows: &[PolicyRow]) -> String {
     let mut s = String::new();
-    let pm = |st: &Stats| format!("{:.2} ± {:.2}", st.mean, st.std);
     let ms = |x: f64| {
         if x.is_finite() {
             format!("{x:.0}")
@@ -253,46 +253,30 @@ pub fn table(rows: &[PolicyRow]) -> String {
             "-".into()
         }
     };
-    if rows.iter().any(|r| r.row.task == TaskKind::Pour) {
-        let _ = writeln!(s, "| container | controller | air column (cm) | spills | spilled (mL) | poured (mL) | steps | ms/chunk | errors | n |");
-        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
-        for r in rows.iter().filter(|r| r.row.task == TaskKind::Pour) {
-            let c = r.row.container.map_or("-", |c| c.numeral());
-            let _ = writeln!(
-                s,
-                "| {c} | {} | {} | {} | {} | {} | {:.0} | {} | {} | {} |",
-                r.name,
-                pm(&r.row.metric),
-                r.row.failures,
-                pm(&r.row.extra1),
-                pm(&r.row.extra2),
-                r.steps.mean,
-                ms(r.ms_per_chunk),
-                r.errors,
-                r.row.metric.n
-            );
+    for task in [TaskKind::Pour, TaskKind::Cabinet] {
+        let rows: Vec<&PolicyRow> = rows.iter().filter(|r| r.row.task == task).collect();
+        if rows.is_empty() {
+            continue;
         }
-    }
-    if rows.iter().any(|r| r.row.task == TaskKind::Cabinet) {
         if !s.is_empty() {
             s.push('\n');
         }
-        let _ = writeln!(s, "| controller | S | unlatched | d_slide (cm) | d_disp (cm) | θ_rot (deg) | steps | ms/chunk | errors | n |");
-        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
-        for r in rows.iter().filter(|r| r.row.task == TaskKind::Cabinet) {
+        let header = format!(
+            "| container | controller | {} | steps | ms/chunk | errors | n |",
+            diagnose::task_columns(task)
+        );
+        let _ = writeln!(s, "{header}\n{}", diagnose::separator(&header));
+        for r in rows {
+            let c = r.row.container.map_or("-", |c| c.numeral());
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {} | {:.0} | {} | {} | {} |",
+                "| {c} | {} | {} | {:.0} | {} | {} | {} |",
                 r.name,
-                pm(&r.row.metric),
-                r.row.failures,
-                pm(&r.row.extra1),
-                pm(&r.row.extra2),
-                pm(&r.row.extra3),
+                diagnose::task_cells(&r.row),
                 r.steps.mean,
                 ms(r.ms_per_chunk),
                 r.errors,
-                r.row.metric.n
+                r.row.score.n
             );
         }
     }
@@ -459,7 +443,7 @@ fn realtime_episode(spec: EpisodeSpec, ep: &RealtimeEpisode) -> PolicyEpisode {
     };
     PolicyEpisode {
         spec,
-        outcome: ep.outcome,
+        verdict: ep.verdict,
         n_steps: (ep.duration_s * f64::from(crate::world::CONTROL_HZ)).round() as usize,
         stats: PolicyStats {
             chunks: ep.latency_ms.len(),
@@ -523,17 +507,17 @@ pub fn run_eval(args: &EvalArgs) -> Result<Vec<PolicyRow>, HilError> {
     let mut rows = Vec::new();
     for &c in &containers {
         for &k in &args.baselines {
-            let os = diagnose::outcomes((args.task, c), k, args.episodes, args.seed, threads);
-            let eps: Vec<PolicyEpisode> = os
+            let vs = diagnose::verdicts((args.task, c), k, args.episodes, args.seed, threads);
+            let eps: Vec<PolicyEpisode> = vs
                 .iter()
                 .enumerate()
-                .map(|(i, &outcome)| PolicyEpisode {
+                .map(|(i, &verdict)| PolicyEpisode {
                     spec: EpisodeSpec {
                         task: args.task,
                         container: c,
                         seed: episode_seed(args.seed, i),
                     },
-                    outcome,
+                    verdict,
                     n_steps: 0,
                     stats: PolicyStats::default(),
                     steps: Vec::new(),
@@ -562,7 +546,7 @@ pub fn run_eval(args: &EvalArgs) -> Result<Vec<PolicyRow>, HilError> {
                 )?
             };
             let row = summarise(&name, args.task, c, &eps);
-            tracing::info!(policy = %name, container = %c, mean = row.row.metric.mean, seconds = t.elapsed().as_secs_f64(), "evaluated");
+            tracing::info!(policy = %name, container = %c, score = row.row.score.mean, seconds = t.elapsed().as_secs_f64(), "evaluated");
             push_json(&mut json_lines, &name, &eps);
             rows.push(row);
         }
@@ -581,14 +565,16 @@ fn push_json(out: &mut String, name: &str, eps: &[PolicyEpisode]) {
             "container": e.spec.container.numeral(),
             "episode": i,
             "seed": e.spec.seed,
-            "metric": e.outcome.metric_printed(),
-            "failed": e.outcome.failed(),
+            "score": e.verdict.score(),
+            "paper_metric": e.verdict.paper_metric(),
+            "failed": e.verdict.failed(),
+            "timed_out": e.verdict.timed_out,
             "steps": e.n_steps,
             "chunks": e.stats.chunks,
             "inference_s": e.stats.inference_s,
             "error": e.stats.error,
         });
-        if let Outcome::Pour(p) = e.outcome {
+        if let Outcome::Pour(p) = e.verdict.outcome {
             v["spilled_ml"] = json!(p.spilled_m3 * 1e6);
             v["poured_ml"] = json!(p.poured_m3 * 1e6);
         }
@@ -794,7 +780,7 @@ mod tests {
         assert_eq!(ep.n_steps, 12);
         assert_eq!(ep.stats.chunks, 6, "re-plans every 2 steps");
         assert!(ep.stats.error.is_none(), "{:?}", ep.stats.error);
-        assert!(ep.outcome.metric().is_finite());
+        assert!(ep.verdict.score().is_finite());
         let lo = &policy.manifest().action_normaliser.min;
         let hi = &policy.manifest().action_normaliser.max;
         for s in &ep.steps {

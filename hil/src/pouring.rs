@@ -187,6 +187,11 @@ pub struct PourOutcome {
     pub spilled: bool,
     /// Volume poured into the container (m³).
     pub poured_m3: f64,
+    /// The air column before pouring (m): what pouring nothing leaves, the worst score an
+    /// unspilled pour can have.
+    pub initial_air_column_m: f64,
+    /// Area of the container's mouth (m²), to express a spilled volume as a height.
+    pub mouth_area_m2: f64,
 }
 
 /// Landing slots of liquid in flight (one per physics tick).
@@ -385,6 +390,8 @@ impl Task for Pouring {
             spilled_m3: self.spilled,
             spilled: self.spilled > 1e-6,
             poured_m3: self.cup_volume - self.initial_cup_volume,
+            initial_air_column_m: self.container.air_column(self.initial_cup_volume),
+            mouth_area_m2: PI * self.container.r_top * self.container.r_top,
         })
     }
 

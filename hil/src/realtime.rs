@@ -34,14 +34,15 @@ use avp_protocol::nuc_link::{ErrorFlags, Setpoint};
 use nalgebra::Vector3;
 use serde_json::Value;
 
-use crate::episode::{max_duration_s, SETTLE_S};
+use crate::episode::{max_duration_s, noise_seed, SETTLE_S};
 use crate::episode_end::{DoneRule, EpisodeEnd};
 use crate::error::HilError;
 use crate::faults::FaultSpec;
 use crate::mcu::{Bench, BenchOptions, LivePcm, Pace};
 use crate::nuc::{CommandedPose, EmulatedNuc, ModelState, NucConfig, RobotModel, READY_Q};
 use crate::pose::Pose;
-use crate::task::{Outcome, TaskKind};
+use crate::score::Verdict;
+use crate::task::TaskKind;
 use crate::world::{EpisodeSpec, World, PHYSICS_HZ, TICKS_PER_STEP};
 
 /// Time between rendered clouds (s): 30 Hz, the D455's rate.
@@ -120,8 +121,9 @@ impl Kill {
 /// What a realtime episode did.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RealtimeEpisode {
-    /// The task's outcome (after [`SETTLE_S`] of settling).
-    pub outcome: Outcome,
+    /// The task's outcome (after [`SETTLE_S`] of settling), and whether the time limit ended
+    /// the episode before its done rule did.
+    pub verdict: Verdict,
     /// Episode time from the first setpoint to the stop (s).
     pub duration_s: f64,
     /// Setpoints the NUC applied.
@@ -359,6 +361,8 @@ struct Ran {
     /// Our host time of the click's first sample (µs).
     click_us: Option<u64>,
     clouds: usize,
+    /// The task's done rule ended the episode (not the time limit).
+    done: bool,
 }
 
 /// Every part of the bench, and the world they share.
@@ -438,8 +442,8 @@ impl Session {
         let axis = |a: AxisLimits| format!("[{}, {}, {}]", a.velocity, a.acceleration, a.jerk);
         let quoted = |p: &Path| format!("{:?}", p.display().to_string());
         format!(
-            "# Written by avp-hil eval --realtime for {task} (seed {seed}).\n\
-             [policy]\ncheckpoint = {policy}\nthreads = 1\nseed = {seed}\n\n\
+            "# Written by avp-hil eval --realtime for {task} (episode seed {seed}).\n\
+             [policy]\ncheckpoint = {policy}\nthreads = 1\nseed = {noise}\n\n\
              [control]\nduration_s = {duration}\n\n\
              [audio]\nsource = \"serial\"\nport = {pty}\n\n\
              [point_cloud]\nsource = \"sim\"\ncrop_min = {crop_min}\ncrop_max = {crop_max}\n\n\
@@ -449,6 +453,7 @@ impl Session {
              [log]\nfile = {log}\nsetpoint_every = 10\nstatus = false\n",
             task = spec.task,
             seed = spec.seed,
+            noise = noise_seed(&spec),
             policy = quoted(policy),
             // A backstop only: the bench stops the run itself at the end of the episode.
             duration = limit_s + STARTUP_TIMEOUT_S + STOP_TIMEOUT_S,
@@ -499,6 +504,7 @@ impl Session {
         let mut killed_us = None;
         let mut clouds = 0;
         let mut next_watch = t0 + u64::from(TICKS_PER_STEP);
+        let mut done = false;
         loop {
             clouds += self.pace();
             let t = (self.clock.ticks - t0) as f64 / f64::from(PHYSICS_HZ);
@@ -508,6 +514,7 @@ impl Session {
             if self.clock.ticks >= next_watch {
                 next_watch += u64::from(TICKS_PER_STEP);
                 if end.watch(&lock(&self.world).measured_state()) {
+                    done = true;
                     break;
                 }
             }
@@ -528,6 +535,7 @@ impl Session {
             killed_us,
             click_us: self.click_us,
             clouds,
+            done,
         })
     }
 
@@ -614,7 +622,7 @@ impl Session {
         let mut world = lock(&self.world);
         world.step(SETTLE_S);
         Ok(RealtimeEpisode {
-            outcome: world.outcome(),
+            verdict: Verdict::new(world.outcome(), !ran.done),
             duration_s,
             setpoints: received.len(),
             limit_violations: limit_violations(&received, &self.limits, &self.workspace),
@@ -1068,5 +1076,22 @@ mod tests {
         ));
         opts.watchdog_kill = Some(Kill::Mcu { at_s: 2.0 });
         assert_eq!(episode_limit(TaskKind::Pour, &opts).unwrap(), 5.0);
+    }
+
+    #[test]
+    fn every_episode_seed_gives_a_noise_seed_that_avp_run_reads() {
+        // The seed that stopped `eval --realtime` at its second episode, and the extremes.
+        for seed in [0, 11_337_970_468_298_749_807, u64::MAX] {
+            let spec = EpisodeSpec {
+                task: TaskKind::Pour,
+                container: crate::container::ContainerId::I,
+                seed,
+            };
+            let noise = noise_seed(&spec);
+            let text = format!("[policy]\ncheckpoint = \"p\"\nseed = {noise}\n");
+            let cfg = avp_host::run::RunConfig::parse(&text, "robot.toml", Path::new("."))
+                .unwrap_or_else(|e| panic!("seed {seed}: {e}"));
+            assert_eq!(cfg.policy.map(|p| p.seed), Some(noise));
+        }
     }
 }

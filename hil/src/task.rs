@@ -84,11 +84,12 @@ impl Outcome {
         }
     }
 
-    /// True when the episode failed outright (liquid spilled; the door left unlatched).
+    /// True when the task's state is a failure (liquid spilled; the door never opened or left
+    /// unlatched). A time-out is judged by [`crate::score::Verdict`].
     pub fn failed(&self) -> bool {
         match self {
             Outcome::Pour(p) => p.spilled,
-            Outcome::Cabinet(c) => !c.latched,
+            Outcome::Cabinet(c) => !c.latched || c.max_opening_rad < crate::score::OPENED_RAD,
         }
     }
 }

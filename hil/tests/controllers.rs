@@ -4,15 +4,17 @@
 
 use avp_hil::container::ContainerId;
 use avp_hil::controller::ControllerKind;
-use avp_hil::diagnose::{outcomes, Stats};
-use avp_hil::task::{Outcome, TaskKind};
+use avp_hil::diagnose::{verdicts, Stats};
+use avp_hil::score::Verdict;
+use avp_hil::task::TaskKind;
 
 const EPISODES: usize = 6;
 
+/// The mean headline score and the number of failures.
 fn mean_metric(task: TaskKind, kind: ControllerKind) -> (Stats, usize) {
-    let os = outcomes((task, ContainerId::I), kind, EPISODES, 11, 2);
-    let m: Vec<f64> = os.iter().map(Outcome::metric_printed).collect();
-    (Stats::of(&m), os.iter().filter(|o| o.failed()).count())
+    let vs = verdicts((task, ContainerId::I), kind, EPISODES, 11, 2);
+    let m: Vec<f64> = vs.iter().map(Verdict::score).collect();
+    (Stats::of(&m), vs.iter().filter(|v| v.failed()).count())
 }
 
 #[test]

@@ -24,6 +24,7 @@ fn args(task: TaskKind, out: PathBuf, episodes: usize) -> CollectArgs {
         controller: ControllerKind::Expert,
         points: POINTS,
         threads: Some(2),
+        noise: 0.0,
     }
 }
 
@@ -146,7 +147,7 @@ fn interrupted_collection_resumes() {
         task: "cabinet".into(),
         container: "cabinet".into(),
         seed: first.spec.seed,
-        outcome: first.outcome.metric(),
+        outcome: first.verdict.metric(),
     };
     w.append_episode(&ep, &meta).unwrap();
     drop(w);
@@ -162,5 +163,5 @@ fn interrupted_collection_resumes() {
     assert_eq!(summary.newly_collected, 1);
     let buf = ReplayBuffer::open(&out).unwrap();
     assert_eq!(buf.n_episodes(), 2);
-    assert_eq!(buf.episode_meta(0).unwrap().outcome, first.outcome.metric());
+    assert_eq!(buf.episode_meta(0).unwrap().outcome, first.verdict.metric());
 }

@@ -15,7 +15,7 @@ fn same(task: TaskKind) {
     };
     let a = run_episode(spec, ControllerKind::Expert, 256, true);
     let b = run_episode(spec, ControllerKind::Expert, 256, true);
-    assert_eq!(a.outcome, b.outcome);
+    assert_eq!(a.verdict, b.verdict);
     assert_eq!(a.steps.len(), b.steps.len());
     for (x, y) in a.steps.iter().zip(&b.steps) {
         assert_eq!(x.state, y.state);
@@ -29,7 +29,7 @@ fn same(task: TaskKind) {
         256,
         false,
     );
-    assert_ne!(a.outcome, c.outcome);
+    assert_ne!(a.verdict, c.verdict);
 }
 
 #[test]

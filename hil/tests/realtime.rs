@@ -106,7 +106,7 @@ fn a_pouring_episode_runs_through_avp_run_within_the_limits() {
     assert!(ep.cloud_rate_hz > 20.0, "{} Hz", ep.cloud_rate_hz);
     assert!(ep.latency_ms.len() >= 10, "{} chunks", ep.latency_ms.len());
     assert_eq!(ep.limit_violations, 0);
-    assert!(ep.outcome.metric().is_finite());
+    assert!(ep.verdict.score().is_finite());
     assert!(ep.hold.is_none() && ep.still_s.is_none());
     // The click reaches the host within a few hops and the robot within a control period
     // plus an inference.

@@ -12,7 +12,7 @@
 //!   data/onset_strength (T, 10)  float32
 //!   meta/episode_ends (E,)       int64     cumulative exclusive ends
 //!   meta/episode_seed (E,)       uint64
-//!   meta/episode_outcome (E,)    float64   the task's outcome metric
+//!   meta/episode_outcome (E,)    float64   the episode's headline score (lower is better)
 //!   meta/.zattrs                 {"episode_task": [...], "episode_container": [...]}
 //! ```
 //! Every array is chunked along time and compressed with zstd (numcodecs' `Zstd`, which
@@ -139,7 +139,8 @@ pub struct EpisodeMeta {
     pub container: String,
     /// Seed of the simulated episode (0 for real ones).
     pub seed: u64,
-    /// The task's outcome metric (air column in m for pouring, score for the cabinet).
+    /// The episode's headline score, lower is better (pouring in m: the final air column, or
+    /// for a failure more than any unspilled pour; the cabinet's S, failures penalised).
     pub outcome: f64,
 }
 
