@@ -5,7 +5,7 @@
 //! captured to a file; reports instructions per hop by stage, flash and RAM from the ELF's
 //! sections, and the wire rate against raw PCM and a 115 200 baud link.
 
-use crate::{board_elf, Result};
+use crate::{board_elf, image, Result};
 use std::path::Path;
 use std::process::Command;
 
@@ -86,16 +86,17 @@ fn report(profile: &str, elf: &Path, wire_bytes: u64, pcm_bytes: usize) -> Resul
         "OVER"
     };
     println!("  {verdict} the {BUDGET_INSTRUCTIONS}-instruction budget per 10 ms hop ({:.1} % of a 64 MHz core if 1 instruction/cycle)", total as f64 / 640_000.0 * 100.0);
-    let sections = elf_sections(&std::fs::read(elf).map_err(|e| e.to_string())?)?;
-    let size = |names: &[&str]| -> u64 {
-        sections
-            .iter()
-            .filter(|(n, _)| names.contains(&n.as_str()))
-            .map(|(_, s)| s)
-            .sum()
-    };
-    let flash = size(&[".vector_table", ".text", ".rodata", ".data"]);
-    let ram = size(&[".data", ".bss", ".uninit"]);
+    let bytes = std::fs::read(elf).map_err(|e| format!("cannot read {}: {e}", elf.display()))?;
+    // Flash is what the image path loads (as `cargo xtask flash` does for the XIAO).
+    let flash: usize = image::load_sections(&bytes)?
+        .iter()
+        .map(|s| s.data.len())
+        .sum();
+    let ram: u64 = image::section_sizes(&bytes)?
+        .iter()
+        .filter(|(n, _)| [".data", ".bss", ".uninit"].contains(&n.as_str()))
+        .map(|(_, s)| s)
+        .sum();
     println!(
         "  flash {flash} B ({:.1} KiB), static RAM {ram} B ({:.1} KiB) plus stack",
         flash as f64 / 1024.0,
@@ -126,34 +127,4 @@ fn wav_pcm(path: &Path) -> Result<Vec<u8>> {
         at += 8 + len + (len & 1);
     }
     Err(format!("{} has no data chunk", path.display()))
-}
-
-/// (name, size) of every section of a 32-bit little-endian ELF.
-fn elf_sections(elf: &[u8]) -> Result<Vec<(String, u64)>> {
-    let u16_at = |o: usize| {
-        elf.get(o..o + 2)
-            .map(|b| usize::from(u16::from_le_bytes([b[0], b[1]])))
-    };
-    let u32_at = |o: usize| {
-        elf.get(o..o + 4)
-            .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
-    };
-    let bad = || "truncated ELF".to_string();
-    let (shoff, shentsize) = (u32_at(32).ok_or_else(bad)?, u16_at(46).ok_or_else(bad)?);
-    let (shnum, shstrndx) = (u16_at(48).ok_or_else(bad)?, u16_at(50).ok_or_else(bad)?);
-    let strtab = u32_at(shoff + shstrndx * shentsize + 16).ok_or_else(bad)?;
-    let mut out = Vec::new();
-    for i in 0..shnum {
-        let sh = shoff + i * shentsize;
-        let name_at = strtab + u32_at(sh).ok_or_else(bad)?;
-        let name: String = elf
-            .get(name_at..)
-            .unwrap_or_default()
-            .iter()
-            .take_while(|&&c| c != 0)
-            .map(|&c| c as char)
-            .collect();
-        out.push((name, u32_at(sh + 20).ok_or_else(bad)? as u64));
-    }
-    Ok(out)
 }

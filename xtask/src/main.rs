@@ -1,10 +1,13 @@
 //! `cargo xtask <command>`: set-up and orchestration for avp.
 //!
-//! Deliberately std-only: it must build on a fresh machine before libtorch, QEMU or the
-//! embedded target exist, because installing them is its first job.
+//! Deliberately light: it must build on a fresh machine before libtorch, QEMU or the
+//! embedded target exist, because installing them is its first job. Its one dependency is
+//! `object` (pure Rust, reading ELF files).
 
 mod bench_mcu;
+mod flash;
 mod fuzz;
+mod image;
 mod setup;
 mod uf2;
 
@@ -19,8 +22,10 @@ commands:
   test     set up, then run every test (workspace tests, embedded build, fuzz smoke run, lints)
   firmware build the edge firmware for both boards (QEMU mps2-an386, XIAO nRF52840 Sense)
   bench-mcu  instructions per hop by stage, flash/RAM and wire rate of the firmware under QEMU
-  flash    build the XIAO firmware as UF2 and copy it to the board's bootloader drive
-           (--probe: flash and stream defmt logs with probe-rs through a debug probe instead)
+  flash    build the XIAO firmware as UF2, check it against the board's bootloader, and copy it
+           to the bootloader drive (kept as target/avp-xiao-nrf52840.uf2)
+  flash --out FILE   the same, written to FILE only: no board needed
+  flash --probe      flash and stream defmt logs with probe-rs through a debug probe instead
 ";
 
 fn main() -> ExitCode {
@@ -31,7 +36,13 @@ fn main() -> ExitCode {
         Some("test") => setup::run(&root()).and_then(|()| test(&root())),
         Some("firmware") => firmware(&root()),
         Some("bench-mcu") => bench_mcu::run(&root()),
-        Some("flash") => flash(&root(), args.get(1).map(String::as_str) == Some("--probe")),
+        Some("flash") => match flash::parse(&args[1..]) {
+            Some(to) => flash::run(&root(), to),
+            None => {
+                eprint!("{USAGE}");
+                return ExitCode::from(2);
+            }
+        },
         Some("-h" | "--help") => {
             print!("{USAGE}");
             return ExitCode::SUCCESS;
@@ -160,52 +171,6 @@ fn firmware(root: &Path) -> Result {
         cargo(&root.join(board), &["build", "--release", "--locked"])?;
     }
     Ok(())
-}
-
-fn flash(root: &Path, probe: bool) -> Result {
-    let board = root.join("edge/boards/xiao-nrf52840");
-    if probe {
-        return cargo(&board, &["run", "--release", "--locked"]);
-    }
-    cargo(&board, &["build", "--release", "--locked"])?;
-    let elf = board_elf(root, "edge/boards/xiao-nrf52840", "avp-xiao-nrf52840");
-    let bytes = std::fs::read(&elf).map_err(|e| format!("cannot read {}: {e}", elf.display()))?;
-    let image = uf2::uf2(&uf2::elf_segments(&bytes)?, uf2::NRF52840_FAMILY);
-    let out = root.join("target/avp-xiao-nrf52840.uf2");
-    std::fs::create_dir_all(root.join("target")).map_err(|e| e.to_string())?;
-    std::fs::write(&out, &image).map_err(|e| format!("cannot write {}: {e}", out.display()))?;
-    eprintln!("wrote {} ({} bytes)", out.display(), image.len());
-    match bootloader_drive() {
-        Some(drive) => {
-            let dest = drive.join("avp.uf2");
-            std::fs::copy(&out, &dest).map_err(|e| format!("cannot copy to {}: {e}", dest.display()))?;
-            eprintln!("copied to {}: the board reboots into the new firmware", drive.display());
-        }
-        None => eprintln!(
-            "no UF2 drive found: double-tap the XIAO's reset button (the XIAO-SENSE drive appears), \
-             then run this again or copy the file onto the drive"
-        ),
-    }
-    Ok(())
-}
-
-/// A mounted UF2 bootloader drive of an nRF52840 board (its INFO_UF2.TXT names the chip).
-fn bootloader_drive() -> Option<PathBuf> {
-    let user = std::env::var("USER").unwrap_or_default();
-    let parents = [
-        PathBuf::from("/media").join(&user),
-        PathBuf::from("/run/media").join(&user),
-        "/media".into(),
-        "/mnt".into(),
-    ];
-    parents
-        .iter()
-        .filter_map(|p| std::fs::read_dir(p).ok())
-        .flat_map(|d| d.filter_map(|e| e.ok()).map(|e| e.path()))
-        .find(|drive| {
-            std::fs::read_to_string(drive.join("INFO_UF2.TXT"))
-                .is_ok_and(|info| info.contains("nRF52840"))
-        })
 }
 
 fn test(root: &Path) -> Result {
