@@ -146,7 +146,7 @@ fn bootloader_drive() -> Option<PathBuf> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::image::flatten;
+    use crate::image::{flatten, load_segments};
     use std::process::Command;
     use std::sync::OnceLock;
 
@@ -227,6 +227,18 @@ mod tests {
             image == written.bytes,
             "uf2conv.py reads back another image"
         );
+    }
+
+    #[test]
+    fn program_headers_load_the_same_image_as_the_sections() {
+        // probe-rs and QEMU load LOAD segments; the UF2 is cut from sections.
+        let qemu = built("edge/boards/qemu-mps2", "avp-qemu-mps2");
+        for path in [xiao_elf(), &qemu] {
+            let elf = std::fs::read(path).unwrap();
+            let segments = flatten(&load_segments(&elf).unwrap()).unwrap();
+            let sections = flatten(&load_sections(&elf).unwrap()).unwrap();
+            assert!(segments == sections, "{}", path.display());
+        }
     }
 
     #[test]

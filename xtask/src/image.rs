@@ -1,7 +1,8 @@
 //! What a firmware ELF puts in flash, as one flat image: the contents of its allocated
 //! sections at their load addresses (`.data` at its load image, not its RAM address).
 //!
-//! The UF2 for the bootloader is cut from it, and `bench-mcu` counts flash from it.
+//! Every loader path uses this view: the UF2 for the bootloader is cut from it, and the tests
+//! hold the ELF's program headers (what probe-rs and QEMU load) to the same bytes.
 
 use crate::Result;
 use object::elf::{FileHeader32, PT_LOAD, SHF_ALLOC, SHT_NOBITS};
@@ -114,6 +115,27 @@ pub fn load_sections(elf: &[u8]) -> Result<Vec<Chunk>> {
             .checked_add(offset - segment.p_offset(endian))
             .ok_or_else(|| format!("section {name} loads past 4 GB"))?;
         chunks.push(Chunk::new(name, addr, data));
+    }
+    chunks.sort_by_key(|c| c.addr);
+    Ok(chunks)
+}
+
+/// The `LOAD` segments' file bytes at their physical addresses: what a loader that reads
+/// program headers writes.
+#[cfg(test)]
+pub fn load_segments(elf: &[u8]) -> Result<Vec<Chunk>> {
+    let (header, endian) = parse(elf)?;
+    let segments = header
+        .program_headers(endian, elf)
+        .map_err(|e| format!("bad ELF program headers: {e}"))?;
+    let mut chunks = Vec::new();
+    for (i, p) in segments.iter().enumerate() {
+        let data = p
+            .data(endian, elf)
+            .map_err(|()| format!("segment {i} lies outside the file"))?;
+        if p.p_type(endian) == PT_LOAD && !data.is_empty() {
+            chunks.push(Chunk::new(format!("segment {i}"), p.p_paddr(endian), data));
+        }
     }
     chunks.sort_by_key(|c| c.addr);
     Ok(chunks)
