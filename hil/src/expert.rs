@@ -23,13 +23,25 @@ enum PourPhase {
     Approach(usize),
     PreTilt,
     Pour,
-    Stop(usize),
-    Retract(usize),
+    Retract,
+    Rest(usize),
     Done,
 }
 
+/// Slowest flow the expert pours at (m³/s): 10 mL/s, so the last second of a pour is a stream
+/// loud enough to carry the resonance's pitch.
+const MIN_FLOW: f64 = 10e-6;
+/// Steps the expert rests, upright and still, before it is done: what a finished pour looks
+/// like, so that a policy learns to stay there.
+const REST_STEPS: usize = 10;
+/// Where the lip goes once the pour is over, from the pouring point (m): up and back.
+const RETREAT: [f64; 3] = [0.0, 0.05, 0.06];
+
 /// The pouring expert: fills to a target air column of about 1 cm, regulating the flow from the
-/// true source volume and tilt, stopping on the true level plus what is still in flight.
+/// true source volume and tilt, stopping on the true level plus what is still in flight. Every
+/// phase after the pour is a motion, not a timed hold, so a state shows what comes next: the
+/// stop tilts the cup back at once, then it keeps turning upright while the hand withdraws,
+/// and rests.
 pub struct PourExpert {
     target_air: f64,
     max_flow: f64,
@@ -59,19 +71,30 @@ impl PourExpert {
         }
     }
 
+    /// The air column (m) this expert fills to.
+    pub fn target_air(&self) -> f64 {
+        self.target_air
+    }
+
     fn pour_step(&mut self, s: &crate::pouring::PourState) {
         let c = &s.container;
         let goal = c.volume_below(c.height - self.target_air);
         let remaining = goal - (s.cup_volume + s.in_flight);
         if remaining <= s.flow_out * 0.12 || s.source_volume < 3e-6 {
-            self.phase = PourPhase::Stop(0);
+            self.stop(s);
             return;
         }
-        let q = (remaining / 1.5).clamp(4e-6, self.max_flow);
+        let q = (remaining / 1.5).clamp(MIN_FLOW, self.max_flow);
         let head = (q / s.flow_coeff).powf(2.0 / 3.0);
         let excess = head * std::f64::consts::PI * source::RADIUS * source::RADIUS;
         let want = onset_tilt((s.source_volume - excess).max(0.0));
         self.tilt = approach(self.tilt, want, self.tilt_rate);
+    }
+
+    /// Ends the pour: the tilt drops 20° below where the source would pour.
+    fn stop(&mut self, s: &crate::pouring::PourState) {
+        self.tilt = (onset_tilt(s.source_volume) - 20f64.to_radians()).max(0.0);
+        self.phase = PourPhase::Retract;
     }
 }
 
@@ -108,24 +131,22 @@ impl Controller for PourExpert {
             PourPhase::Pour => {
                 self.pour_step(s);
                 if obs.time_s > 45.0 {
-                    self.phase = PourPhase::Stop(0);
+                    self.stop(s);
                 }
             }
-            PourPhase::Stop(k) => {
-                self.tilt = (onset_tilt(s.source_volume) - 20f64.to_radians()).max(0.0);
-                self.phase = if k >= 8 {
-                    PourPhase::Retract(0)
-                } else {
-                    PourPhase::Stop(k + 1)
-                };
-            }
-            PourPhase::Retract(k) => {
+            PourPhase::Retract => {
                 self.tilt = approach(self.tilt, 0.0, 3.0 * self.tilt_rate);
-                self.lip = approach_vec(self.lip, target_lip + Vector3::new(0.0, 0.05, 0.06), 0.01);
-                self.phase = if k >= 10 {
+                let retreat = target_lip + Vector3::from(RETREAT);
+                self.lip = approach_vec(self.lip, retreat, 0.01);
+                if self.tilt == 0.0 && self.lip == retreat {
+                    self.phase = PourPhase::Rest(0);
+                }
+            }
+            PourPhase::Rest(k) => {
+                self.phase = if k + 1 >= REST_STEPS {
                     PourPhase::Done
                 } else {
-                    PourPhase::Retract(k + 1)
+                    PourPhase::Rest(k + 1)
                 };
             }
             PourPhase::Done => {}

@@ -17,7 +17,8 @@ use avp_host::edge_link::{FrameRecord, TimedFrame};
 use avp_host::motion::{Pose as HostPose, Seconds, Setpoint};
 use avp_host::run::inference::ActionSource;
 use avp_host::run::{
-    controller_config, Controller, ControllerStats, RunConfig, Sample, TimedCloud, TimedState,
+    controller_config, Controller, ControllerStats, Event, RunConfig, Sample, TimedCloud,
+    TimedState,
 };
 use avp_host::safety::Workspace;
 use avp_models::policy::Policy;
@@ -25,6 +26,7 @@ use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
 
 use crate::episode::{max_duration_s, SETTLE_S};
 use crate::episode_end::{DoneRule, EpisodeEnd};
+use crate::episode_trace::EpisodeTrace;
 use crate::error::HilError;
 use crate::policy_controller::PolicyStats;
 use crate::pose::Pose;
@@ -46,6 +48,8 @@ pub struct HostLoopSettings {
     pub done_rule: DoneRule,
     /// Stop after this many seconds of episode time, if sooner than the task's limit.
     pub max_s: Option<f64>,
+    /// Keep the episode's [`EpisodeTrace`] (for its picture).
+    pub trace: bool,
 }
 
 /// What one episode did, beyond its outcome.
@@ -63,6 +67,8 @@ pub struct HostLoopEpisode {
     pub setpoints: u64,
     /// Why the robot was held at the end, if it was.
     pub hold: Option<String>,
+    /// The trace, when asked for.
+    pub trace: Option<EpisodeTrace>,
 }
 
 /// The safety box the controller keeps the end effector in for a task: the task's camera
@@ -156,13 +162,18 @@ pub fn run_episode(
         ctrl.observe(audio_sample(f, micros(t0) - (n - 1 - k as u64) * 10_000));
     }
     let mut end = EpisodeEnd::new(settings.done_rule);
+    let mut trace = settings.trace.then(|| EpisodeTrace::new(&world.spec()));
+    if let Some(tr) = trace.as_mut() {
+        tr.frames_t0_s = -((n.saturating_sub(1)) as f64) * 0.01;
+        tr.frames.extend(primed.iter().map(|f| f.mel_q.to_vec()));
+    }
     let mut pending: Option<(Seconds, u64, Result<avp_models::ActionChunk, String>)> = None;
     let mut stats = PolicyStats::default();
     let mut setpoints = 0u64;
     let mut tick = 0u64;
     while (tick as f64) * dt < limit && !end.done() {
         let t = Seconds(T0_S + tick as f64 * dt);
-        observe_world(&mut ctrl, world, t, tick);
+        observe_world(&mut ctrl, world, t, tick, trace.as_mut());
         if let Some(req) = ctrl.plan(t) {
             let began = Instant::now();
             let chunk = ActionSource::act(policy, &req.observation, req.seed);
@@ -188,6 +199,11 @@ pub fn run_episode(
         world.step(dt);
         if tick.is_multiple_of(u64::from(TICKS_PER_STEP)) {
             end.watch(&target);
+            if let Some(tr) = trace.as_mut() {
+                let measured = world.measured_state();
+                tr.step(t.0 - T0_S, &target, &measured, &world.privileged());
+                record_events(tr, ctrl.drain_events());
+            }
         }
         tick += 1;
     }
@@ -200,13 +216,38 @@ pub fn run_episode(
         policy: stats,
         setpoints,
         hold: ctrl.hold_reason().map(|h| h.to_string()),
+        trace,
     })
 }
 
+/// The holds and refused chunks among the controller's events.
+fn record_events(trace: &mut EpisodeTrace, events: Vec<Event>) {
+    for e in events {
+        match e {
+            Event::Hold { t, reason } => trace.holds.push((t.0 - T0_S, reason.to_string())),
+            Event::Chunk(c) => {
+                if let Err(why) = c.result {
+                    trace.refused.push((c.t_obs.0 - T0_S, why.to_string()));
+                }
+            }
+            _ => {}
+        }
+    }
+}
+
 /// Feeds the controller what the sensors deliver at tick `tick` (host time `t`).
-fn observe_world(ctrl: &mut Controller, world: &mut World, t: Seconds, tick: u64) {
+fn observe_world(
+    ctrl: &mut Controller,
+    world: &mut World,
+    t: Seconds,
+    tick: u64,
+    mut trace: Option<&mut EpisodeTrace>,
+) {
     for f in world.take_frames() {
         ctrl.observe(audio_sample(&f, micros(t)));
+        if let Some(tr) = trace.as_deref_mut() {
+            tr.frames.push(f.mel_q.to_vec());
+        }
     }
     if tick.is_multiple_of(CLOUD_PERIOD_MS) {
         ctrl.observe(Sample::Cloud(TimedCloud {
@@ -237,6 +278,7 @@ mod tests {
             seed: 9,
             done_rule: DoneRule::TimeLimit,
             max_s: Some(2.0),
+            trace: false,
         }
     }
 

@@ -21,6 +21,8 @@ pub mod controller;
 pub mod diagnose;
 pub mod episode;
 pub mod episode_end;
+pub mod episode_plot;
+pub mod episode_trace;
 pub mod error;
 pub mod expert;
 pub mod faults;

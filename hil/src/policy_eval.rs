@@ -30,6 +30,7 @@ use crate::container::ContainerId;
 use crate::controller::ControllerKind;
 use crate::diagnose::{self, parse_containers, Row, Stats};
 use crate::episode::{noise_seed, run_loop, StepRecord};
+use crate::episode_trace::EpisodeTrace;
 use crate::episode_end::DoneRule;
 use crate::error::HilError;
 use crate::host_loop::{self, HostLoopSettings};
@@ -59,6 +60,8 @@ pub struct PolicyEpisode {
     pub stats: PolicyStats,
     /// The steps, when recorded.
     pub steps: Vec<StepRecord>,
+    /// What happened over time (host-loop episodes, when asked for).
+    pub trace: Option<EpisodeTrace>,
 }
 
 /// The controller settings for an episode: diffusion noise seeded from the episode's seed.
@@ -87,14 +90,16 @@ pub fn run_policy_episode(
         n_steps: ran.n_steps,
         stats: controller.stats().clone(),
         steps: ran.steps,
+        trace: None,
     })
 }
 
 /// How an episode closes the loop.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum LoopMode {
-    /// Through the host's controller in virtual time, answers `latency` after each request.
-    Host { latency: Seconds },
+    /// Through the host's controller in virtual time, answers `latency` after each request;
+    /// `trace` keeps each episode's [`EpisodeTrace`].
+    Host { latency: Seconds, trace: bool },
     /// The direct path: targets at 10 Hz, a chunk every `replan_every` steps.
     Direct { replan_every: usize },
 }
@@ -104,6 +109,7 @@ pub fn run_host_episode(
     policy: &mut Policy,
     spec: EpisodeSpec,
     latency: Seconds,
+    trace: bool,
 ) -> Result<PolicyEpisode, HilError> {
     let mut world = World::new(spec, policy.config().n_points);
     let settings = HostLoopSettings {
@@ -111,6 +117,7 @@ pub fn run_host_episode(
         seed: settings_for(&spec, 1).seed,
         done_rule: DoneRule::for_task(spec.task),
         max_s: None,
+        trace,
     };
     let ep = host_loop::run_episode(policy, &mut world, &settings)?;
     let c = ep.controller;
@@ -135,6 +142,7 @@ pub fn run_host_episode(
         n_steps: (ep.duration_s * f64::from(crate::world::CONTROL_HZ)).round() as usize,
         stats,
         steps: Vec::new(),
+        trace: ep.trace,
     })
 }
 
@@ -183,7 +191,9 @@ pub fn evaluate(
                 run_policy_episode(&policy, spec, settings_for(&spec, replan_every), false)
                     .map_err(model_error)
             }
-            LoopMode::Host { latency } => run_host_episode(&mut policy, spec, latency),
+            LoopMode::Host { latency, trace } => {
+                run_host_episode(&mut policy, spec, latency, trace)
+            }
         };
         if let Ok(mut p) = pool.lock() {
             p.push(policy);
@@ -359,6 +369,9 @@ pub struct EvalArgs {
     /// Also write every episode's outcome as JSON lines here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// `--loop host`: draw each policy episode (and write its trace as JSON) into this folder.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
 }
 
 /// Arguments of `avp-hil policy export-f16`.
@@ -451,6 +464,7 @@ fn realtime_episode(spec: EpisodeSpec, ep: &RealtimeEpisode) -> PolicyEpisode {
             error,
         },
         steps: Vec::new(),
+        trace: None,
     }
 }
 
@@ -488,6 +502,7 @@ pub fn run_eval(args: &EvalArgs) -> Result<Vec<PolicyRow>, HilError> {
     let mode = match args.loop_kind {
         LoopKind::Host => LoopMode::Host {
             latency: Seconds(args.latency_ms * 1e-3),
+            trace: args.plot.is_some(),
         },
         LoopKind::Direct => LoopMode::Direct {
             replan_every: args.replan_every,
@@ -521,6 +536,7 @@ pub fn run_eval(args: &EvalArgs) -> Result<Vec<PolicyRow>, HilError> {
                     n_steps: 0,
                     stats: PolicyStats::default(),
                     steps: Vec::new(),
+                    trace: None,
                 })
                 .collect();
             let mut row = summarise(k.name(), args.task, c, &eps);
@@ -545,6 +561,9 @@ pub fn run_eval(args: &EvalArgs) -> Result<Vec<PolicyRow>, HilError> {
                     threads,
                 )?
             };
+            if let Some(dir) = &args.plot {
+                write_traces(dir, &name, &eps)?;
+            }
             let row = summarise(&name, args.task, c, &eps);
             tracing::info!(policy = %name, container = %c, score = row.row.score.mean, seconds = t.elapsed().as_secs_f64(), "evaluated");
             push_json(&mut json_lines, &name, &eps);
@@ -555,6 +574,20 @@ pub fn run_eval(args: &EvalArgs) -> Result<Vec<PolicyRow>, HilError> {
         std::fs::write(path, json_lines).map_err(|e| HilError::io(path, e))?;
     }
     Ok(rows)
+}
+
+/// Each episode's trace as DIR/<policy>-<container>-<episode>.json, and its picture.
+fn write_traces(dir: &Path, name: &str, eps: &[PolicyEpisode]) -> Result<(), HilError> {
+    std::fs::create_dir_all(dir).map_err(|e| HilError::io(dir, e))?;
+    for (i, e) in eps.iter().enumerate() {
+        let Some(trace) = &e.trace else { continue };
+        let stem = format!("{name}-{}-{i}", e.spec.container.numeral());
+        let path = dir.join(format!("{stem}.json"));
+        let text = serde_json::to_string(trace).map_err(|e| HilError::Runtime(e.to_string()))?;
+        std::fs::write(&path, text).map_err(|err| HilError::io(&path, err))?;
+        crate::episode_plot::draw(trace, &e.verdict, &dir.join(format!("{stem}.svg")))?;
+    }
+    Ok(())
 }
 
 fn push_json(out: &mut String, name: &str, eps: &[PolicyEpisode]) {
@@ -823,6 +856,7 @@ mod tests {
             threads: Some(1),
             torch_threads: 1,
             json: None,
+            plot: None,
         });
         let rows = rows.unwrap();
         assert_eq!(rows.len(), 1);

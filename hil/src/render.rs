@@ -30,7 +30,8 @@ pub struct RenderArgs {
     pub step: Option<usize>,
 }
 
-fn draw_err<E: std::fmt::Debug>(e: E) -> HilError {
+/// A plotting failure as the bench reports it.
+pub fn draw_err<E: std::fmt::Debug>(e: E) -> HilError {
     HilError::Runtime(format!("drawing failed: {e:?}"))
 }
 
@@ -113,23 +114,62 @@ fn spectrogram(ep: &Episode, title: &str, path: &Path) -> Result<(), HilError> {
     let frames = ep.audio_mel.len() / n_mels;
     let hop_s = 1.0 / (CONTROL_HZ as f64 * FRAMES_PER_STEP as f64);
     let t_max = (frames as f64 * hop_s).max(hop_s);
-    let per = frames.div_ceil(MAX_COLUMNS).max(1);
-    let cols = frames.div_ceil(per);
-    let db: Vec<f32> = ep.audio_mel.iter().map(|&q| dequantise(q)).collect();
-    let hi = db.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
-    let lo = hi - 70.0;
     let root = SVGBackend::new(path, (1100, 700)).into_drawing_area();
     root.fill(&WHITE).map_err(draw_err)?;
     let (top, bottom) = root.split_vertically(500);
-    let mut chart = ChartBuilder::on(&top)
-        .caption(
-            format!("{title}: log-Mel (wire frames)"),
-            ("sans-serif", 16),
-        )
+    let caption = format!("{title}: log-Mel (wire frames)");
+    let mut chart = spectrogram_panel(&top, &caption, &ep.audio_mel, 0.0, 0.0..t_max)?;
+    let onsets: Vec<f64> = ep
+        .onset
+        .iter()
+        .enumerate()
+        .filter(|(_, &o)| o != 0)
+        .map(|(i, _)| i as f64 * hop_s)
+        .collect();
+    chart
+        .draw_series(onsets.iter().map(|&t| {
+            PathElement::new(
+                vec![(t, n_mels as f64 - 3.0), (t, n_mels as f64)],
+                RED.stroke_width(2),
+            )
+        }))
+        .map_err(draw_err)?;
+    onset_panel(&bottom, ep, hop_s, t_max, &onsets)?;
+    root.present().map_err(draw_err)
+}
+
+/// A chart of a spectrogram over `t_range`.
+pub type SpectrogramChart<'a> = ChartContext<
+    'a,
+    SVGBackend<'a>,
+    Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+>;
+
+/// Draws wire frames (`frames_q`: quantised log-Mel, frame-major, 10 ms apart, the first at
+/// `t0_s`) as a spectrogram on `area`: mel bands up the y axis (labelled by centre
+/// frequency), time in seconds along x, the top 70 dB in colour. Returns the chart for
+/// markers on top.
+pub fn spectrogram_panel<'a>(
+    area: &DrawingArea<SVGBackend<'a>, Shift>,
+    caption: &str,
+    frames_q: &[u8],
+    t0_s: f64,
+    t_range: std::ops::Range<f64>,
+) -> Result<SpectrogramChart<'a>, HilError> {
+    let n_mels = avp_edge::N_MELS;
+    let frames = frames_q.len() / n_mels;
+    let hop_s = 1.0 / (CONTROL_HZ as f64 * FRAMES_PER_STEP as f64);
+    let per = frames.div_ceil(MAX_COLUMNS).max(1);
+    let cols = frames.div_ceil(per);
+    let db: Vec<f32> = frames_q.iter().map(|&q| dequantise(q)).collect();
+    let hi = db.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+    let lo = hi - 70.0;
+    let mut chart = ChartBuilder::on(area)
+        .caption(caption, ("sans-serif", 16))
         .margin(10)
         .x_label_area_size(30)
         .y_label_area_size(60)
-        .build_cartesian_2d(0.0..t_max, 0.0..n_mels as f64)
+        .build_cartesian_2d(t_range, 0.0..n_mels as f64)
         .map_err(draw_err)?;
     chart
         .configure_mesh()
@@ -149,7 +189,7 @@ fn spectrogram(ep: &Episode, title: &str, path: &Path) -> Result<(), HilError> {
         for k in 0..n_mels {
             let mean = (f0..f1).map(|f| db[f * n_mels + k]).sum::<f32>() / (f1 - f0).max(1) as f32;
             let colour = viridis(((mean - lo) / (hi - lo).max(1e-3)) as f64);
-            let (x0, x1) = (f0 as f64 * hop_s, f1 as f64 * hop_s);
+            let (x0, x1) = (t0_s + f0 as f64 * hop_s, t0_s + f1 as f64 * hop_s);
             cells.push(Rectangle::new(
                 [(x0, k as f64), (x1, k as f64 + 1.0)],
                 colour.filled(),
@@ -157,23 +197,7 @@ fn spectrogram(ep: &Episode, title: &str, path: &Path) -> Result<(), HilError> {
         }
     }
     chart.draw_series(cells).map_err(draw_err)?;
-    let onsets: Vec<f64> = ep
-        .onset
-        .iter()
-        .enumerate()
-        .filter(|(_, &o)| o != 0)
-        .map(|(i, _)| i as f64 * hop_s)
-        .collect();
-    chart
-        .draw_series(onsets.iter().map(|&t| {
-            PathElement::new(
-                vec![(t, n_mels as f64 - 3.0), (t, n_mels as f64)],
-                RED.stroke_width(2),
-            )
-        }))
-        .map_err(draw_err)?;
-    onset_panel(&bottom, ep, hop_s, t_max, &onsets)?;
-    root.present().map_err(draw_err)
+    Ok(chart)
 }
 
 fn onset_panel(

@@ -1,0 +1,95 @@
+//! What happened in one closed-loop episode, for its picture ([`crate::episode_plot`]) and for
+//! looking into why a policy did what it did: the decisive privileged state and the tilt at
+//! every control step, every wire frame the host received, and the controller's holds and
+//! refused chunks, all on one time axis (seconds from the episode's start).
+
+use serde::{Deserialize, Serialize};
+
+use crate::expert::PourExpert;
+use crate::pose::Pose;
+use crate::pouring::tilt_of;
+use crate::task::{Privileged, TaskKind};
+use crate::world::EpisodeSpec;
+
+/// One control step (10 Hz).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TraceStep {
+    /// Time since the episode's start (s).
+    pub t_s: f64,
+    /// Pouring: the air column (m); cabinet: the door angle (rad).
+    pub decisive: f64,
+    /// Tilt of the commanded and of the measured end effector from the pouring pose's
+    /// upright (rad).
+    pub tilt_commanded: f64,
+    pub tilt_measured: f64,
+    /// Pouring: outflow at the lip (m³/s); cabinet: 1 while latched, else 0.
+    pub flow_or_latched: f64,
+}
+
+/// An episode's trace.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeTrace {
+    pub task: String,
+    pub container: String,
+    pub seed: u64,
+    /// The expert's target air column for this seed (m), for pouring.
+    pub expert_goal: Option<f64>,
+    pub steps: Vec<TraceStep>,
+    /// Wire frames as the host received them, 10 ms apart, the first at `frames_t0_s`.
+    pub frames: Vec<Vec<u8>>,
+    pub frames_t0_s: f64,
+    /// Holds of the robot: (time, why).
+    pub holds: Vec<(f64, String)>,
+    /// Chunks the controller refused: (time, why).
+    pub refused: Vec<(f64, String)>,
+}
+
+impl EpisodeTrace {
+    /// An empty trace for `spec`.
+    pub fn new(spec: &EpisodeSpec) -> Self {
+        Self {
+            task: spec.task.name().into(),
+            container: spec.container.numeral().into(),
+            seed: spec.seed,
+            expert_goal: (spec.task == TaskKind::Pour)
+                .then(|| PourExpert::new(spec.seed).target_air()),
+            steps: Vec::new(),
+            frames: Vec::new(),
+            frames_t0_s: 0.0,
+            holds: Vec::new(),
+            refused: Vec::new(),
+        }
+    }
+
+    /// Records a control step.
+    pub fn step(&mut self, t_s: f64, commanded: &Pose, measured: &Pose, privileged: &Privileged) {
+        let (decisive, flow_or_latched) = match privileged {
+            Privileged::Pour(p) => (p.air_column, p.flow_out),
+            Privileged::Cabinet(c) => (c.theta, f64::from(u8::from(c.latched))),
+        };
+        self.steps.push(TraceStep {
+            t_s,
+            decisive,
+            tilt_commanded: tilt_of(&commanded.rotation),
+            tilt_measured: tilt_of(&measured.rotation),
+            flow_or_latched,
+        });
+    }
+
+    /// When liquid first and last left the lip (s), for pouring.
+    pub fn pour_span(&self) -> Option<(f64, f64)> {
+        let flowing = |s: &&TraceStep| s.flow_or_latched > 1e-6;
+        let first = self.steps.iter().find(flowing)?;
+        let last = self.steps.iter().rev().find(flowing)?;
+        Some((first.t_s, last.t_s))
+    }
+
+    /// When the latch engaged after the door had been opened (s), for the cabinet.
+    pub fn latch_time(&self) -> Option<f64> {
+        let opened = self.steps.iter().position(|s| s.flow_or_latched < 0.5)?;
+        self.steps[opened..]
+            .iter()
+            .find(|s| s.flow_or_latched > 0.5)
+            .map(|s| s.t_s)
+    }
+}
