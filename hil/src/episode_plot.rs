@@ -31,8 +31,16 @@ pub fn draw(trace: &EpisodeTrace, verdict: &Verdict, path: &Path) -> Result<(), 
         trace.container,
         trace.seed,
         verdict.score(),
-        if verdict.failed() { " (failed" } else { " (success" },
-        if verdict.timed_out { ", timed out)" } else { ")" },
+        if verdict.failed() {
+            " (failed"
+        } else {
+            " (success"
+        },
+        if verdict.timed_out {
+            ", timed out)"
+        } else {
+            ")"
+        },
     );
     let frames: Vec<u8> = trace.frames.concat();
     let mut spec = spectrogram_panel(
@@ -43,9 +51,11 @@ pub fn draw(trace: &EpisodeTrace, verdict: &Verdict, path: &Path) -> Result<(), 
         t_range.clone(),
     )?;
     let n_mels = avp_edge::N_MELS as f64;
-    spec.draw_series(markers(trace).into_iter().map(|(t, colour)| {
-        PathElement::new(vec![(t, 0.0), (t, n_mels)], colour.stroke_width(2))
-    }))
+    spec.draw_series(
+        markers(trace).into_iter().map(|(t, colour)| {
+            PathElement::new(vec![(t, 0.0), (t, n_mels)], colour.stroke_width(2))
+        }),
+    )
     .map_err(draw_err)?;
     tilt_panel(&tilt_area, trace, t_range.clone())?;
     state_panel(&state_area, trace, t_range)?;

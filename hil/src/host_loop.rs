@@ -50,6 +50,8 @@ pub struct HostLoopSettings {
     pub max_s: Option<f64>,
     /// Keep the episode's [`EpisodeTrace`] (for its picture).
     pub trace: bool,
+    /// Control periods between inference requests (`[control] replan_every` of `avp run`).
+    pub replan_every: usize,
 }
 
 /// What one episode did, beyond its outcome.
@@ -87,7 +89,7 @@ pub fn robot_workspace(world: &World) -> Result<Workspace, HilError> {
 fn config_for(
     policy: &Policy,
     world: &World,
-    seed: u64,
+    settings: &HostLoopSettings,
 ) -> Result<avp_host::run::ControllerConfig, HilError> {
     let run = RunConfig::parse("", "eval.toml", std::path::Path::new("."))
         .map_err(|e| HilError::Runtime(e.to_string()))?;
@@ -97,7 +99,10 @@ fn config_for(
         policy.config().n_action_exec,
     );
     cfg.safety.motion.workspace = robot_workspace(world)?;
-    cfg.seed = seed;
+    cfg.seed = settings.seed;
+    cfg.replan_every = settings
+        .replan_every
+        .clamp(1, policy.config().n_action_exec.max(1));
     Ok(cfg)
 }
 
@@ -150,7 +155,7 @@ pub fn run_episode(
     let t0 = Seconds(T0_S);
     let start = world.measured_state();
     let mut ctrl = Controller::new(
-        config_for(policy, world, settings.seed)?,
+        config_for(policy, world, settings)?,
         t0,
         &robot_state(t0, &start),
     )
@@ -279,6 +284,7 @@ mod tests {
             done_rule: DoneRule::TimeLimit,
             max_s: Some(2.0),
             trace: false,
+            replan_every: 1,
         }
     }
 

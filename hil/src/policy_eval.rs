@@ -30,8 +30,8 @@ use crate::container::ContainerId;
 use crate::controller::ControllerKind;
 use crate::diagnose::{self, parse_containers, Row, Stats};
 use crate::episode::{noise_seed, run_loop, StepRecord};
-use crate::episode_trace::EpisodeTrace;
 use crate::episode_end::DoneRule;
+use crate::episode_trace::EpisodeTrace;
 use crate::error::HilError;
 use crate::host_loop::{self, HostLoopSettings};
 use crate::parallel::{default_threads, episode_seed, ordered_map};
@@ -97,9 +97,14 @@ pub fn run_policy_episode(
 /// How an episode closes the loop.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum LoopMode {
-    /// Through the host's controller in virtual time, answers `latency` after each request;
-    /// `trace` keeps each episode's [`EpisodeTrace`].
-    Host { latency: Seconds, trace: bool },
+    /// Through the host's controller in virtual time, answers `latency` after each request,
+    /// a request every `replan_every` control periods; `trace` keeps each episode's
+    /// [`EpisodeTrace`].
+    Host {
+        latency: Seconds,
+        replan_every: usize,
+        trace: bool,
+    },
     /// The direct path: targets at 10 Hz, a chunk every `replan_every` steps.
     Direct { replan_every: usize },
 }
@@ -109,6 +114,7 @@ pub fn run_host_episode(
     policy: &mut Policy,
     spec: EpisodeSpec,
     latency: Seconds,
+    replan_every: usize,
     trace: bool,
 ) -> Result<PolicyEpisode, HilError> {
     let mut world = World::new(spec, policy.config().n_points);
@@ -118,6 +124,7 @@ pub fn run_host_episode(
         done_rule: DoneRule::for_task(spec.task),
         max_s: None,
         trace,
+        replan_every,
     };
     let ep = host_loop::run_episode(policy, &mut world, &settings)?;
     let c = ep.controller;
@@ -191,9 +198,11 @@ pub fn evaluate(
                 run_policy_episode(&policy, spec, settings_for(&spec, replan_every), false)
                     .map_err(model_error)
             }
-            LoopMode::Host { latency, trace } => {
-                run_host_episode(&mut policy, spec, latency, trace)
-            }
+            LoopMode::Host {
+                latency,
+                replan_every,
+                trace,
+            } => run_host_episode(&mut policy, spec, latency, replan_every, trace),
         };
         if let Ok(mut p) = pool.lock() {
             p.push(policy);
@@ -340,7 +349,8 @@ pub struct EvalArgs {
     /// `--loop host`: virtual time from an inference request to its answer (ms).
     #[arg(long, default_value_t = 0.0)]
     pub latency_ms: f64,
-    /// `--loop direct`: steps between chunks (1 = re-plan every step, up to N_a).
+    /// Control steps between chunks (1 = re-plan every step, up to N_a); `--loop host` as
+    /// `avp run`'s `[control] replan_every`.
     #[arg(long, default_value_t = 1)]
     pub replan_every: usize,
     /// Run the deployment path in real time instead: the emulated MCU behind a pty, the
@@ -502,6 +512,7 @@ pub fn run_eval(args: &EvalArgs) -> Result<Vec<PolicyRow>, HilError> {
     let mode = match args.loop_kind {
         LoopKind::Host => LoopMode::Host {
             latency: Seconds(args.latency_ms * 1e-3),
+            replan_every: args.replan_every,
             trace: args.plot.is_some(),
         },
         LoopKind::Direct => LoopMode::Direct {

@@ -3,6 +3,10 @@
 //! state — the air column when pouring, whether the door is latched for the cabinet — fitted on
 //! the steps of some expert episodes and scored by R² on the steps of *other* episodes.
 //!
+//! Two sets of steps are scored: every step, and for pouring the steps *while liquid lands*
+//! (the air column changes), the only time the sound carries the level: before the stream
+//! starts and after it stops the cup is silent whatever its level.
+//!
 //! Beside the policy's embedding the same read-out is fitted on the input itself (the mean
 //! log-Mel spectrum of the newest control step, 64 dB values) as a reference: a learned encoder
 //! should keep at least what a linear map of its input gives.
@@ -62,6 +66,17 @@ pub struct Fit {
     pub r2_train: f64,
     /// R² on the held-out episodes.
     pub r2_heldout: f64,
+    /// Steps fitted on and held out.
+    pub train_steps: usize,
+    pub heldout_steps: usize,
+}
+
+/// One row of the report: a set of features on a set of steps.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ProbeRow {
+    pub features: &'static str,
+    pub steps: &'static str,
+    pub fit: Fit,
 }
 
 /// What `avp-hil probe` measured.
@@ -70,43 +85,62 @@ pub struct ProbeReport {
     pub task: TaskKind,
     /// Name of the target.
     pub target: &'static str,
-    /// The policy's frozen audio embedding (D values per step).
-    pub embedding: Fit,
-    /// The reference: the newest step's mean log-Mel spectrum.
-    pub spectrum: Fit,
-    /// Steps fitted on and held out (from `episodes` episodes each).
-    pub train_steps: usize,
-    pub heldout_steps: usize,
+    pub rows: Vec<ProbeRow>,
+    /// Expert episodes fitted on (as many again held out).
     pub episodes: usize,
+}
+
+impl ProbeReport {
+    /// The held-out R² of the policy's embedding on `steps`.
+    pub fn heldout_r2(&self, steps: &str) -> Option<f64> {
+        self.rows
+            .iter()
+            .find(|r| r.features == EMBEDDING && r.steps == steps)
+            .map(|r| r.fit.r2_heldout)
+    }
 }
 
 impl fmt::Display for ProbeReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(
             f,
-            "linear probe of {} ({}), fitted on {} steps of {} expert episodes, held out: {} steps of {} others",
-            self.target, self.task, self.train_steps, self.episodes, self.heldout_steps, self.episodes
+            "linear probe of {} ({}): fitted on {} expert episodes, scored on {} others",
+            self.target, self.task, self.episodes, self.episodes
         )?;
-        writeln!(f, "| features | R² fitted | R² held out |\n|---|---|---|")?;
-        for (name, fit) in [
-            ("policy's audio embedding (frozen)", self.embedding),
-            ("newest step's mean log-Mel (input)", self.spectrum),
-        ] {
+        writeln!(
+            f,
+            "| features | steps | R² fitted | R² held out | steps fitted / held out |\n|---|---|---|---|---|"
+        )?;
+        for r in &self.rows {
             writeln!(
                 f,
-                "| {name} | {:.3} | {:.3} |",
-                fit.r2_train, fit.r2_heldout
+                "| {} | {} | {:.3} | {:.3} | {} / {} |",
+                r.features,
+                r.steps,
+                r.fit.r2_train,
+                r.fit.r2_heldout,
+                r.fit.train_steps,
+                r.fit.heldout_steps
             )?;
         }
         Ok(())
     }
 }
 
+/// The policy's frozen audio embedding, as the report names it.
+pub const EMBEDDING: &str = "policy's audio embedding (frozen)";
+/// Every step of the episodes.
+pub const ALL_STEPS: &str = "all";
+/// Pouring: the steps while liquid lands.
+pub const POURING_STEPS: &str = "while pouring";
+
 /// One probed step: the two feature vectors and the target.
 struct Sample {
     embedding: Vec<f64>,
     spectrum: Vec<f64>,
     target: f64,
+    /// The decisive state changed at this step (liquid landed, the door moved).
+    changing: bool,
 }
 
 /// Runs the probe.
@@ -148,20 +182,37 @@ pub fn run(args: &ProbeArgs) -> Result<ProbeReport, HilError> {
         sets[usize::from(i >= args.episodes)].extend(samples);
     }
     let [train, heldout] = sets;
-    let fit = |f: &dyn Fn(&Sample) -> &[f64]| -> Result<Fit, HilError> {
-        let w = ridge(&train, f)?;
-        Ok(Fit {
-            r2_train: r_squared(&train, f, &w),
-            r2_heldout: r_squared(&heldout, f, &w),
-        })
-    };
+    let mut subsets = vec![(ALL_STEPS, train.iter().collect(), heldout.iter().collect())];
+    if args.task == TaskKind::Pour {
+        fn pouring(v: &[Sample]) -> Vec<&Sample> {
+            v.iter().filter(|s| s.changing).collect()
+        }
+        subsets.push((POURING_STEPS, pouring(&train), pouring(&heldout)));
+    }
+    let features: [(&'static str, fn(&Sample) -> &[f64]); 2] = [
+        (EMBEDDING, |s| &s.embedding),
+        ("newest step's mean log-Mel (input)", |s| &s.spectrum),
+    ];
+    let mut rows = Vec::new();
+    for (steps, train, heldout) in &subsets {
+        for (name, f) in features {
+            let w = ridge(train, &f)?;
+            rows.push(ProbeRow {
+                features: name,
+                steps,
+                fit: Fit {
+                    r2_train: r_squared(train, &f, &w),
+                    r2_heldout: r_squared(heldout, &f, &w),
+                    train_steps: train.len(),
+                    heldout_steps: heldout.len(),
+                },
+            });
+        }
+    }
     Ok(ProbeReport {
         task: args.task,
         target: target_name(args.task),
-        embedding: fit(&|s| &s.embedding)?,
-        spectrum: fit(&|s| &s.spectrum)?,
-        train_steps: train.len(),
-        heldout_steps: heldout.len(),
+        rows,
         episodes: args.episodes,
     })
 }
@@ -193,7 +244,10 @@ fn probe_episode(
     let window = shape.audio_frames * shape.n_mels;
     let mut out = Vec::with_capacity(steps.len());
     let mut windows = Vec::with_capacity(steps.len() * window);
+    let mut previous = steps.first().map_or(0.0, |s| s.trace);
     for (k, s) in steps.iter().enumerate() {
+        let changing = (s.trace - previous).abs() > 1e-6;
+        previous = s.trace;
         ctl.push(&Observation {
             step: k,
             time_s: k as f64 * 0.1,
@@ -211,6 +265,7 @@ fn probe_episode(
             embedding: Vec::new(),
             spectrum,
             target: target(spec.task, s.trace),
+            changing,
         });
     }
     let embeddings = embed(policy, &windows, steps.len())?;
@@ -254,9 +309,12 @@ fn mean_spectrum(frames: &[[u8; avp_edge::N_MELS]]) -> Vec<f64> {
 
 /// Ridge regression with an intercept: the weights (last one the intercept).
 fn ridge(
-    samples: &[Sample],
+    samples: &[&Sample],
     features: &dyn Fn(&Sample) -> &[f64],
 ) -> Result<DVector<f64>, HilError> {
+    if samples.is_empty() {
+        return Err(HilError::Runtime("probe: no steps to fit on".into()));
+    }
     let x = design(samples, features);
     let y = DVector::from_iterator(samples.len(), samples.iter().map(|s| s.target));
     let xtx = x.transpose() * &x;
@@ -274,7 +332,7 @@ fn ridge(
 }
 
 /// The features with a column of ones appended.
-fn design(samples: &[Sample], features: &dyn Fn(&Sample) -> &[f64]) -> DMatrix<f64> {
+fn design(samples: &[&Sample], features: &dyn Fn(&Sample) -> &[f64]) -> DMatrix<f64> {
     let d = samples.first().map_or(0, |s| features(s).len());
     DMatrix::from_fn(samples.len(), d + 1, |r, c| {
         features(&samples[r]).get(c).copied().unwrap_or(1.0)
@@ -282,7 +340,7 @@ fn design(samples: &[Sample], features: &dyn Fn(&Sample) -> &[f64]) -> DMatrix<f
 }
 
 /// 1 − SS_res / SS_tot of the read-out `w` on `samples` (NaN when the target is constant).
-fn r_squared(samples: &[Sample], features: &dyn Fn(&Sample) -> &[f64], w: &DVector<f64>) -> f64 {
+fn r_squared(samples: &[&Sample], features: &dyn Fn(&Sample) -> &[f64], w: &DVector<f64>) -> f64 {
     let predicted = design(samples, features) * w;
     let n = samples.len() as f64;
     let mean = samples.iter().map(|s| s.target).sum::<f64>() / n;
@@ -307,6 +365,7 @@ mod tests {
             embedding: x.to_vec(),
             spectrum: Vec::new(),
             target,
+            changing: true,
         }
     }
 
@@ -329,12 +388,15 @@ mod tests {
         fn f(s: &Sample) -> &[f64] {
             &s.embedding
         }
+        let refs = |v: &[Sample]| v.iter().collect::<Vec<_>>();
         let (train, test) = (make(&mut r, true), make(&mut r, true));
+        let (train, test) = (refs(&train), refs(&test));
         let w = ridge(&train, &f).unwrap();
         assert!(r_squared(&test, &f, &w) > 0.99);
         assert!((w[3] - 0.5).abs() < 0.05, "intercept {}", w[3]);
         // An unrelated target: fitted R² is small, held-out R² about zero or below.
         let (train, test) = (make(&mut r, false), make(&mut r, false));
+        let (train, test) = (refs(&train), refs(&test));
         let w = ridge(&train, &f).unwrap();
         assert!(r_squared(&train, &f, &w) < 0.05);
         assert!(r_squared(&test, &f, &w) < 0.02);

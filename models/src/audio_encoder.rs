@@ -2,11 +2,15 @@
 //!
 //! Input: (B, T, M) mel values in dB, already normalised by [`normalise_db`]. The temporal branch
 //! convolves across frames with the mel bands as channels (transients, onsets); the spectral
-//! branch convolves across mel bins with the frames as channels (resonances). Each branch is
-//! pooled by mean and by max over its convolved axis (max keeps sparse events that a mean would
-//! wash out), the four pooled vectors are concatenated and projected to D with a LayerNorm.
+//! branch convolves across mel bins with the frames as channels (resonances). The temporal
+//! branch is pooled by mean and by max over time (max keeps sparse events that a mean would
+//! wash out). The spectral branch is pooled the same way over the mel axis, or — with
+//! [`SpectralPooling::Positional`] — keeps every mel position, so *where* a resonance sits (its
+//! pitch) reaches the projection and not only that one exists. Both are concatenated and
+//! projected to D with a LayerNorm.
 use tch::{nn, nn::Module, Tensor};
 
+use crate::config::{PolicyConfig, SpectralPooling};
 use crate::layers;
 
 /// The dB floor of the wire format: q = 0 means −96 dB, each step is 0.5 dB.
@@ -33,6 +37,12 @@ pub struct AudioEncoder {
     pub(crate) f2: nn::Conv1D,
     pub(crate) proj: nn::Linear,
     pub(crate) norm: nn::LayerNorm,
+    pub(crate) spectral: SpectralPooling,
+}
+
+/// Output length of the branches' strided convolutions (k 5, stride 2, padding 2), twice.
+pub fn branch_len(len: usize) -> usize {
+    len.div_ceil(2).div_ceil(2)
 }
 
 fn strided(p: nn::Path, input: usize, output: usize) -> nn::Conv1D {
@@ -40,14 +50,21 @@ fn strided(p: nn::Path, input: usize, output: usize) -> nn::Conv1D {
 }
 
 impl AudioEncoder {
-    pub fn new(p: &nn::Path, frames: usize, mels: usize, channels: usize, d: usize) -> Self {
+    /// The encoder of `cfg` (T frames × M mels → D).
+    pub fn new(p: &nn::Path, cfg: &PolicyConfig) -> Self {
+        let (frames, mels, channels, d) = (cfg.audio_frames, cfg.n_mels, cfg.audio_channels, cfg.d);
+        let spectral_width = match cfg.audio_spectral {
+            SpectralPooling::MeanMax => 2 * channels,
+            SpectralPooling::Positional => channels * branch_len(mels),
+        };
         Self {
             t1: strided(p / "t1", mels, channels),
             t2: strided(p / "t2", channels, channels),
             f1: strided(p / "f1", frames, channels),
             f2: strided(p / "f2", channels, channels),
-            proj: layers::linear(p / "proj", 4 * channels as i64, d as i64),
+            proj: layers::linear(p / "proj", (2 * channels + spectral_width) as i64, d as i64),
             norm: nn::layer_norm(p / "norm", vec![d as i64], Default::default()),
+            spectral: cfg.audio_spectral,
         }
     }
 }
@@ -60,15 +77,15 @@ impl Module for AudioEncoder {
             .forward(&self.t1.forward(&mel.transpose(1, 2)).relu())
             .relu();
         let f = self.f2.forward(&self.f1.forward(mel).relu()).relu();
-        let pooled = Tensor::cat(
-            &[
-                t.mean_dim(-1, false, None),
-                t.amax(-1, false),
-                f.mean_dim(-1, false, None),
-                f.amax(-1, false),
-            ],
-            -1,
-        );
+        let mut parts = vec![t.mean_dim(-1, false, None), t.amax(-1, false)];
+        match self.spectral {
+            SpectralPooling::MeanMax => {
+                parts.extend([f.mean_dim(-1, false, None), f.amax(-1, false)]);
+            }
+            // (B, C, L) → (B, C·L), channel-major.
+            SpectralPooling::Positional => parts.push(f.flatten(1, -1)),
+        }
+        let pooled = Tensor::cat(&parts, -1);
         self.norm.forward(&self.proj.forward(&pooled))
     }
 }

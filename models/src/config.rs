@@ -79,6 +79,34 @@ impl std::fmt::Display for FusionKind {
     }
 }
 
+/// How the audio encoder's spectral branch summarises its convolved mel axis.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SpectralPooling {
+    /// Mean and max over the mel axis: which spectral patterns occur, not where (the first
+    /// design, kept for the `cpu`/`dp3` benchmark networks and older checkpoints).
+    #[default]
+    MeanMax,
+    /// Every position of the convolved mel axis kept (flattened): where the resonance sits,
+    /// i.e. its pitch, reaches the projection.
+    Positional,
+}
+
+impl std::str::FromStr for SpectralPooling {
+    type Err = ModelError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "mean_max" => Ok(SpectralPooling::MeanMax),
+            "positional" => Ok(SpectralPooling::Positional),
+            _ => Err(ModelError::UnknownName {
+                what: "spectral pooling",
+                name: s.to_string(),
+                known: "mean_max, positional".into(),
+            }),
+        }
+    }
+}
+
 /// Every dimension of a policy.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PolicyConfig {
@@ -102,6 +130,9 @@ pub struct PolicyConfig {
     pub n_mels: usize,
     /// Channels of each audio-encoder branch.
     pub audio_channels: usize,
+    /// The spectral branch's summary (absent in older manifests: mean-max).
+    #[serde(default)]
+    pub audio_spectral: SpectralPooling,
     /// Attention heads (B-BFM, IMM, ManiWAV).
     pub heads: usize,
     /// U-Net kernel size.
@@ -132,6 +163,7 @@ impl PolicyConfig {
             audio_frames: 100,
             n_mels: 64,
             audio_channels: 64,
+            audio_spectral: SpectralPooling::MeanMax,
             heads: 4,
             kernel: 5,
             groups: 8,
@@ -155,13 +187,15 @@ impl PolicyConfig {
     /// A compact configuration for CPU training in minutes and a committable checkpoint (< 1 M
     /// parameters, under 2 MiB as f16): the reference audio and action shapes (T = 100 × 64
     /// mels, N_o = 2, H = 16, N_a = 8, 10-D state and action) with N = 256 points (the point
-    /// encoder dominates CPU training time at 1024), D = 32, 32-channel audio branches, a
-    /// 32-wide step embedding and a two-level U-Net [48, 96].
+    /// encoder dominates CPU training time at 1024), D = 32, 32-channel audio branches whose
+    /// spectral one keeps the mel position (the resonance's pitch is what pouring is judged
+    /// by), a 32-wide step embedding and a two-level U-Net [48, 96].
     pub fn small() -> Self {
         Self {
             name: "small".into(),
             d: 32,
             audio_channels: 32,
+            audio_spectral: SpectralPooling::Positional,
             step_embed: 32,
             n_points: 256,
             ..Self::reference("small", vec![48, 96])
@@ -182,6 +216,7 @@ impl PolicyConfig {
             audio_frames: 20,
             n_mels: 64,
             audio_channels: 8,
+            audio_spectral: SpectralPooling::Positional,
             heads: 4,
             kernel: 5,
             groups: 8,

@@ -28,7 +28,7 @@ pub mod state_encoder;
 pub mod train;
 pub mod unet;
 
-pub use config::{FusionKind, PolicyConfig};
+pub use config::{FusionKind, PolicyConfig, SpectralPooling};
 pub use error::{CheckpointError, ModelError, ObservationError};
 pub use fast_unet::{Engine, Precision};
 pub use policy::{ActionChunk, Observation, Policy};

@@ -50,15 +50,9 @@ impl PolicyNet {
         Self {
             cfg: cfg.clone(),
             fusion_kind: fusion,
-            audio: fusion.uses_audio().then(|| {
-                AudioEncoder::new(
-                    &(root / "audio"),
-                    cfg.audio_frames,
-                    cfg.n_mels,
-                    cfg.audio_channels,
-                    d,
-                )
-            }),
+            audio: fusion
+                .uses_audio()
+                .then(|| AudioEncoder::new(&(root / "audio"), cfg)),
             point: PointEncoder::new(&(root / "point"), d),
             state: StateEncoder::new(&(root / "state"), cfg.state_dim, d),
             fusion: Fusion::new(&(root / "fusion"), cfg, fusion),

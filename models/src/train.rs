@@ -746,13 +746,7 @@ pub struct AudioAutoencoder {
 impl AudioAutoencoder {
     pub fn new(root: &nn::Path, cfg: &PolicyConfig) -> Self {
         Self {
-            audio: AudioEncoder::new(
-                &(root / "audio"),
-                cfg.audio_frames,
-                cfg.n_mels,
-                cfg.audio_channels,
-                cfg.d,
-            ),
+            audio: AudioEncoder::new(&(root / "audio"), cfg),
             state: StateEncoder::new(&(root / "state"), cfg.state_dim, cfg.d),
             decoder: Mlp2::new(
                 &(root / "decoder"),

@@ -632,13 +632,22 @@ fn fast_paths_match_the_reference() {
 
 /// The native engine (U-Net and point encoder) against the reference for every fusion variant
 /// at the tiny configuration: f32 to summation order, bf16 within 1e-2 (with every convolution
-/// in bf16, so that the bf16 kernels run), on 1 and 2 threads.
+/// in bf16, so that the bf16 kernels run), on 1 and 2 threads. The audio fusions alternate
+/// between the two spectral summaries.
 #[test]
 fn native_engine_matches_the_reference_for_every_fusion() {
     let _serial = init();
-    let cfg = PolicyConfig::tiny();
-    let ddim = Ddim::new(cfg.train_steps, cfg.inference_steps);
+    let base = PolicyConfig::tiny();
+    let ddim = Ddim::new(base.train_steps, base.inference_steps);
     for (i, fusion) in FusionKind::ALL.into_iter().enumerate() {
+        let cfg = PolicyConfig {
+            audio_spectral: if i % 2 == 0 {
+                avp_models::SpectralPooling::Positional
+            } else {
+                avp_models::SpectralPooling::MeanMax
+            },
+            ..base.clone()
+        };
         tch::manual_seed(10 + i as i64);
         let vs = nn::VarStore::new(Device::Cpu);
         let net = PolicyNet::new(&vs.root(), &cfg, fusion);

@@ -21,9 +21,12 @@ pub struct Args {
     /// Fusion: pc_state, concat, maniwav, hierarchical, bbfm_only, imm_only.
     #[arg(long, default_value = "hierarchical")]
     pub fusion: String,
-    /// Policy configuration: cpu or dp3 (tiny for smoke runs).
+    /// Policy configuration: cpu, dp3 or small (tiny for smoke runs).
     #[arg(long, default_value = "cpu")]
     pub config: String,
+    /// Override the configuration's audio spectral branch: mean_max or positional.
+    #[arg(long)]
+    pub audio_spectral: Option<String>,
     /// Output folder (policy/ and checkpoints/ go inside).
     #[arg(long)]
     pub out: PathBuf,
@@ -62,7 +65,10 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let config = PolicyConfig::by_name(&args.config)?;
+    let mut config = PolicyConfig::by_name(&args.config)?;
+    if let Some(name) = &args.audio_spectral {
+        config.audio_spectral = name.parse()?;
+    }
     let fusion: FusionKind = args.fusion.parse()?;
     let device = avp_models::policy::parse_device(&args.device)?;
     if let Some(n) = args.threads {

@@ -119,6 +119,10 @@ pub struct ControlSection {
     pub inference_budget: Seconds,
     /// Stop by itself after this long (None: until Ctrl-C or `q`).
     pub duration: Option<Seconds>,
+    /// Control periods (100 ms) between inference requests: 1 re-plans at every tick, N_a
+    /// runs each chunk's executed actions to the end first (Diffusion Policy's receding
+    /// horizon). A policy with fewer executed actions re-plans when they run out.
+    pub replan_every: usize,
 }
 
 /// `[audio]`.
@@ -497,8 +501,16 @@ fn control(s: &Section) -> Result<ControlSection, ConfigError> {
             format!("must be within 500..=10000 Hz, got {stream_rate_hz}"),
         ));
     }
+    let replan_every = s.int("replan_every", 1)?;
+    if !(1..=64).contains(&replan_every) {
+        return Err(s.err(
+            "replan_every",
+            format!("must be within 1..=64 control periods, got {replan_every}"),
+        ));
+    }
     let out = ControlSection {
         stream_rate_hz,
+        replan_every: replan_every as usize,
         inference_budget: Seconds(s.positive("inference_budget_s", 0.1)?),
         duration: s
             .opt_f64("duration_s")?

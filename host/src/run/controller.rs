@@ -23,6 +23,8 @@ pub struct ControllerConfig {
     pub inference_budget: Seconds,
     /// Seed of the first chunk's noise; chunk k uses `seed + k`.
     pub seed: u64,
+    /// Ticks from one inference request to the next (1: every tick; at most N_a).
+    pub replan_every: usize,
 }
 
 /// Why a controller cannot be built.
@@ -178,6 +180,8 @@ pub struct Controller {
     t0: Seconds,
     /// Index of the next 100 ms tick on the grid from `t0`.
     next_tick: u64,
+    /// The first tick at which the next inference may be requested.
+    next_request_tick: u64,
     in_flight: Option<(u64, Seconds)>,
     next_id: u64,
     last_step: Seconds,
@@ -205,6 +209,7 @@ impl Controller {
             stop: StopHandle::default(),
             t0,
             next_tick: 0,
+            next_request_tick: 0,
             in_flight: None,
             next_id: 0,
             last_step: t0,
@@ -281,6 +286,9 @@ impl Controller {
         if self.supervisor.hold_reason().is_some() || self.stop.requested().is_some() {
             return None;
         }
+        if k < self.next_request_tick {
+            return None;
+        }
         let t_obs = self.observation_time(now);
         let observation = match self.history.observation(t_obs) {
             Ok(o) => o,
@@ -294,6 +302,7 @@ impl Controller {
             }
         };
         self.last_not_ready = None;
+        self.next_request_tick = k + self.config.replan_every.max(1) as u64;
         let id = self.next_id;
         self.next_id += 1;
         self.in_flight = Some((id, t_obs));
@@ -571,6 +580,7 @@ mod tests {
             },
             inference_budget: Seconds(0.1),
             seed: 7,
+            replan_every: 1,
         };
         Controller::new(config, Seconds(0.0), &start(0.0)).unwrap()
     }

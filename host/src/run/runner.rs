@@ -224,6 +224,10 @@ pub fn controller_config(
         layout: ObservationLayout::of(shape),
         inference_budget: config.control.inference_budget,
         seed: config.policy.as_ref().map_or(0, |p| p.seed),
+        replan_every: config
+            .control
+            .replan_every
+            .clamp(1, executed_actions.max(1)),
     }
 }
 

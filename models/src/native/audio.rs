@@ -1,6 +1,7 @@
 //! The dual-path audio encoder ([`crate::audio_encoder::AudioEncoder`]) without libtorch: each
 //! branch's two strided convolutions (k5, stride 2, padding 2) through the convolution kernel,
-//! ReLU, mean and max over the convolved axis, then Linear → LayerNorm to D.
+//! ReLU, mean and max over the convolved axis (or, for a positional spectral branch, every
+//! position), then Linear → LayerNorm to D.
 //!
 //! In libtorch these ~14 small ops took ~1 ms per chunk on one thread for ~6 M multiply-adds;
 //! here the four (observation step × branch) units are shared among the chunk's threads.
@@ -13,6 +14,7 @@ use super::linear::Projection;
 use super::team::{run_team, share, SpinBarrier};
 use super::{bias_values, values};
 use crate::audio_encoder::AudioEncoder;
+use crate::config::SpectralPooling;
 use crate::error::ModelError;
 
 /// Zero columns on each side of a convolution's input (the layers' padding).
@@ -89,16 +91,18 @@ impl Strided {
     }
 }
 
-/// One branch: two strided convolutions, each followed by ReLU.
+/// One branch: two strided convolutions, each followed by ReLU, then its summary.
 #[derive(Debug)]
 struct Branch {
     first: Strided,
     second: Strided,
     channels: usize,
+    pooling: SpectralPooling,
 }
 
 impl Branch {
-    /// `input` (cin × len, channel-major, unpadded) → [mean ‖ max] over the convolved axis.
+    /// `input` (cin × len, channel-major, unpadded) → [mean ‖ max] over the convolved axis, or
+    /// every (channel, position), channel-major as libtorch's flatten of (C, L).
     fn forward(&self, input: impl Fn(usize, usize) -> f32, isa: Isa) -> Vec<f32> {
         let padded = |s: &Strided, value: &dyn Fn(usize, usize) -> f32| {
             let lp = s.lp();
@@ -115,6 +119,12 @@ impl Branch {
         let relu_at = |c: usize, r: usize| hidden[r * stride + c].max(0.0);
         let out = self.second.run(&padded(&self.second, &relu_at), isa);
         let (rows, stride) = (self.second.rows(), self.second.stride());
+        if self.pooling == SpectralPooling::Positional {
+            return (0..self.channels)
+                .flat_map(|c| (0..rows).map(move |r| (c, r)))
+                .map(|(c, r)| out[r * stride + c].max(0.0))
+                .collect();
+        }
         // Zero is a valid start for the maxima too: ReLU outputs are ≥ 0.
         let mut pooled = vec![0f32; 2 * self.channels];
         let (mean, max) = pooled.split_at_mut(self.channels);
@@ -158,16 +168,17 @@ impl NativeAudioEncoder {
         };
         let (channels, mels) = size(&enc.t1);
         let (_, frames) = size(&enc.f1);
-        let branch = |a: &tch::nn::Conv1D, b: &tch::nn::Conv1D, len: usize| {
+        let branch = |a: &tch::nn::Conv1D, b: &tch::nn::Conv1D, len: usize, pooling| {
             Ok::<_, ModelError>(Branch {
                 first: Strided::new(a, len)?,
                 second: Strided::new(b, strided_len(len))?,
                 channels,
+                pooling,
             })
         };
         Ok(Self {
-            temporal: branch(&enc.t1, &enc.t2, frames)?,
-            spectral: branch(&enc.f1, &enc.f2, mels)?,
+            temporal: branch(&enc.t1, &enc.t2, frames, SpectralPooling::MeanMax)?,
+            spectral: branch(&enc.f1, &enc.f2, mels, enc.spectral)?,
             proj: Projection::new(&enc.proj, &enc.norm)?,
             frames,
             mels,
