@@ -34,8 +34,10 @@ const MIN_FLOW: f64 = 10e-6;
 /// Steps the expert rests, upright and still, before it is done: what a finished pour looks
 /// like, so that a policy learns to stay there.
 const REST_STEPS: usize = 10;
-/// Where the lip goes once the pour is over, from the pouring point (m): up and back.
-const RETREAT: [f64; 3] = [0.0, 0.05, 0.06];
+/// Where the lip goes once the pour is over, from the pouring point (m): up and away from
+/// the robot, off the path the hand came in on (it approaches from above and +y), so that no
+/// state after a pour looks like one before it.
+const RETREAT: [f64; 3] = [0.07, 0.0, 0.08];
 
 /// The pouring expert: fills to a target air column of about 1 cm, regulating the flow from the
 /// true source volume and tilt, stopping on the true level plus what is still in flight. Every
