@@ -15,8 +15,11 @@ pub enum ModelError {
     },
     #[error("bad configuration: {0}")]
     BadConfig(String),
-    #[error("device: {0}")]
-    Device(String),
+    #[error("device `{name}`: {problem}")]
+    Device {
+        name: String,
+        problem: crate::cuda::CudaUnavailable,
+    },
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),
     #[error(transparent)]
@@ -38,7 +41,7 @@ impl ModelError {
         match self {
             ModelError::UnknownName { .. }
             | ModelError::BadConfig(_)
-            | ModelError::Device(_)
+            | ModelError::Device { .. }
             | ModelError::Observation(_) => true,
             ModelError::Dataset(e) => {
                 matches!(e, DatasetError::NotFound(_) | DatasetError::Exists(_))

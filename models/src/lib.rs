@@ -6,11 +6,13 @@
 //! - [`policy`]: the inference API ([`policy::Policy::load`], [`policy::Policy::act`]).
 //! - [`train`]: `avp train` (policy training, audio-encoder pre-training).
 //! - [`bench`]: `avp bench policy`.
+//! - [`cuda`]: whether `--device cuda` can run here, and why not.
 pub mod attention;
 pub mod audio_encoder;
 pub mod bench;
 pub mod checkpoint;
 pub mod config;
+pub mod cuda;
 pub mod dataset;
 pub mod ddim;
 pub mod ema;

@@ -29,17 +29,13 @@ use crate::native::{NativeAudioEncoder, NativeFusion, NativePointEncoder, Native
 use crate::policy_net::{ObsTensors, PolicyNet};
 use crate::rng::SplitMix64;
 
-/// `cpu`, `cuda` or `cuda:N`; CUDA must be present.
+/// `cpu`, `cuda` or `cuda:N`; CUDA must be present (see [`crate::cuda`] for why it may not be).
 pub fn parse_device(name: &str) -> Result<Device, ModelError> {
     let cuda = |i: usize| {
-        if tch::Cuda::is_available() && (i as i64) < tch::Cuda::device_count() {
-            Ok(Device::Cuda(i))
-        } else {
-            Err(ModelError::Device(format!(
-                "`{name}` requested but libtorch sees {} CUDA device(s)",
-                tch::Cuda::device_count()
-            )))
-        }
+        crate::cuda::device(i).map_err(|problem| ModelError::Device {
+            name: name.into(),
+            problem,
+        })
     };
     match name {
         "cpu" => Ok(Device::Cpu),

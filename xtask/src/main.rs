@@ -246,6 +246,9 @@ fn test(root: &Path) -> Result {
             "realsense-docs-only",
         ],
     )?;
+    // Set-up installed the CUDA wheel, so models/tests/cuda_backend.rs must find libtorch's CUDA
+    // backend loaded rather than accept a CPU-only libtorch.
+    std::env::set_var("AVP_REQUIRE_CUDA_LIBTORCH", "1");
     cargo(root, &["test", "--workspace"])?;
     fuzz::smoke(root)
 }
