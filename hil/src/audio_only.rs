@@ -13,8 +13,8 @@ use crate::container::ContainerId;
 use crate::controller::{approach, Controller};
 use crate::expert::approach_vec;
 use crate::motion::{
-    ending_step, lip_and_tilt, lip_path, pour_point, pour_target, CabinetBelief, Ending,
-    MIN_ARC_STEP,
+    ending_step, lip_and_tilt, lip_path, pour_point, pour_target, CabinetBelief, Ending, OpenClose,
+    PUSH_LIMIT,
 };
 use crate::pose::Pose;
 use crate::pouring::{onset_tilt, source, CUP_NOMINAL};
@@ -228,19 +228,15 @@ pub fn heard_click(audio: &StepAudio, previous: Option<&[u8; avp_edge::N_MELS]>)
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum CabinetPhase {
-    Open,
-    Dwell(usize),
-    Close,
+    Stroke,
     Push,
     End(Ending),
 }
 
 /// Cabinet by ear: the blind controller's belief and motions, but the push stops at the click.
 pub struct CabinetAudio {
-    open_to: f64,
-    fast: f64,
+    stroke: OpenClose,
     slow: f64,
-    dwell: usize,
     belief: Option<CabinetBelief>,
     push_theta: f64,
     phase: CabinetPhase,
@@ -252,14 +248,16 @@ impl CabinetAudio {
     /// An audio-only closer with jitter from `seed`.
     pub fn new(seed: u64) -> Self {
         let mut r = SimRng::fork(seed, 301);
+        let open_to = r.range(55.0, 75.0f64).to_radians();
+        let fast = r.range(20.0, 30.0f64).to_radians() * DT;
+        let slow = r.range(3.0, 5.0f64).to_radians() * DT;
+        let dwell = r.range(3.0, 8.0) as usize;
         Self {
-            open_to: r.range(55.0, 75.0f64).to_radians(),
-            fast: r.range(20.0, 30.0f64).to_radians() * DT,
-            slow: r.range(3.0, 5.0f64).to_radians() * DT,
-            dwell: r.range(3.0, 8.0) as usize,
+            stroke: OpenClose::new(open_to, fast, dwell),
+            slow,
             belief: None,
             push_theta: 0.0,
-            phase: CabinetPhase::Open,
+            phase: CabinetPhase::Stroke,
             anchor: Pose::from_vec10(&[0.0; 10]),
             last_frame: None,
         }
@@ -277,38 +275,15 @@ impl Controller for CabinetAudio {
         let belief = *self
             .belief
             .get_or_insert_with(|| CabinetBelief::from_start(p));
-        let theta = belief.angle_of(p);
         match self.phase {
-            CabinetPhase::Open => {
-                if theta >= self.open_to {
-                    self.phase = CabinetPhase::Dwell(0);
-                }
-                belief.arc_step(
-                    p,
-                    self.fast.min(self.open_to - theta + MIN_ARC_STEP).max(0.0),
-                    1.0,
-                )
-            }
-            CabinetPhase::Dwell(k) => {
-                self.phase = if k + 1 >= self.dwell {
-                    CabinetPhase::Close
-                } else {
-                    CabinetPhase::Dwell(k + 1)
-                };
-                belief.arc_step(p, 0.0, 1.0)
-            }
-            CabinetPhase::Close => {
-                let stop_at = 8f64.to_radians();
-                if theta <= stop_at {
+            CabinetPhase::Stroke => {
+                let target = self.stroke.step(&belief, p);
+                if self.stroke.closed() {
                     self.phase = CabinetPhase::Push;
-                    self.push_theta = theta;
+                    self.push_theta = belief.angle_of(p);
                     self.last_frame = obs.audio.mel_q.last().copied();
                 }
-                belief.arc_step(
-                    p,
-                    -self.fast.min(theta - stop_at + MIN_ARC_STEP).max(0.0),
-                    1.0,
-                )
+                target
             }
             CabinetPhase::Push => {
                 tracing::debug!(
@@ -319,7 +294,7 @@ impl Controller for CabinetAudio {
                 );
                 let click = heard_click(&obs.audio, self.last_frame.as_ref());
                 self.last_frame = obs.audio.mel_q.last().copied();
-                if click || self.push_theta < -10f64.to_radians() {
+                if click || self.push_theta < PUSH_LIMIT {
                     self.anchor = measured;
                     self.phase = CabinetPhase::End(Ending::Relieve(0));
                     return measured;

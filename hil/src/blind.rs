@@ -4,12 +4,13 @@
 
 use nalgebra::Vector3;
 
+use crate::cabinet::GRIP_STIFFNESS;
 use crate::container::ContainerId;
 use crate::controller::{approach, Controller};
 use crate::expert::approach_vec;
 use crate::motion::{
     ending_step, lip_and_tilt, lip_path, locate_container, pour_point, pour_target, CabinetBelief,
-    ContainerSighting, Ending, MIN_ARC_STEP,
+    ContainerSighting, Ending, OpenClose, PUSH_LIMIT,
 };
 use crate::pose::Pose;
 use crate::pouring::{onset_tilt, source, CUP_NOMINAL, INITIAL_LEVEL};
@@ -157,50 +158,166 @@ impl Controller for PourBlind {
     }
 }
 
-/// How far past the start position the blind closer pushes (m): the best fixed push over the
-/// hidden seal, latch and base-friction ranges (a sweep of 12–40 mm gave S = 0.73, 0.37, 1.00,
-/// 1.56, 2.42 at 12, 18, 24, 30, 40 mm over 40 episodes).
-pub const BLIND_PUSH: f64 = 0.018;
+/// Force (N) the blind closer adds after it feels the door stall before it stops pushing.
+pub const PUSH_PAST_STALL: f64 = 0.0;
+
+/// The handle has stalled when over two steps it advanced less than this fraction of what its
+/// target did (the rest went into the arm's spring), and moves with its target above
+/// [`MOVING_RATIO`]. Two steps keep the 0.2 mm pose noise under a third of the slowest push's
+/// advance.
+const STALL_RATIO: f64 = 0.3;
+const MOVING_RATIO: f64 = 0.7;
+/// How far (m) the handle may go inside where it started (the latched door's handle) before
+/// the cabinet itself must be moving: the deepest latch (1.5°) and the stop behind it at the
+/// handle, about 8 mm.
+pub const DEEPEST: f64 = 0.008;
+
+/// What the arm feels at a step of the push.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Feel {
+    /// Force on the handle along the push (N): the arm's impedance [`GRIP_STIFFNESS`] times how
+    /// far the measured handle is short of the last commanded target.
+    pub force: f64,
+    /// The handle's advance over the last two steps over its target's.
+    pub keep_up: f64,
+}
+
+/// The push so far: the targets sent and the handle positions measured, one per step.
+#[derive(Debug, Clone, Default)]
+struct PushHistory {
+    targets: Vec<Vector3<f64>>,
+    measured: Vec<Vector3<f64>>,
+}
+
+impl PushHistory {
+    /// The feel at the newest measurement, along `inward`, once three targets have been sent.
+    fn feel(&self, inward: Vector3<f64>) -> Option<Feel> {
+        let (t, m) = (&self.targets, &self.measured);
+        let (nt, nm) = (t.len(), m.len());
+        if nt < 3 || nm < 3 {
+            return None;
+        }
+        let commanded = (t[nt - 1] - t[nt - 3]).dot(&inward);
+        let advanced = (m[nm - 1] - m[nm - 3]).dot(&inward);
+        Some(Feel {
+            force: GRIP_STIFFNESS * (t[nt - 1] - m[nm - 1]).dot(&inward),
+            keep_up: advanced / commanded.max(1e-6),
+        })
+    }
+}
+
+/// Decides from the feel alone when a push is done: once the door moves with its target (it
+/// broke away from the hinge's friction), it waits for the door to stall and pushes on by
+/// `push_past` newtons; it stops at once when the handle moves again after the stall (the door
+/// or the cabinet gave way).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StallStop {
+    push_past: f64,
+    moving: bool,
+    /// The force felt when the door stalled.
+    stalled_at: Option<f64>,
+}
+
+impl StallStop {
+    /// A rule that pushes `push_past` newtons beyond the stall.
+    pub fn new(push_past: f64) -> Self {
+        Self {
+            push_past,
+            moving: false,
+            stalled_at: None,
+        }
+    }
+
+    /// The force (N) at which the door was felt to stall, once it has.
+    pub fn stalled_at(&self) -> Option<f64> {
+        self.stalled_at
+    }
+
+    /// Takes a step's feel; true when the push should stop.
+    pub fn done(&mut self, feel: Feel) -> bool {
+        if !self.moving {
+            self.moving = feel.keep_up > MOVING_RATIO;
+            return false;
+        }
+        match self.stalled_at {
+            None if feel.keep_up < STALL_RATIO => {
+                self.stalled_at = Some(feel.force);
+                self.push_past <= 0.0
+            }
+            None => false,
+            Some(f0) => feel.force >= f0 + self.push_past || feel.keep_up > MOVING_RATIO,
+        }
+    }
+}
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum CabinetPhase {
-    Open,
-    Dwell(usize),
-    Close,
-    Push(usize),
+    Stroke,
+    Push,
     End(Ending),
 }
 
 /// Blind cabinet: believes the cabinet is at its nominal yaw, placed so that the closed handle
-/// is where the gripper started; opens and closes along that arc and pushes a fixed distance
-/// past the start position, then releases.
+/// is where the gripper started; opens and closes along that arc, then pushes slowly and stops
+/// by feel ([`StallStop`]): every cue but sound.
 pub struct CabinetBlind {
-    open_to: f64,
-    fast: f64,
-    dwell: usize,
-    push: f64,
-    push_steps: usize,
+    stroke: OpenClose,
+    slow: f64,
     belief: Option<CabinetBelief>,
-    start: Vector3<f64>,
+    push_theta: f64,
+    history: PushHistory,
+    rule: StallStop,
     phase: CabinetPhase,
     anchor: Pose,
 }
 
 impl CabinetBlind {
-    /// A blind closer with jitter from `seed`.
+    /// A blind closer with jitter from `seed`, pushing [`PUSH_PAST_STALL`] past the stall.
     pub fn new(seed: u64) -> Self {
+        Self::pushing_past(seed, PUSH_PAST_STALL)
+    }
+
+    /// A blind closer that pushes `push_past` newtons beyond the stall.
+    pub fn pushing_past(seed: u64, push_past: f64) -> Self {
         let mut r = SimRng::fork(seed, 201);
+        let open_to = r.range(55.0, 75.0f64).to_radians();
+        let fast = r.range(20.0, 30.0f64).to_radians() * DT;
+        let slow = r.range(3.0, 5.0f64).to_radians() * DT;
+        let dwell = r.range(3.0, 8.0) as usize;
         Self {
-            open_to: r.range(55.0, 75.0f64).to_radians(),
-            fast: r.range(20.0, 30.0f64).to_radians() * DT,
-            dwell: r.range(3.0, 8.0) as usize,
-            push: BLIND_PUSH + r.range(-0.001, 0.001),
-            push_steps: r.range(8.0, 12.0) as usize,
+            stroke: OpenClose::new(open_to, fast, dwell),
+            slow,
             belief: None,
-            start: Vector3::zeros(),
-            phase: CabinetPhase::Open,
+            push_theta: 0.0,
+            history: PushHistory::default(),
+            rule: StallStop::new(push_past),
+            phase: CabinetPhase::Stroke,
             anchor: Pose::from_vec10(&[0.0; 10]),
         }
+    }
+
+    /// The force (N) at which the push felt the door stall, once it has.
+    pub fn stalled_at(&self) -> Option<f64> {
+        self.rule.stalled_at()
+    }
+
+    /// A step of the push: stop on the feel, or move the target on along the arc.
+    fn push(&mut self, belief: &CabinetBelief, measured: Pose) -> Pose {
+        self.history.measured.push(measured.position);
+        let feel = self.history.feel(belief.inward());
+        let stop = feel.is_some_and(|f| self.rule.done(f));
+        // The belief puts the latched handle where the push started from (angle 0).
+        let depth = (measured.position - belief.handle_at(0.0)).dot(&belief.inward());
+        tracing::debug!(?feel, stalled_at = ?self.rule.stalled_at(), depth, stop, "blind push");
+        if stop || depth > DEEPEST || self.push_theta < PUSH_LIMIT {
+            self.anchor = measured;
+            self.phase = CabinetPhase::End(Ending::Relieve(0));
+            return measured;
+        }
+        self.push_theta -= self.slow;
+        let target = belief.handle_at(self.push_theta);
+        self.history.targets.push(target);
+        belief.grip(target, self.push_theta, 1.0)
     }
 }
 
@@ -215,52 +332,16 @@ impl Controller for CabinetBlind {
         let belief = *self
             .belief
             .get_or_insert_with(|| CabinetBelief::from_start(p));
-        if obs.step == 0 {
-            self.start = p;
-        }
-        let theta = belief.angle_of(p);
         match self.phase {
-            CabinetPhase::Open => {
-                if theta >= self.open_to {
-                    self.phase = CabinetPhase::Dwell(0);
+            CabinetPhase::Stroke => {
+                let target = self.stroke.step(&belief, p);
+                if self.stroke.closed() {
+                    self.phase = CabinetPhase::Push;
+                    self.push_theta = belief.angle_of(p);
                 }
-                belief.arc_step(
-                    p,
-                    self.fast.min(self.open_to - theta + MIN_ARC_STEP).max(0.0),
-                    1.0,
-                )
+                target
             }
-            CabinetPhase::Dwell(k) => {
-                self.phase = if k + 1 >= self.dwell {
-                    CabinetPhase::Close
-                } else {
-                    CabinetPhase::Dwell(k + 1)
-                };
-                belief.arc_step(p, 0.0, 1.0)
-            }
-            CabinetPhase::Close => {
-                let stop_at = 8f64.to_radians();
-                if theta <= stop_at {
-                    self.phase = CabinetPhase::Push(0);
-                }
-                belief.arc_step(
-                    p,
-                    -self.fast.min(theta - stop_at + MIN_ARC_STEP).max(0.0),
-                    1.0,
-                )
-            }
-            CabinetPhase::Push(k) => {
-                let s = ((k + 1) as f64 / self.push_steps as f64).min(1.0);
-                let from = belief.handle_at(8f64.to_radians());
-                let to = self.start + belief.inward() * self.push;
-                if k + 1 >= self.push_steps + 5 {
-                    self.anchor = measured;
-                    self.phase = CabinetPhase::End(Ending::Relieve(0));
-                    return measured;
-                }
-                self.phase = CabinetPhase::Push(k + 1);
-                belief.grip(from + (to - from) * s, 8f64.to_radians() * (1.0 - s), 1.0)
-            }
+            CabinetPhase::Push => self.push(&belief, measured),
             CabinetPhase::End(e) => {
                 let (target, next) = ending_step(e, self.anchor);
                 self.phase = CabinetPhase::End(next);
@@ -271,5 +352,71 @@ impl Controller for CabinetBlind {
 
     fn done(&self) -> bool {
         self.phase == CabinetPhase::End(Ending::Done)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cabinet::{handle_world, CabinetState};
+    use crate::world::StepAudio;
+
+    /// Runs the blind closer against a door that follows its target exactly until it meets a
+    /// rigid stop at `stop` (rad); returns whether it felt a stall and the deepest angle it
+    /// commanded while pushing.
+    fn push_against(stop: f64) -> (bool, f64) {
+        let start = handle_world([0.6, 0.05], 0.0, 0.0);
+        let belief = CabinetBelief::from_start(start);
+        let privileged = Privileged::Cabinet(CabinetState {
+            theta: 0.0,
+            theta_dot: 0.0,
+            latched: false,
+            grasped: true,
+            base: [0.6, 0.05],
+            yaw: 0.0,
+            seal_angle: 0.0,
+            grip_force: [0.0; 2],
+        });
+        let mut c = CabinetBlind::new(7);
+        let mut door = 0.0f64;
+        let mut deepest = f64::INFINITY;
+        let mut step = 0;
+        while !c.done() && step < 300 {
+            let pose = belief.grip(belief.handle_at(door), door, 1.0);
+            let obs = Observation {
+                step,
+                time_s: step as f64 * DT,
+                state: pose.to_vec10(),
+                point_cloud: Vec::new(),
+                audio: StepAudio::default(),
+            };
+            let target = c.act(&obs, &privileged);
+            let commanded = belief.angle_of(target.position);
+            if c.phase == CabinetPhase::Push {
+                deepest = deepest.min(commanded);
+            }
+            if target.closure > 0.5 {
+                door = commanded.max(stop);
+            }
+            step += 1;
+        }
+        (c.stalled_at().is_some(), deepest)
+    }
+
+    #[test]
+    fn the_blind_closer_stops_pushing_when_the_door_stalls() {
+        let stop = 3f64.to_radians();
+        let (stalled, deepest) = push_against(stop);
+        assert!(stalled, "the stall went unnoticed");
+        // Two steps of the slowest push's window and the step that noticed it: under 2°.
+        assert!(
+            deepest > stop - 2f64.to_radians(),
+            "pushed on to {:.1}° against a stop at 3°",
+            deepest.to_degrees()
+        );
+        // A door that never stalls is pushed on to where the cabinet would have to be moving.
+        let (stalled, deepest) = push_against(-1.0);
+        assert!(!stalled);
+        assert!(deepest < -1f64.to_radians(), "{:.1}°", deepest.to_degrees());
     }
 }

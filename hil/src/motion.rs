@@ -127,6 +127,76 @@ impl CabinetBelief {
     }
 }
 
+/// Believed door angle (rad) where the controllers without privileged state end their fast
+/// close and begin to push: open enough to clear the widest seal and the belief's yaw error.
+pub const PUSH_FROM: f64 = 8.0 * std::f64::consts::PI / 180.0;
+/// Believed door angle (rad) at which a slow push gives up: 10° past flush, about 5 cm inside
+/// the closed handle, where no latch can still be ahead.
+pub const PUSH_LIMIT: f64 = -10.0 * std::f64::consts::PI / 180.0;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Stroke {
+    Open,
+    Dwell(usize),
+    Close,
+    Closed,
+}
+
+/// The first part of the cabinet task for controllers without privileged state: open along the
+/// believed arc to `open_to`, dwell, and close again to [`PUSH_FROM`] at a fast rate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OpenClose {
+    open_to: f64,
+    fast: f64,
+    dwell: usize,
+    stroke: Stroke,
+}
+
+impl OpenClose {
+    /// A stroke opening to `open_to` (rad) at `fast` (rad per step), dwelling `dwell` steps.
+    pub fn new(open_to: f64, fast: f64, dwell: usize) -> Self {
+        Self {
+            open_to,
+            fast,
+            dwell,
+            stroke: Stroke::Open,
+        }
+    }
+
+    /// True once the door is back at [`PUSH_FROM`] (the push begins at the next step).
+    pub fn closed(&self) -> bool {
+        self.stroke == Stroke::Closed
+    }
+
+    /// The target for this step, given the measured handle position `p`.
+    pub fn step(&mut self, belief: &CabinetBelief, p: Vector3<f64>) -> Pose {
+        let theta = belief.angle_of(p);
+        let dtheta = match self.stroke {
+            Stroke::Open => {
+                if theta >= self.open_to {
+                    self.stroke = Stroke::Dwell(0);
+                }
+                self.fast.min(self.open_to - theta + MIN_ARC_STEP).max(0.0)
+            }
+            Stroke::Dwell(k) => {
+                if k + 1 >= self.dwell {
+                    self.stroke = Stroke::Close;
+                } else {
+                    self.stroke = Stroke::Dwell(k + 1);
+                }
+                0.0
+            }
+            Stroke::Close | Stroke::Closed => {
+                if theta <= PUSH_FROM {
+                    self.stroke = Stroke::Closed;
+                }
+                -self.fast.min(theta - PUSH_FROM + MIN_ARC_STEP).max(0.0)
+            }
+        };
+        belief.arc_step(p, dtheta, 1.0)
+    }
+}
+
 /// Steps of the release-and-retract ending shared by the cabinet controllers.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Ending {
