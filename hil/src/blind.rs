@@ -158,8 +158,12 @@ impl Controller for PourBlind {
     }
 }
 
-/// Force (N) the blind closer adds after it feels the door stall before it stops pushing.
-pub const PUSH_PAST_STALL: f64 = 0.0;
+/// Force (N) the blind closer adds after it feels the door stall before it stops pushing: the
+/// best over 40 episodes (seed 7) of 0, 1, 2, 3, 4 and 6 N, which scored 1.69, 0.40, 0.20, 0.26,
+/// 0.36, 0.44, leaving 6, 1, 0, 0, 0, 0 doors open and sliding the cabinet in 3, 10, 17, 22, 30,
+/// 35 episodes. Without hearing the click, latching every door takes pushing until the cabinet
+/// gives in about half of them.
+pub const PUSH_PAST_STALL: f64 = 2.0;
 
 /// The handle has stalled when over two steps it advanced less than this fraction of what its
 /// target did (the rest went into the arm's spring), and moves with its target above
@@ -168,8 +172,8 @@ pub const PUSH_PAST_STALL: f64 = 0.0;
 const STALL_RATIO: f64 = 0.3;
 const MOVING_RATIO: f64 = 0.7;
 /// How far (m) the handle may go inside where it started (the latched door's handle) before
-/// the cabinet itself must be moving: the deepest latch (1.5°) and the stop behind it at the
-/// handle, about 8 mm.
+/// the cabinet itself must be moving: past the deepest strike (under 5 mm past flush at the
+/// handle) and the stop 1 mm behind it.
 pub const DEEPEST: f64 = 0.008;
 
 /// What the arm feels at a step of the push.

@@ -3,6 +3,14 @@
 //! click); the closed position is outside the camera's view. Pushing on after the latch, or
 //! pulling too hard, slides and turns the cabinet on its circular base (friction limit surface).
 //!
+//! Why closing needs the click, as on a real cabinet: the seal is a gasket, soft until squeezed
+//! nearly flat and stiff after, so a pushed door stalls at the gasket's knee — before it is
+//! latched. The strike sits a cabinet-specific push further on (from the bolt's 1 N to 5 N and
+//! more past the stall), and the bolt's catch is a brief newton on top of the seal's force.
+//! What the arm feels does not say when the door latched; a closer without hearing has to
+//! push until the cabinet itself gives. The base is a 4 kg rigid body on Coulomb friction, so
+//! that give costs what it would on a desk.
+//!
 //! Metric (the paper's Eq. for the cabinet task, lower is better):
 //! S = 0.3·d_slide + 0.3·d_disp + 0.4·θ_rot with d_slide the remaining opening of the door at
 //! its free edge (arc length, **cm**), d_disp the translation of the base's centre (**cm**) and
@@ -48,14 +56,29 @@ use geometry::*;
 
 /// Kinetic over static friction of the cabinet's base on the desk.
 const KINETIC_RATIO: f64 = 0.6;
+/// The cabinet's mass (kg) and moment of inertia about its vertical axis (kg·m²): a
+/// 26 × 32 × 30 cm MDF carcass on its round base, I = m (a² + b²) / 12. With the friction limit
+/// `f_max` of 10–22 N the desk's static friction coefficient is 0.25–0.56 (wood or MDF on a
+/// laminate or wooden desk).
+const BASE_MASS: f64 = 4.0;
+const BASE_INERTIA: f64 = 0.057;
 /// Gripper–handle coupling stiffness (N/m): the arm's Cartesian impedance.
 pub const GRIP_STIFFNESS: f64 = 1000.0;
+/// Its damping (N·s/m): franka_ros's Cartesian impedance controller uses 2√K.
+const GRIP_DAMPING: f64 = 63.0;
 /// Door inertia about the hinge (kg·m²) and viscous damping (N·m·s/rad).
 const DOOR_INERTIA: f64 = 0.06;
 const DOOR_DAMPING: f64 = 0.3;
 /// Stop below the latched position (rad) and its stiffness (N·m/rad).
 const STOP_SLACK: f64 = 0.004;
 const STOP_STIFFNESS: f64 = 3000.0;
+/// Door travel (rad, 1.5 mm at the handle) over which the latch's bolt rides up its strike
+/// before it snaps in.
+const BOLT_TRAVEL: f64 = 0.0015 / HANDLE_ALONG;
+/// The softest seal: its torque at the latch (N·m, 1 N at the handle).
+const MIN_SEAL: f64 = 1.0 * HANDLE_ALONG;
+/// The most a gasket squeezes before it goes stiff (rad, 8 mm at the handle).
+const MAX_KNEE: f64 = 0.008 / HANDLE_ALONG;
 
 /// Door angle (rad) whose handle is at `p` (the closest point of the arc), in the cabinet frame
 /// given by its base centre and yaw. Used by controllers with their own estimate of the pose.
@@ -157,12 +180,20 @@ impl CabinetOutcome {
 /// Hidden per-episode parameters.
 #[derive(Debug, Clone, Copy)]
 struct Params {
-    /// Where the seal starts to resist (rad) and its stiffness (N·m/rad).
+    /// Where the seal starts to resist (rad).
     seal_angle: f64,
-    seal_stiffness: f64,
+    /// The seal is a gasket: soft (N·m/rad) until it is squeezed by `seal_knee` (rad), then
+    /// stiff (N·m/rad) as it goes flat. A pushed door stalls at the knee; the latch catches a
+    /// cabinet-specific push further into the stiff part.
+    seal_soft: f64,
+    seal_knee: f64,
+    seal_stiff: f64,
     /// How far past flush (rad) the door must be pushed before the latch catches (the strike
     /// plate's position); once latched the door rests flush at 0.
     latch_depth: f64,
+    /// The bolt's most resistance (N·m) just before it snaps into the strike: a small, brief
+    /// bump on top of the seal's torque.
+    bolt_torque: f64,
     /// Hinge friction (N·m).
     friction: f64,
     /// Pull needed to release the latch (N·m at the hinge).
@@ -174,6 +205,15 @@ struct Params {
     /// Base: friction force limit (N) and torque limit (N·m).
     f_max: f64,
     tau_max: f64,
+}
+
+impl Params {
+    /// The seal's torque (N·m) squeezed by `squeeze` (rad).
+    fn seal(&self, squeeze: f64) -> f64 {
+        let soft = squeeze.clamp(0.0, self.seal_knee);
+        let stiff = (squeeze - self.seal_knee).max(0.0);
+        self.seal_soft * soft + self.seal_stiff * stiff
+    }
 }
 
 /// The simulated cabinet.
@@ -190,7 +230,11 @@ pub struct Cabinet {
     grasped: bool,
     seal_touching: bool,
     force: Vector2<f64>,
-    base_speed: f64,
+    /// The handle's position at the last tick (for its velocity).
+    handle_was: Vector2<f64>,
+    /// The base's velocity (m/s) and yaw rate (rad/s).
+    base_vel: Vector2<f64>,
+    base_spin: f64,
     start: Pose,
     sound: CabinetSound,
 }
@@ -204,21 +248,43 @@ impl Cabinet {
             BASE_NOMINAL[1] + rng.range(-PLACE_JITTER, PLACE_JITTER),
         );
         let yaw = rng.range(-YAW_JITTER, YAW_JITTER);
-        // The base's friction limit, and a seal whose resistance is a random fraction of it:
-        // closing always can latch without moving the cabinet, but no fixed push suits all.
+        // The base's friction limit, and the push at the handle that latches the door (seal,
+        // bolt, hinge friction and the door's drift together) a random fraction of it: closing
+        // always can latch without moving the cabinet (the base slips under a push at the
+        // handle of about 0.77 f_max), but no fixed push suits all.
         let f_max = rng.range(10.0, 22.0);
-        let seal_force = rng.range(0.1, 0.5) * f_max;
-        let seal_angle = rng.range(1.0, 5.0).to_radians();
-        let latch_depth = rng.range(0.0, 1.5).to_radians();
+        let latch_force = rng.range(0.25, 0.55) * f_max;
+        // How much of the seal's torque at the latch lies beyond its knee (at most; a gasket
+        // goes stiff within MAX_KNEE): the push past the stall that latching takes.
+        let past_knee = rng.range(0.0, 1.0);
+        let latch_share = rng.range(0.0, 0.4);
         let friction = rng.range(0.1, 0.3);
+        let unlatch_torque = rng.range(0.6, 1.2);
+        let rest_angle = rng.range(3.0, 7.0).to_radians();
+        let rest_torque = 1.5 * friction + 0.1;
+        let bolt_torque = rng.range(0.5, 1.5) * HANDLE_ALONG;
+        // Stiffnesses at the handle as fractions of the arm's: the door keeps up with the arm
+        // through the soft part and stalls in the stiff one.
+        let at_handle = GRIP_STIFFNESS * HANDLE_ALONG * HANDLE_ALONG;
+        let seal_soft = rng.range(0.3, 0.8) * at_handle;
+        let seal_stiff = rng.range(3.0, 6.0) * at_handle;
+        let at_latch =
+            (latch_force * HANDLE_ALONG - bolt_torque - rest_torque - friction).max(MIN_SEAL);
+        let seal_knee = (at_latch * (1.0 - past_knee) / seal_soft).min(MAX_KNEE);
+        let squeeze_at_latch = seal_knee + (at_latch - seal_soft * seal_knee) / seal_stiff;
+        // The seal meets the door before it is flush; the strike sits past flush.
+        let latch_depth = latch_share * squeeze_at_latch;
         let p = Params {
-            seal_angle,
-            seal_stiffness: seal_force * HANDLE_ALONG / (seal_angle + latch_depth),
+            seal_angle: squeeze_at_latch - latch_depth,
+            seal_soft,
+            seal_knee,
+            seal_stiff,
             latch_depth,
+            bolt_torque,
             friction,
-            unlatch_torque: rng.range(0.6, 1.2),
-            rest_angle: rng.range(3.0, 7.0).to_radians(),
-            rest_torque: 1.5 * friction + 0.1,
+            unlatch_torque,
+            rest_angle,
+            rest_torque,
             f_max,
             tau_max: f_max * (2.0 / 3.0) * BASE_RADIUS,
         };
@@ -236,7 +302,9 @@ impl Cabinet {
             grasped: true,
             seal_touching: true,
             force: Vector2::zeros(),
-            base_speed: 0.0,
+            handle_was: Vector2::new(start.position.x, start.position.y),
+            base_vel: Vector2::zeros(),
+            base_spin: 0.0,
             start,
             sound: CabinetSound::new(SimRng::fork(seed, 21)),
         }
@@ -246,12 +314,14 @@ impl Cabinet {
         [self.base.x, self.base.y]
     }
 
-    /// Torques on the door other than the gripper's (seal, rest spring, stop), N·m.
+    /// Torques on the door other than the gripper's (seal, bolt, rest spring, stop), N·m.
     fn door_torques(&self) -> f64 {
         let p = &self.p;
         let mut tau = 0.0;
-        if self.theta < p.seal_angle {
-            tau += p.seal_stiffness * (p.seal_angle - self.theta);
+        tau += p.seal(p.seal_angle - self.theta);
+        let to_catch = self.theta + p.latch_depth;
+        if !self.latched && to_catch > 0.0 && to_catch < BOLT_TRAVEL {
+            tau += p.bolt_torque * (1.0 - to_catch / BOLT_TRAVEL);
         }
         if !self.latched && self.theta < p.rest_angle {
             tau += p.rest_torque;
@@ -308,28 +378,46 @@ impl Cabinet {
         }
     }
 
-    /// Moves the base when the gripper's force exceeds the friction limit surface.
+    /// Moves the base, a rigid body on Coulomb friction whose limit surface is the ellipse of a
+    /// uniformly loaded disc: static until the gripper's push crosses it, then sliding against
+    /// kinetic friction opposite its twist (maximum dissipation) until friction stops it.
     fn step_base(&mut self, force: Vector2<f64>, at: Vector2<f64>, dt: f64) {
         let tau = cross2(at - self.base, force);
-        // Static friction until the limit surface is crossed, kinetic (lower) while sliding.
-        let scale = if self.base_speed > 0.0 {
-            KINETIC_RATIO
-        } else {
-            1.0
-        };
-        let s = ((force.norm() / (scale * self.p.f_max)).powi(2)
-            + (tau / (scale * self.p.tau_max)).powi(2))
-        .sqrt();
-        if s <= 1.0 {
-            self.base_speed = 0.0;
+        let (f_s, t_s) = (self.p.f_max, self.p.tau_max);
+        let resting = self.base_vel == Vector2::zeros() && self.base_spin == 0.0;
+        if resting && (force.norm() / f_s).hypot(tau / t_s) <= 1.0 {
             return;
         }
-        let k = 1.0 - 1.0 / s;
-        let v = force * (k / 150.0);
-        let w = tau * (k / 1.5);
-        self.base += v * dt;
-        self.yaw += w * dt;
-        self.base_speed = v.norm() + w.abs() * BASE_RADIUS;
+        let (f_k, t_k) = (KINETIC_RATIO * f_s, KINETIC_RATIO * t_s);
+        let (f_fr, t_fr) = if resting {
+            // Breaking away: friction opposes the push that broke it.
+            let s = (force.norm() / f_k).hypot(tau / t_k);
+            (-force / s, -tau / s)
+        } else {
+            let n = (f_k * self.base_vel.norm()).hypot(t_k * self.base_spin);
+            (
+                -self.base_vel * (f_k * f_k / n),
+                -self.base_spin * (t_k * t_k / n),
+            )
+        };
+        let vel = self.base_vel + (force + f_fr) * (dt / BASE_MASS);
+        let spin = self.base_spin + (tau + t_fr) * (dt / BASE_INERTIA);
+        let r2 = BASE_RADIUS * BASE_RADIUS;
+        if !resting && vel.dot(&self.base_vel) + spin * self.base_spin * r2 <= 0.0 {
+            // Friction stops the base; it cannot push it back.
+            self.base_vel = Vector2::zeros();
+            self.base_spin = 0.0;
+            return;
+        }
+        self.base_vel = vel;
+        self.base_spin = spin;
+        self.base += vel * dt;
+        self.yaw += spin * dt;
+    }
+
+    /// Sliding speed of the base's rim (m/s), for its scrape.
+    fn base_speed(&self) -> f64 {
+        self.base_vel.norm() + self.base_spin.abs() * BASE_RADIUS
     }
 }
 
@@ -358,9 +446,12 @@ impl Task for Cabinet {
         }
         let handle = handle_world(self.base_arr(), self.yaw, self.theta);
         let h2 = Vector2::new(handle.x, handle.y);
+        let handle_vel = (h2 - self.handle_was) / dt;
+        self.handle_was = h2;
         self.force = if self.grasped {
-            let r = robot.reference_position();
+            let (r, v) = (robot.reference_position(), robot.velocity());
             (Vector2::new(r.x, r.y) - h2) * GRIP_STIFFNESS
+                + (Vector2::new(v.x, v.y) - handle_vel) * GRIP_DAMPING
         } else {
             Vector2::zeros()
         };
@@ -379,7 +470,7 @@ impl Task for Cabinet {
     fn sound(&mut self, robot: &Robot, out: &mut [f32]) {
         let creak = (self.theta_dot.abs() * self.p.friction) as f32;
         let _ = robot;
-        self.sound.render(creak, self.base_speed as f32, out);
+        self.sound.render(creak, self.base_speed() as f32, out);
     }
 
     fn scene(&self, robot: &Robot, shapes: &mut Vec<Shape>) {
@@ -554,6 +645,97 @@ mod tests {
             let p = handle_world([0.6, 0.0], 0.03, theta);
             assert!((angle_of_handle([0.6, 0.0], 0.03, p) - theta).abs() < 1e-9);
         }
+    }
+
+    /// Holds the arm's impedance target `depth` (m) inside the latched door's handle for
+    /// `seconds`: the cabinet, its base's translation (m) and rotation (rad), and how far the
+    /// handle went (m).
+    fn over_push(seed: u64, depth: f64, seconds: f64) -> (Cabinet, f64, f64, f64) {
+        let mut cab = Cabinet::new(seed);
+        let start = cab.start_pose();
+        let mut robot = Robot::new(start, SimRng::new(seed));
+        let inward = rot2(cab.yaw) * Vector2::new(1.0, 0.0);
+        robot.set_target(Pose {
+            position: start.position + Vector3::new(inward.x, inward.y, 0.0) * depth,
+            ..start
+        });
+        let dt = 1e-3;
+        for _ in 0..(seconds / dt).round() as usize {
+            robot.tick(dt);
+            cab.tick(&mut robot, dt);
+        }
+        let Outcome::Cabinet(o) = cab.outcome() else {
+            unreachable!()
+        };
+        let handle = handle_world(cab.base_arr(), cab.yaw, cab.theta);
+        let travel = (handle - start.position).norm();
+        (cab, o.d_disp_m, o.theta_rot_rad, travel)
+    }
+
+    #[test]
+    fn an_over_push_slides_the_cabinet_as_far_as_the_arm_pushes_it() {
+        // The arm's target 5 cm inside a latched door: 50 N through its impedance. Sliding
+        // stops once the arm's spring has relaxed to the base's kinetic friction for that push
+        // (the limit surface's force for its lever arm), so the handle ends that force / K
+        // short of the target — as a 4 kg cabinet on a desk would, after one damped swing.
+        let depth = 0.05;
+        for seed in 0..6 {
+            let (cab, d_disp, rot, travel) = over_push(seed, depth, 1.0);
+            let inward = rot2(cab.yaw0) * Vector2::new(1.0, 0.0);
+            let h = handle_world([cab.base0.x, cab.base0.y], cab.yaw0, 0.0);
+            let lever = cross2(Vector2::new(h.x, h.y) - cab.base0, inward);
+            let p = cab.p;
+            let slip = p.f_max / (1.0 + (lever * p.f_max / p.tau_max).powi(2)).sqrt();
+            let expected = depth - KINETIC_RATIO * slip / GRIP_STIFFNESS;
+            assert!(
+                (travel - expected).abs() < 0.003,
+                "seed {seed}: the handle went {:.1} cm, not {:.1} cm",
+                100.0 * travel,
+                100.0 * expected
+            );
+            // Split by the limit surface into a slide of about 3 cm and a turn of about 5°:
+            // S ≈ 3 for one over-push of 5 cm.
+            assert!(
+                d_disp > 0.025 && rot.abs() > 4f64.to_radians(),
+                "seed {seed}"
+            );
+            assert!(cab.latched);
+            // A 4 kg body under tens of newtons, not a creep: most of the slide within 0.2 s.
+            let (_, early, _, _) = over_push(seed, depth, 0.2);
+            assert!(
+                early > 0.5 * d_disp,
+                "seed {seed}: {early} of {d_disp} m in 0.2 s"
+            );
+        }
+    }
+
+    #[test]
+    fn the_door_stalls_on_its_seal_a_cabinet_specific_push_before_it_latches() {
+        let r = HANDLE_ALONG;
+        let arm = GRIP_STIFFNESS * r * r;
+        let mut past_stall = Vec::new();
+        for seed in 0..200 {
+            let p = Cabinet::new(seed).p;
+            // The door keeps up with the arm through the soft part, stalls in the stiff one.
+            assert!(p.seal_soft < arm && p.seal_stiff > 2.3 * arm);
+            // What the push must beat at the knee and at the catch (N at the handle).
+            let drift = p.rest_torque + p.friction;
+            let knee = (drift + p.seal(p.seal_knee)) / r;
+            let catch = (drift + p.seal(p.seal_angle + p.latch_depth) + p.bolt_torque) / r;
+            past_stall.push(catch - knee);
+            // Latching never takes the push that slides the base (about 0.77 f_max).
+            assert!(
+                catch < 0.6 * p.f_max,
+                "seed {seed}: {catch} N of {} N",
+                p.f_max
+            );
+        }
+        past_stall.sort_by(f64::total_cmp);
+        // Some latch just past the stall (the bolt alone), others only 5 N and more past it.
+        assert!(
+            past_stall[10] < 1.5 && past_stall[190] > 5.0,
+            "{past_stall:?}"
+        );
     }
 
     #[test]

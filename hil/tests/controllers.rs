@@ -6,7 +6,7 @@ use avp_hil::container::ContainerId;
 use avp_hil::controller::ControllerKind;
 use avp_hil::diagnose::{verdicts, Stats};
 use avp_hil::score::Verdict;
-use avp_hil::task::TaskKind;
+use avp_hil::task::{Outcome, TaskKind};
 
 const EPISODES: usize = 6;
 
@@ -34,14 +34,56 @@ fn pouring_expert_beats_blind() {
     );
 }
 
+/// Cabinet episodes per controller: the blind closer's misses come in about four of ten.
+const CABINET_EPISODES: usize = 12;
+
+/// Cabinet verdicts of a controller, their mean score, and how many disturbed the cabinet (slid
+/// it over 1 mm or turned it over 0.1°) or failed (a door left open).
+fn cabinet(kind: ControllerKind) -> (Vec<Verdict>, Stats, usize) {
+    let vs = verdicts(
+        (TaskKind::Cabinet, ContainerId::I),
+        kind,
+        CABINET_EPISODES,
+        11,
+        2,
+    );
+    let m: Vec<f64> = vs.iter().map(Verdict::score).collect();
+    let disturbed = vs
+        .iter()
+        .filter(|v| match v.outcome {
+            Outcome::Cabinet(c) => {
+                v.failed() || c.d_disp_m > 0.001 || c.theta_rot_rad.abs() > 0.1f64.to_radians()
+            }
+            Outcome::Pour(_) => true,
+        })
+        .count();
+    (vs, Stats::of(&m), disturbed)
+}
+
 #[test]
 fn cabinet_expert_beats_blind() {
-    let (expert, expert_fail) = mean_metric(TaskKind::Cabinet, ControllerKind::Expert);
-    let (blind, _) = mean_metric(TaskKind::Cabinet, ControllerKind::Blind);
-    let (audio, _) = mean_metric(TaskKind::Cabinet, ControllerKind::AudioOnly);
-    assert_eq!(expert_fail, 0, "the expert left the door unlatched");
+    let (expert_vs, expert, expert_disturbed) = cabinet(ControllerKind::Expert);
+    let (_, blind, blind_disturbed) = cabinet(ControllerKind::Blind);
+    let (_, audio, audio_disturbed) = cabinet(ControllerKind::AudioOnly);
     assert!(
-        blind.mean > 2.0 * expert.mean + 0.3,
+        expert_vs.iter().all(|v| !v.failed()),
+        "the expert left the door unlatched"
+    );
+    // The blind closer feels the door stall on its seal, but not whether the latch caught: to
+    // latch it pushes on until the cabinet gives, or stops short and leaves the door open.
+    // Hearing the click, audio-only does neither.
+    assert!(
+        blind_disturbed >= CABINET_EPISODES / 4,
+        "blind disturbed {blind_disturbed} of {CABINET_EPISODES}"
+    );
+    assert!(
+        expert_disturbed == 0 && audio_disturbed <= 1,
+        "expert {expert_disturbed}, audio-only {audio_disturbed}"
+    );
+    // A slide it feels and stops within a step costs about 0.5 in S, so the margin in mean
+    // score is a tenth of one rather than the 0.3 a blind push of fixed depth used to lose.
+    assert!(
+        blind.mean > 2.0 * expert.mean + 0.1,
         "blind {blind:?} vs expert {expert:?}"
     );
     assert!(
