@@ -224,12 +224,16 @@ fn target_name(task: TaskKind) -> &'static str {
     }
 }
 
-/// The probed value of a step: the air column in cm, or whether the door is latched (its
-/// angle is recorded; latched doors rest flush, at or below 0).
+/// A door angle at or below this (rad) is latched: a latched door rests within ~1.6e-3 rad of
+/// flush against its seal, an unlatched one drifts open by 3° or more.
+const LATCHED_RAD: f64 = 3e-3;
+
+/// The probed value of a step: the air column in cm, or whether the door is latched (the
+/// record keeps its angle).
 fn target(task: TaskKind, trace: f64) -> f64 {
     match task {
         TaskKind::Pour => 100.0 * trace,
-        TaskKind::Cabinet => f64::from(u8::from(trace <= 1e-3)),
+        TaskKind::Cabinet => f64::from(u8::from(trace <= LATCHED_RAD)),
     }
 }
 
