@@ -6,6 +6,9 @@ use std::f32::consts::TAU;
 
 use crate::rng::SimRng;
 
+// The edge's mel scale lives with the host, which labels spectrograms with it too.
+pub use avp_host::mel_scale::{hz_to_mel, mel_band_centre_hz, mel_to_hz};
+
 /// Audio sample rate (Hz), the edge front end's.
 pub const SAMPLE_RATE: f32 = avp_edge::SAMPLE_RATE_HZ as f32;
 /// Speed of sound in air at 20 °C (m/s).
@@ -231,36 +234,6 @@ pub fn to_i16(x: f32) -> i16 {
     (x * 32767.0).round().clamp(-32768.0, 32767.0) as i16
 }
 
-/// Slaney-scale mel of a frequency (librosa's `hz_to_mel`, htk = false).
-pub fn hz_to_mel(f: f64) -> f64 {
-    let (f_sp, min_log_hz) = (200.0 / 3.0, 1000.0);
-    let logstep = 6.4f64.ln() / 27.0;
-    if f < min_log_hz {
-        f / f_sp
-    } else {
-        min_log_hz / f_sp + (f / min_log_hz).ln() / logstep
-    }
-}
-
-/// Inverse of [`hz_to_mel`].
-pub fn mel_to_hz(m: f64) -> f64 {
-    let (f_sp, min_log_hz) = (200.0 / 3.0, 1000.0);
-    let min_log_mel = min_log_hz / f_sp;
-    let logstep = 6.4f64.ln() / 27.0;
-    if m < min_log_mel {
-        m * f_sp
-    } else {
-        min_log_hz * ((m - min_log_mel) * logstep).exp()
-    }
-}
-
-/// Centre frequency (Hz) of mel band `k` of the edge front end (64 Slaney bands, 0–8000 Hz).
-pub fn mel_band_centre_hz(k: usize) -> f64 {
-    let n = avp_edge::N_MELS as f64;
-    let top = hz_to_mel(8000.0);
-    mel_to_hz(top * (k as f64 + 1.0) / (n + 1.0))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -272,13 +245,6 @@ mod tests {
         assert!((f - 703.1).abs() < 0.5, "{f}");
         assert!((air_column_for_hz(f, 0.036) - 0.10).abs() < 1e-12);
         assert!(quarter_wave_hz(0.02, 0.036) > quarter_wave_hz(0.05, 0.036));
-    }
-
-    #[test]
-    fn mel_scale_matches_librosa_points() {
-        assert!((hz_to_mel(1000.0) - 15.0).abs() < 1e-12);
-        assert!((mel_to_hz(hz_to_mel(3210.0)) - 3210.0).abs() < 1e-9);
-        assert!(mel_band_centre_hz(0) > 0.0 && mel_band_centre_hz(63) < 8000.0);
     }
 
     #[test]

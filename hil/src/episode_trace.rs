@@ -78,6 +78,9 @@ impl EpisodeTrace {
 
     /// When liquid first and last left the lip (s), for pouring.
     pub fn pour_span(&self) -> Option<(f64, f64)> {
+        if self.task != TaskKind::Pour.name() {
+            return None;
+        }
         let flowing = |s: &&TraceStep| s.flow_or_latched > 1e-6;
         let first = self.steps.iter().find(flowing)?;
         let last = self.steps.iter().rev().find(flowing)?;
@@ -86,10 +89,52 @@ impl EpisodeTrace {
 
     /// When the latch engaged after the door had been opened (s), for the cabinet.
     pub fn latch_time(&self) -> Option<f64> {
+        if self.task != TaskKind::Cabinet.name() {
+            return None;
+        }
         let opened = self.steps.iter().position(|s| s.flow_or_latched < 0.5)?;
         self.steps[opened..]
             .iter()
             .find(|s| s.flow_or_latched > 0.5)
             .map(|s| s.t_s)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::container::ContainerId;
+
+    fn trace(task: TaskKind, flow_or_latched: &[f64]) -> EpisodeTrace {
+        let spec = EpisodeSpec {
+            task,
+            container: ContainerId::I,
+            seed: 1,
+        };
+        let mut t = EpisodeTrace::new(&spec);
+        t.steps = flow_or_latched
+            .iter()
+            .enumerate()
+            .map(|(i, &f)| TraceStep {
+                t_s: i as f64 * 0.1,
+                decisive: 0.0,
+                tilt_commanded: 0.0,
+                tilt_measured: 0.0,
+                flow_or_latched: f,
+            })
+            .collect();
+        t
+    }
+
+    #[test]
+    fn pouring_has_a_pour_span_and_the_cabinet_a_latch_click() {
+        let pour = trace(TaskKind::Pour, &[0.0, 1e-5, 2e-5, 0.0]);
+        assert_eq!(pour.pour_span(), Some((0.1, 0.2)));
+        assert_eq!(pour.latch_time(), None);
+        // Latched at the start (1), opened, latched again at 0.3 s.
+        let cabinet = trace(TaskKind::Cabinet, &[1.0, 0.0, 0.0, 1.0]);
+        assert_eq!(cabinet.latch_time(), Some(3.0 * 0.1));
+        assert_eq!(cabinet.pour_span(), None, "a latched door is not a flow");
+        assert_eq!(trace(TaskKind::Cabinet, &[1.0, 1.0]).latch_time(), None);
     }
 }

@@ -38,3 +38,9 @@ impl HilError {
         }
     }
 }
+
+impl From<avp_host::figure::DrawError> for HilError {
+    fn from(e: avp_host::figure::DrawError) -> Self {
+        HilError::Runtime(e.to_string())
+    }
+}

@@ -38,6 +38,7 @@ pub mod pose;
 pub mod pouring;
 pub mod probe;
 pub mod realtime;
+pub mod realtime_trace;
 pub mod render;
 pub mod rng;
 pub mod robot;

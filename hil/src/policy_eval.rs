@@ -30,8 +30,8 @@ use crate::container::ContainerId;
 use crate::controller::ControllerKind;
 use crate::diagnose::{self, parse_containers, Row, Stats};
 use crate::episode::{noise_seed, run_loop, StepRecord};
-use crate::episode_trace::EpisodeTrace;
 use crate::episode_end::DoneRule;
+use crate::episode_trace::EpisodeTrace;
 use crate::error::HilError;
 use crate::host_loop::{self, HostLoopSettings};
 use crate::parallel::{default_threads, episode_seed, ordered_map};
@@ -369,7 +369,8 @@ pub struct EvalArgs {
     /// Also write every episode's outcome as JSON lines here.
     #[arg(long)]
     pub json: Option<PathBuf>,
-    /// `--loop host`: draw each policy episode (and write its trace as JSON) into this folder.
+    /// Draw each policy episode (and write its trace as JSON) into this folder, as
+    /// DIR/<policy>-<container>-<episode>.svg (`--loop host` or `--realtime`).
     #[arg(long)]
     pub plot: Option<PathBuf>,
 }
@@ -435,18 +436,29 @@ fn evaluate_realtime(
             let work = args.out.join(format!("{name}-{}-{i}", container.numeral()));
             let opts = RealtimeOptions {
                 qemu: args.qemu,
+                trace: args.plot.is_some(),
                 ..RealtimeOptions::new(work)
             };
             let ep = realtime::run_episode(spec, &dir, &opts)?;
-            Ok(realtime_episode(spec, &ep))
+            Ok(realtime_episode(spec, ep))
         })
         .collect()
 }
 
 /// A realtime episode as a table row's episode: a limit violation or a failed `avp run`
 /// counts as an error.
-fn realtime_episode(spec: EpisodeSpec, ep: &RealtimeEpisode) -> PolicyEpisode {
+fn realtime_episode(spec: EpisodeSpec, ep: RealtimeEpisode) -> PolicyEpisode {
     tracing::info!(run_log = %ep.run_log.display(), "{}", ep.summary);
+    let audio_limit = avp_host::safety::WatchdogConfig::default().audio.0;
+    if ep.world_lag_s > audio_limit / 2.0 {
+        tracing::warn!(
+            "episode {}: the simulated world fell {:.2} s behind the wall clock (a busy \
+             machine), so avp run heard its audio that much late (the watchdog holds past {:.0} ms)",
+            spec.seed,
+            ep.world_lag_s,
+            audio_limit * 1e3
+        );
+    }
     let error = if ep.exit_code != 0 {
         Some(format!("avp run exited with {}", ep.exit_code))
     } else if ep.limit_violations > 0 {
@@ -464,7 +476,7 @@ fn realtime_episode(spec: EpisodeSpec, ep: &RealtimeEpisode) -> PolicyEpisode {
             error,
         },
         steps: Vec::new(),
-        trace: None,
+        trace: ep.trace,
     }
 }
 

@@ -59,9 +59,11 @@ pub fn source_axis(rotation: &UnitQuaternion<f64>) -> Vector3<f64> {
     rotation * Vector3::new(0.0, 0.0, -1.0)
 }
 
-/// Tilt (rad) of the source cup from vertical for an end-effector rotation.
+/// Tilt (rad) of the source cup from vertical for an end-effector rotation: the cup's axis is
+/// the hand's −z, so this is the host's tilt of the tool from vertical (what `avp run --plot`
+/// draws from the setpoints).
 pub fn tilt_of(rotation: &UnitQuaternion<f64>) -> f64 {
-    source_axis(rotation).z.clamp(-1.0, 1.0).acos()
+    avp_host::motion::rotation::tilt_from_vertical(rotation)
 }
 
 /// Offset (base frame) from the end effector to the pouring lip.

@@ -14,6 +14,8 @@
 //! every sensor); until then the world runs with the arm at rest so the sensors stream. Every
 //! setpoint the NUC applies is kept with its arrival time, to check it against the limits of
 //! the generated configuration and to map `avp run`'s host time (its run log) onto ours.
+//! Asked for a trace, the loop also samples the world at 10 Hz for the episode's picture, and
+//! `avp run` logs every frame it receives ([`crate::realtime_trace`]).
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -26,21 +28,23 @@ use avp_host::host_time;
 use avp_host::motion::{AxisLimits, Limits};
 use avp_host::point_cloud::WorkspaceBox;
 use avp_host::run::cloud_stream::{spawn_server, StreamCloud};
+use avp_host::run::log::{self as run_log, Record};
 use avp_host::safety::Workspace;
 use avp_models::checkpoint::{self, Manifest};
 use avp_models::config::FusionKind;
 use avp_models::normaliser::LimitsNormaliser;
 use avp_protocol::nuc_link::{ErrorFlags, Setpoint};
 use nalgebra::Vector3;
-use serde_json::Value;
 
 use crate::episode::{max_duration_s, noise_seed, SETTLE_S};
 use crate::episode_end::{DoneRule, EpisodeEnd};
+use crate::episode_trace::EpisodeTrace;
 use crate::error::HilError;
 use crate::faults::FaultSpec;
 use crate::mcu::{Bench, BenchOptions, LivePcm, Pace};
 use crate::nuc::{CommandedPose, EmulatedNuc, ModelState, NucConfig, RobotModel, READY_Q};
 use crate::pose::Pose;
+use crate::realtime_trace::TraceRecorder;
 use crate::score::Verdict;
 use crate::task::TaskKind;
 use crate::world::{EpisodeSpec, World, PHYSICS_HZ, TICKS_PER_STEP};
@@ -76,6 +80,9 @@ pub struct RealtimeOptions {
     /// Add a click to the microphone's sound at this episode time (s), to measure the
     /// latency from an audio onset to the first setpoint that reflects it.
     pub click_at_s: Option<f64>,
+    /// Keep the episode's [`EpisodeTrace`] (for its picture): `avp run` then logs every wire
+    /// frame it receives.
+    pub trace: bool,
 }
 
 impl RealtimeOptions {
@@ -88,6 +95,7 @@ impl RealtimeOptions {
             work_dir: work_dir.into(),
             max_s: None,
             click_at_s: None,
+            trace: false,
         }
     }
 }
@@ -156,6 +164,12 @@ pub struct RealtimeEpisode {
     /// setpoint that reflects it (the next 1 ms cycle after the first chunk whose
     /// observation was taken once the onset frame had arrived), ms.
     pub click_latency_ms: Option<ClickLatency>,
+    /// The trace, when asked for ([`RealtimeOptions::trace`]).
+    pub trace: Option<EpisodeTrace>,
+    /// Wall time the world gave up after stalls (s): a bench too busy to keep real time. The
+    /// microphone's sample clock follows the world, so `avp run` reads the audio as this much
+    /// older, and its watchdog holds once that passes its limit.
+    pub world_lag_s: f64,
 }
 
 /// The latency of an audio onset through the whole loop (ms from the click at the microphone).
@@ -192,6 +206,7 @@ pub fn run_episode(
     let work_dir = absolute(&opts.work_dir)?;
     std::fs::create_dir_all(&work_dir).map_err(|e| HilError::io(&work_dir, e))?;
     let mut session = Session::start(spec, manifest.config.n_points, opts.qemu)?;
+    session.trace = opts.trace.then(|| TraceRecorder::new(&spec));
     let files = RunFiles::new(&work_dir);
     let config = session.config_text(spec, policy_dir, limit_s, &files);
     std::fs::write(&files.config, config).map_err(|e| HilError::io(&files.config, e))?;
@@ -383,6 +398,8 @@ struct Session {
     click_tick: Option<u64>,
     /// Our host time of the click's first sample once played.
     click_us: Option<u64>,
+    /// The episode's trace being recorded, if asked for.
+    trace: Option<TraceRecorder>,
 }
 
 impl Session {
@@ -421,6 +438,7 @@ impl Session {
             audio_sent: 0,
             click_tick: None,
             click_us: None,
+            trace: None,
         })
     }
 
@@ -450,7 +468,7 @@ impl Session {
              [point_cloud.sim]\naddress = \"{cloud}\"\nframe = \"base\"\n\n\
              [robot]\nnuc = \"{nuc}\"\nworkspace_min = {ws_min}\nworkspace_max = {ws_max}\n\n\
              [robot.limits]\ntranslation = {lt}\nrotation = {lr}\ngripper = {lg}\n\n\
-             [log]\nfile = {log}\nsetpoint_every = 10\nstatus = false\n",
+             [log]\nfile = {log}\nsetpoint_every = 10\nstatus = false\nframes = {frames}\n",
             task = spec.task,
             seed = spec.seed,
             noise = noise_seed(&spec),
@@ -468,6 +486,7 @@ impl Session {
             lr = axis(self.limits.rotation),
             lg = axis(self.limits.gripper),
             log = quoted(&files.log),
+            frames = self.trace.is_some(),
         )
     }
 
@@ -505,6 +524,7 @@ impl Session {
         let mut clouds = 0;
         let mut next_watch = t0 + u64::from(TICKS_PER_STEP);
         let mut done = false;
+        self.watch(0.0);
         loop {
             clouds += self.pace();
             let t = (self.clock.ticks - t0) as f64 / f64::from(PHYSICS_HZ);
@@ -513,7 +533,7 @@ impl Session {
             }
             if self.clock.ticks >= next_watch {
                 next_watch += u64::from(TICKS_PER_STEP);
-                if end.watch(&lock(&self.world).measured_state()) {
+                if end.watch(&self.watch(t)) {
                     done = true;
                     break;
                 }
@@ -581,6 +601,16 @@ impl Session {
         sent
     }
 
+    /// The measured pose at episode time `t` (s), for the done rule; traced if asked.
+    fn watch(&mut self, t: f64) -> Pose {
+        let mut world = lock(&self.world);
+        let measured = world.measured_state();
+        if let Some(tr) = self.trace.as_mut() {
+            tr.sample(t, &world.target(), &measured, &world.privileged());
+        }
+        measured
+    }
+
     fn setpoint_count(&self) -> usize {
         lock(&self.received).len()
     }
@@ -608,12 +638,18 @@ impl Session {
         drop(self.bench.take());
         drop(self.clouds.take());
         let received = std::mem::take(&mut *lock(&self.received));
-        let log = RunLogSummary::read(&files.log)?;
+        let records = run_log::read(&files.log).map_err(|e| HilError::io(&files.log, e))?;
+        let log = RunLogSummary::new(&records);
+        let offset = clock_offset_us(&received);
         let killed = kill.and(ran.killed_us);
-        let hold = killed.and_then(|k| log.first_hold_after(k, clock_offset_us(&received)));
+        let hold = killed.and_then(|k| log.first_hold_after(k, offset));
         let still_s = killed.and_then(|k| at_rest_after(&received, k));
         let duration_s = ran.ended_us.saturating_sub(ran.started_us) as f64 * 1e-6;
-        let offset = clock_offset_us(&received);
+        // Without a setpoint there was no episode (drive fails first): any offset will do.
+        let trace = self
+            .trace
+            .take()
+            .map(|tr| tr.finish(&records, offset.unwrap_or(0)));
         let click_latency_ms = ran
             .click_us
             .zip(offset)
@@ -640,6 +676,8 @@ impl Session {
                 / duration_s.max(1e-9),
             jitter_ms,
             click_latency_ms,
+            trace,
+            world_lag_s: self.clock.dropped as f64 / f64::from(PHYSICS_HZ),
         })
     }
 }
@@ -857,44 +895,34 @@ struct RunLogSummary {
 }
 
 impl RunLogSummary {
-    fn read(path: &Path) -> Result<Self, HilError> {
-        let text = std::fs::read_to_string(path).map_err(|e| HilError::io(path, e))?;
+    fn new(records: &[Record]) -> Self {
         let mut out = Self {
             latency_ms: Vec::new(),
             chunks: Vec::new(),
             onsets: Vec::new(),
             holds: Vec::new(),
         };
-        for record in text
-            .lines()
-            .filter_map(|l| serde_json::from_str::<Value>(l).ok())
-        {
-            let t = record["t"].as_f64().unwrap_or(f64::NAN);
-            match record["type"].as_str() {
-                Some("chunk") => {
-                    if let Some(l) = record["latency_s"].as_f64() {
-                        out.latency_ms.push(l * 1e3);
-                    }
-                    if let (Some(obs), Some(true)) =
-                        (record["t_obs"].as_f64(), record["accepted"].as_bool())
-                    {
-                        out.chunks.push((obs, t));
+        for record in records {
+            match record {
+                Record::Chunk {
+                    t,
+                    t_obs,
+                    latency_s,
+                    accepted,
+                    ..
+                } => {
+                    out.latency_ms.push(latency_s * 1e3);
+                    if *accepted {
+                        out.chunks.push((*t_obs, *t));
                     }
                 }
-                Some("onset") => {
-                    if let Some(frame_t) = record["frame_t"].as_f64() {
-                        out.onsets.push((frame_t, t));
-                    }
-                }
-                Some("hold") => {
-                    let reason = record["reason"].as_str().unwrap_or_default();
-                    out.holds.push((t, Some(reason.to_string())));
-                }
-                Some("resume") => out.holds.push((t, None)),
+                Record::Onset { t, frame_t } => out.onsets.push((*frame_t, *t)),
+                Record::Hold { t, reason } => out.holds.push((*t, Some(reason.clone()))),
+                Record::Resume { t } => out.holds.push((*t, None)),
                 _ => {}
             }
         }
-        Ok(out)
+        out
     }
 
     /// The click at our host time `click_us` through the loop: the first onset frame stamped

@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use avp_edge::quant::dequantise;
+use avp_host::figure::{spectrogram_panel, viridis};
 use avp_models::dataset::{Episode, ReplayBuffer};
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -32,7 +32,7 @@ pub struct RenderArgs {
 
 /// A plotting failure as the bench reports it.
 pub fn draw_err<E: std::fmt::Debug>(e: E) -> HilError {
-    HilError::Runtime(format!("drawing failed: {e:?}"))
+    avp_host::figure::draw_err(e).into()
 }
 
 /// Draws the episode; returns the files written.
@@ -89,26 +89,6 @@ fn read_sidecar(store: &Path, episode: usize) -> Option<serde_json::Value> {
     serde_json::from_str(&text).ok()
 }
 
-/// A viridis-like colour for `x` in [0, 1].
-pub fn viridis(x: f64) -> RGBColor {
-    const STOPS: [(f64, f64, f64); 5] = [
-        (68.0, 1.0, 84.0),
-        (59.0, 82.0, 139.0),
-        (33.0, 145.0, 140.0),
-        (94.0, 201.0, 98.0),
-        (253.0, 231.0, 37.0),
-    ];
-    let x = x.clamp(0.0, 1.0) * (STOPS.len() - 1) as f64;
-    let i = (x.floor() as usize).min(STOPS.len() - 2);
-    let f = x - i as f64;
-    let (a, b) = (STOPS[i], STOPS[i + 1]);
-    let mix = |p: f64, q: f64| (p + (q - p) * f).round() as u8;
-    RGBColor(mix(a.0, b.0), mix(a.1, b.1), mix(a.2, b.2))
-}
-
-/// Most columns a spectrogram gets (frames are averaged beyond that, to keep files small).
-const MAX_COLUMNS: usize = 600;
-
 fn spectrogram(ep: &Episode, title: &str, path: &Path) -> Result<(), HilError> {
     let n_mels = avp_edge::N_MELS;
     let frames = ep.audio_mel.len() / n_mels;
@@ -136,68 +116,6 @@ fn spectrogram(ep: &Episode, title: &str, path: &Path) -> Result<(), HilError> {
         .map_err(draw_err)?;
     onset_panel(&bottom, ep, hop_s, t_max, &onsets)?;
     root.present().map_err(draw_err)
-}
-
-/// A chart of a spectrogram over `t_range`.
-pub type SpectrogramChart<'a> = ChartContext<
-    'a,
-    SVGBackend<'a>,
-    Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
->;
-
-/// Draws wire frames (`frames_q`: quantised log-Mel, frame-major, 10 ms apart, the first at
-/// `t0_s`) as a spectrogram on `area`: mel bands up the y axis (labelled by centre
-/// frequency), time in seconds along x, the top 70 dB in colour. Returns the chart for
-/// markers on top.
-pub fn spectrogram_panel<'a>(
-    area: &DrawingArea<SVGBackend<'a>, Shift>,
-    caption: &str,
-    frames_q: &[u8],
-    t0_s: f64,
-    t_range: std::ops::Range<f64>,
-) -> Result<SpectrogramChart<'a>, HilError> {
-    let n_mels = avp_edge::N_MELS;
-    let frames = frames_q.len() / n_mels;
-    let hop_s = 1.0 / (CONTROL_HZ as f64 * FRAMES_PER_STEP as f64);
-    let per = frames.div_ceil(MAX_COLUMNS).max(1);
-    let cols = frames.div_ceil(per);
-    let db: Vec<f32> = frames_q.iter().map(|&q| dequantise(q)).collect();
-    let hi = db.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
-    let lo = hi - 70.0;
-    let mut chart = ChartBuilder::on(area)
-        .caption(caption, ("sans-serif", 16))
-        .margin(10)
-        .x_label_area_size(30)
-        .y_label_area_size(60)
-        .build_cartesian_2d(t_range, 0.0..n_mels as f64)
-        .map_err(draw_err)?;
-    chart
-        .configure_mesh()
-        .disable_mesh()
-        .y_desc("mel band (centre Hz)")
-        .y_label_formatter(&|b| {
-            format!(
-                "{:.0}",
-                crate::acoustics::mel_band_centre_hz((*b as usize).min(n_mels - 1))
-            )
-        })
-        .draw()
-        .map_err(draw_err)?;
-    let mut cells = Vec::with_capacity(cols * n_mels);
-    for c in 0..cols {
-        let (f0, f1) = (c * per, ((c + 1) * per).min(frames));
-        for k in 0..n_mels {
-            let mean = (f0..f1).map(|f| db[f * n_mels + k]).sum::<f32>() / (f1 - f0).max(1) as f32;
-            let colour = viridis(((mean - lo) / (hi - lo).max(1e-3)) as f64);
-            let (x0, x1) = (t0_s + f0 as f64 * hop_s, t0_s + f1 as f64 * hop_s);
-            cells.push(Rectangle::new(
-                [(x0, k as f64), (x1, k as f64 + 1.0)],
-                colour.filled(),
-            ));
-        }
-    }
-    chart.draw_series(cells).map_err(draw_err)?;
-    Ok(chart)
 }
 
 fn onset_panel(

@@ -148,6 +148,11 @@ impl World {
         self.robot.set_target(target);
     }
 
+    /// The end-effector target last set (the commanded pose).
+    pub fn target(&self) -> Pose {
+        self.robot.target()
+    }
+
     /// Advances time by `dt` seconds (rounded to whole 1 ms ticks).
     pub fn step(&mut self, dt: f64) {
         let n = (dt * PHYSICS_HZ as f64).round().max(0.0) as u64;

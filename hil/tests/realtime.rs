@@ -1,8 +1,10 @@
 //! The realtime bench (`avp-hil eval --realtime`): `avp run` as a child process with the
 //! emulated MCU on a pty hearing the simulated world live, the emulated NUC moving the
 //! simulated arm over UDP and the world's clouds on the TCP stream, with a tiny random policy.
-//! A pouring episode runs to its end within every limit; killing the MCU or the NUC mid-episode
-//! makes the robot hold within one watchdog period and the run log says why.
+//! A pouring episode runs to its end within every limit, and its trace (what its picture draws)
+//! has the frames the host received on the episode's clock and the world at 10 Hz; killing the
+//! MCU or the NUC mid-episode makes the robot hold within one watchdog period and the run log
+//! (and the trace) says why.
 //!
 //! The tests run one at a time (each is a real-time episode with its own `avp run` process on a
 //! small machine). They need the `avp` binary: built once with cargo if it is missing.
@@ -64,6 +66,7 @@ fn episode(max_s: f64, kill: Option<Kill>, qemu: bool) -> (RealtimeEpisode, temp
         qemu,
         // A click mid-episode: the onset-to-setpoint latency of every run is measured.
         click_at_s: Some(max_s * 0.4),
+        trace: true,
         ..RealtimeOptions::new(dir.path().join("run"))
     };
     let t = Instant::now();
@@ -71,7 +74,7 @@ fn episode(max_s: f64, kill: Option<Kill>, qemu: bool) -> (RealtimeEpisode, temp
     let latency = ep.latency_ms.iter().sum::<f64>() / ep.latency_ms.len().max(1) as f64;
     println!(
         "{:.1} s episode in {:.1} s wall: {} setpoints ({:.0} Hz, jitter p50/p99 {:?} ms), {} violations, clouds {:.1} Hz, \
-         {} chunks (mean latency {latency:.1} ms), click {:?}, exit {}, hold {:?}, at rest after {:?} s; avp: {}",
+         {} chunks (mean latency {latency:.1} ms), click {:?}, exit {}, hold {:?}, at rest after {:?} s, world lag {:.3} s; avp: {}",
         ep.duration_s,
         t.elapsed().as_secs_f64(),
         ep.setpoints,
@@ -84,6 +87,7 @@ fn episode(max_s: f64, kill: Option<Kill>, qemu: bool) -> (RealtimeEpisode, temp
         ep.exit_code,
         ep.hold,
         ep.still_s,
+        ep.world_lag_s,
         ep.summary
     );
     (ep, dir)
@@ -120,6 +124,41 @@ fn a_pouring_episode_runs_through_avp_run_within_the_limits() {
         "{click:?}"
     );
     assert!(ep.jitter_ms.0 < 1.0, "{:?}", ep.jitter_ms);
+    let trace = ep.trace.as_ref().expect("asked for");
+    assert_steps_at_10_hz(trace, ep.duration_s);
+    // The frames span the episode, from the audio history of its first observation on.
+    let (t0, t_last) = frame_span(trace);
+    assert!((-1.05..=0.0).contains(&t0), "first frame at {t0} s");
+    assert!(t_last >= ep.duration_s - 0.2, "last frame at {t_last} s");
+    assert!(trace.holds.is_empty() && trace.refused.is_empty());
+    // The click is where it was played on the episode's clock: the loudest frame.
+    let loudest = (0..trace.frames.len())
+        .max_by_key(|&i| trace.frames[i].iter().map(|&c| u32::from(c)).sum::<u32>())
+        .unwrap();
+    let at = trace.frames_t0_s + loudest as f64 * 0.01;
+    assert!((at - 6.0 * 0.4).abs() < 0.06, "click heard at {at} s");
+}
+
+/// The world was sampled every 100 ms of episode time from its start to its end.
+fn assert_steps_at_10_hz(trace: &avp_hil::episode_trace::EpisodeTrace, duration_s: f64) {
+    let t: Vec<f64> = trace.steps.iter().map(|s| s.t_s).collect();
+    assert_eq!(t[0], 0.0);
+    assert!(
+        t.windows(2)
+            .all(|w| w[1] - w[0] > 0.05 && w[1] - w[0] < 0.2),
+        "{t:?}"
+    );
+    let mean = (t[t.len() - 1] - t[0]) / (t.len() - 1) as f64;
+    assert!((mean - 0.1).abs() < 0.005, "mean step {mean} s");
+    assert!(t[t.len() - 1] > duration_s - 0.25, "{t:?}");
+}
+
+/// Times of the trace's first and last frame (s).
+fn frame_span(trace: &avp_hil::episode_trace::EpisodeTrace) -> (f64, f64) {
+    let n = trace.frames.len();
+    assert!(n > 0, "no frames");
+    assert!(trace.frames.iter().all(|f| f.len() == avp_edge::N_MELS));
+    (trace.frames_t0_s, trace.frames_t0_s + (n - 1) as f64 * 0.01)
 }
 
 #[test]
@@ -146,6 +185,16 @@ fn killing_the_mcu_holds_within_one_watchdog_period() {
     assert!(ep.summary.contains("audio stale"), "{}", ep.summary);
     assert_eq!(ep.exit_code, 0);
     assert_eq!(ep.limit_violations, 0);
+    // The trace: frames stop at the kill, and the hold is on the episode's clock.
+    let trace = ep.trace.as_ref().expect("asked for");
+    let (_, t_last) = frame_span(trace);
+    assert!((2.9..3.1).contains(&t_last), "last frame at {t_last} s");
+    let (held_at, why) = &trace.holds[0];
+    assert!(
+        (held_at - (3.0 + after)).abs() < 0.05,
+        "held at {held_at} s"
+    );
+    assert!(why.starts_with("audio stale for"), "{why}");
 }
 
 #[test]

@@ -5,6 +5,7 @@
 //! `object` (pure Rust, reading ELF files).
 
 mod bench_mcu;
+mod demo;
 mod flash;
 mod fuzz;
 mod image;
@@ -18,7 +19,10 @@ const USAGE: &str = "usage: cargo xtask <command>
 
 commands:
   setup    install what is missing (embedded target, Debian packages, libtorch cache); fast when nothing is
-  demo     set up, build, and run the main job on the emulated robot
+  demo     set up, build, and run the main job on the emulated robot: one realtime pouring
+           episode through `avp run`, drawn as target/demo/pour_small-i-0.svg
+  demo --task pour|cabinet   the same task by task (pour by default; cabinet: assets/policy/cabinet_small)
+  demo --episodes N          N held-out episodes (seeds from 100): how many succeed, and the table
   test     set up, then run every test (workspace tests, embedded build, fuzz smoke run, lints)
   firmware build the edge firmware for both boards (QEMU mps2-an386, XIAO nRF52840 Sense)
   bench-mcu  instructions per hop by stage, flash/RAM and wire rate of the firmware under QEMU
@@ -30,27 +34,28 @@ commands:
 
 fn main() -> ExitCode {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let result = match args.first().map(String::as_str) {
-        Some("setup") => setup::run(&root()),
-        Some("demo") => setup::run(&root()).and_then(|()| demo(&root())),
-        Some("test") => setup::run(&root()).and_then(|()| test(&root())),
-        Some("firmware") => firmware(&root()),
-        Some("bench-mcu") => bench_mcu::run(&root()),
-        Some("flash") => match flash::parse(&args[1..]) {
-            Some(to) => flash::run(&root(), to),
-            None => {
-                eprint!("{USAGE}");
-                return ExitCode::from(2);
-            }
+    let (command, rest) = match args.split_first() {
+        Some((c, rest)) => (c.as_str(), rest),
+        None => ("", &[][..]),
+    };
+    let result = match (command, rest) {
+        ("setup", []) => setup::run(&root()),
+        ("demo", flags) => match demo::parse(flags) {
+            Some(d) => setup::run(&root()).and_then(|()| demo::run(&root(), d)),
+            None => return usage_error(),
         },
-        Some("-h" | "--help") => {
+        ("test", []) => setup::run(&root()).and_then(|()| test(&root())),
+        ("firmware", []) => firmware(&root()),
+        ("bench-mcu", []) => bench_mcu::run(&root()),
+        ("flash", flags) => match flash::parse(flags) {
+            Some(to) => flash::run(&root(), to),
+            None => return usage_error(),
+        },
+        ("-h" | "--help", []) => {
             print!("{USAGE}");
             return ExitCode::SUCCESS;
         }
-        _ => {
-            eprint!("{USAGE}");
-            return ExitCode::from(2);
-        }
+        _ => return usage_error(),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -59,6 +64,12 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+/// An unknown command or flag: the usage on stderr, exit code 2.
+fn usage_error() -> ExitCode {
+    eprint!("{USAGE}");
+    ExitCode::from(2)
 }
 
 /// The workspace root (xtask lives one level below it).
@@ -88,70 +99,6 @@ pub fn run_in(dir: &Path, program: &str, args: &[&str]) -> Result {
 
 fn cargo(dir: &Path, args: &[&str]) -> Result {
     run_in(dir, env!("CARGO"), args)
-}
-
-/// The committed demo policy (see its README for how it was made).
-const DEMO_POLICY: &str = "assets/policy/pour_small";
-/// Held-out episode seed of the demo (the policy was trained on seed 0's episodes).
-const DEMO_SEED: &str = "100";
-
-/// One pouring episode on the emulated robot through `avp run`, then its picture.
-fn demo(root: &Path) -> Result {
-    cargo(
-        root,
-        &[
-            "build",
-            "--release",
-            "--package",
-            "avp-host",
-            "--package",
-            "avp-hil",
-            "--bins",
-        ],
-    )?;
-    let bin = |name: &str| root.join("target/release").join(name);
-    let (avp, hil) = (bin("avp"), bin("avp-hil"));
-    let out = root.join("target/demo");
-    // A fresh folder: the run's files are the demo's output.
-    let _ = std::fs::remove_dir_all(&out);
-    eprintln!(
-        "\n== one pouring episode (container i, seed {DEMO_SEED}): emulated MCU on a pty, \
-         emulated NUC over UDP, simulated pouring, `avp run` with {DEMO_POLICY} =="
-    );
-    let text = |p: &Path| p.to_str().map(str::to_owned).ok_or("non-UTF-8 path");
-    let (out_s, hil_s, avp_s) = (text(&out)?, text(&hil)?, text(&avp)?);
-    let json = format!("{out_s}/eval.jsonl");
-    run_in(
-        root,
-        &hil_s,
-        &[
-            "eval",
-            "--task",
-            "pour",
-            "--container",
-            "i",
-            "--policy",
-            DEMO_POLICY,
-            "--episodes",
-            "1",
-            "--seed",
-            DEMO_SEED,
-            "--realtime",
-            "--out",
-            &out_s,
-            "--json",
-            &json,
-        ],
-    )?;
-    let name = Path::new(DEMO_POLICY)
-        .file_name()
-        .and_then(|n| n.to_str())
-        .ok_or("bad demo policy path")?;
-    let log = format!("{out_s}/{name}-i-0/run.jsonl");
-    eprintln!("\n== the episode, drawn from its run log ==");
-    run_in(root, &avp_s, &["run", "--plot", &log, "--out", &out_s])?;
-    eprintln!("per-episode JSON: {json}; run log: {log}");
-    Ok(())
 }
 
 /// Board crates are their own workspaces with their own `.cargo/config.toml` (target,

@@ -158,6 +158,13 @@ pub fn angular_rate(from: &UnitQuaternion<f64>, to: &UnitQuaternion<f64>, dt: f6
     (to * from.inverse()).scaled_axis() / dt
 }
 
+/// Tilt (rad, 0 … π) of the tool from vertical: the angle between the tool's z axis and
+/// straight down (the base frame's −z). 0 is the Panda's hand pointing down, as it holds a cup
+/// upright; a pour turns it up towards π/2.
+pub fn tilt_from_vertical(q: &UnitQuaternion<f64>) -> f64 {
+    (-(q * Vector3::z()).z).clamp(-1.0, 1.0).acos()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -177,6 +184,17 @@ mod tests {
         )
         .unwrap();
         assert!(back.angle_to(&q) < 1e-12);
+    }
+
+    #[test]
+    fn tilt_is_the_tool_axis_from_straight_down() {
+        let down = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), PI);
+        assert!(tilt_from_vertical(&down).abs() < 1e-9);
+        let turned = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 0.7) * down;
+        assert!((tilt_from_vertical(&turned) - 0.7).abs() < 1e-9);
+        // Turning about the vertical changes nothing.
+        let spun = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 1.3) * turned;
+        assert!((tilt_from_vertical(&spun) - 0.7).abs() < 1e-9);
     }
 
     #[test]

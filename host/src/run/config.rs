@@ -167,6 +167,8 @@ pub struct LogSection {
     pub store: Option<PathBuf>,
     /// Every n-th setpoint goes into the run log.
     pub setpoint_every: u32,
+    /// Every wire frame goes into the run log too (100 records a second: off unless asked).
+    pub frames: bool,
     /// The live one-line status on stderr.
     pub status: bool,
 }
@@ -689,6 +691,7 @@ fn log(s: &Section) -> Result<LogSection, ConfigError> {
         file: s.opt_path("file")?,
         store: s.opt_path("store")?,
         setpoint_every: s.int("setpoint_every", 10)?.clamp(1, u64::from(u32::MAX)) as u32,
+        frames: s.bool("frames", false)?,
         status: s.bool("status", true)?,
     };
     s.finish()?;
@@ -760,6 +763,18 @@ mod tests {
         let e = parse("[policy]\ncheckpoint = \"p\"\nprecision = \"fp8\"\n").unwrap_err();
         assert_eq!(e.key, "policy.precision");
         assert!(e.to_string().contains("int8"), "names the known ones: {e}");
+    }
+
+    #[test]
+    fn logging_frames_is_asked_for_or_refused_in_one_line() {
+        assert!(!parse("").unwrap().log.frames, "off by default");
+        assert!(parse("[log]\nframes = true\n").unwrap().log.frames);
+        let e = parse("[log]\nframes = \"yes\"\n").unwrap_err();
+        assert_eq!(e.key, "log.frames");
+        assert_eq!(
+            e.to_string(),
+            "robot.toml: log.frames: must be true or false"
+        );
     }
 
     #[test]

@@ -1,11 +1,22 @@
-//! `avp run --plot LOG --out DIR`: the run log drawn as one SVG (hand-written, no plotting
-//! library): commanded and measured x, y, z and closure over time with the hold intervals
-//! shaded, and the latency of every chunk against the budget, late or refused ones in red.
+//! `avp run --plot LOG --out DIR`: the run log drawn as one SVG (`DIR/run.svg`), at the robot
+//! where there is no simulator, on one time axis in seconds from the run's start: the log-Mel
+//! spectrogram the host received (when the run logged its frames, `[log] frames = true`), the
+//! commanded tilt of the tool from vertical, the commanded and measured position as a change
+//! from where the run started (cm), the commanded closure, and every chunk's inference latency;
+//! holds shaded red, refused chunks marked orange, late ones red.
 
-use std::fmt::Write as _;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 
-use serde_json::Value;
+use nalgebra::{Quaternion, UnitQuaternion};
+use plotters::prelude::*;
+
+use super::log::{frame_grid, read as read_log, Record};
+use crate::figure::{
+    draw_err, event_lines, legend, line, marker_legend, padded_range, spans, spectrogram_panel,
+    time_chart, Area, Chart, DrawError, Marker, ORANGE,
+};
+use crate::motion::rotation::tilt_from_vertical;
 
 /// Why the log could not be drawn.
 #[derive(Debug, thiserror::Error)]
@@ -21,56 +32,77 @@ pub enum PlotError {
     /// The log has nothing to draw.
     #[error("{0}: no setpoint records (was log.setpoint_every set?)")]
     Empty(PathBuf),
+    /// Plotting failed.
+    #[error("{path}: {error}")]
+    Draw {
+        /// The figure.
+        path: PathBuf,
+        /// Why.
+        error: DrawError,
+    },
 }
 
-/// What a run log holds, as series.
+/// What a run log holds, as series; times in seconds from the run's start.
 #[derive(Debug, Default, Clone, PartialEq)]
 pub struct Series {
     /// (t, commanded x, y, z, closure).
     pub commanded: Vec<(f64, [f64; 4])>,
+    /// (t, commanded tilt of the tool from vertical, rad).
+    pub tilt: Vec<(f64, f64)>,
     /// (t, measured x, y, z).
     pub measured: Vec<(f64, [f64; 3])>,
     /// (start, end) of each hold.
     pub holds: Vec<(f64, f64)>,
     /// (arrival, latency s, ok).
     pub chunks: Vec<(f64, f64, bool)>,
+    /// Observation times of the refused chunks.
+    pub refused: Vec<f64>,
+    /// The wire frames on their 10 ms grid (codes, frame-major) and the time of the first.
+    pub frames: Vec<u8>,
+    pub frames_t0: f64,
 }
 
 /// Reads a run log.
 pub fn read(path: &Path) -> Result<Series, PlotError> {
-    let text = std::fs::read_to_string(path).map_err(|e| PlotError::Io {
+    let records = read_log(path).map_err(|e| PlotError::Io {
         path: path.into(),
         message: e.to_string(),
     })?;
+    let t0 = records.iter().find_map(Record::t).unwrap_or(0.0);
     let mut s = Series::default();
     let mut hold_since: Option<f64> = None;
     let mut last_t = 0.0;
-    for line in text.lines() {
-        let Ok(v) = serde_json::from_str::<Value>(line) else {
-            continue;
-        };
-        let t = v["t"].as_f64().unwrap_or(last_t);
+    for r in &records {
+        let t = r.t().map_or(last_t, |t| t - t0);
         last_t = t;
-        let f = |x: &Value| x.as_f64().unwrap_or(f64::NAN);
-        match v["type"].as_str().unwrap_or("") {
-            "setpoint" => {
-                let p = &v["p"];
-                s.commanded
-                    .push((t, [f(&p[0]), f(&p[1]), f(&p[2]), f(&v["g"])]));
-                if let Some(m) = v["measured"].as_array() {
-                    s.measured.push((t, [f(&m[0]), f(&m[1]), f(&m[2])]));
+        match r {
+            Record::Setpoint {
+                p, q, g, measured, ..
+            } => {
+                s.commanded.push((t, [p[0], p[1], p[2], *g]));
+                let q = UnitQuaternion::from_quaternion(Quaternion::new(q[3], q[0], q[1], q[2]));
+                s.tilt.push((t, tilt_from_vertical(&q)));
+                if let Some(m) = measured {
+                    s.measured.push((t, *m));
                 }
             }
-            "hold" => hold_since = hold_since.or(Some(t)),
-            "resume" | "end" => {
+            Record::Hold { .. } => hold_since = hold_since.or(Some(t)),
+            Record::Resume { .. } | Record::End { .. } => {
                 if let Some(a) = hold_since.take() {
                     s.holds.push((a, t));
                 }
             }
-            "chunk" => {
-                let ok = v["accepted"].as_bool().unwrap_or(false)
-                    && !v["late"].as_bool().unwrap_or(false);
-                s.chunks.push((t, f(&v["latency_s"]), ok));
+            Record::Chunk {
+                t_obs,
+                latency_s,
+                late,
+                accepted,
+                ..
+            } => {
+                s.chunks.push((t, *latency_s, *accepted && !late));
+                if !accepted {
+                    s.refused.push(t_obs - t0);
+                }
             }
             _ => {}
         }
@@ -78,176 +110,178 @@ pub fn read(path: &Path) -> Result<Series, PlotError> {
     if let Some(a) = hold_since {
         s.holds.push((a, last_t));
     }
+    let frames = records.iter().filter_map(|r| match r {
+        Record::Frame(f) => Some(f),
+        _ => None,
+    });
+    let (frames_t0, grid) = frame_grid(frames, |f| f.frame_t - t0);
+    s.frames_t0 = frames_t0;
+    s.frames = grid.concat();
     if s.commanded.is_empty() {
         return Err(PlotError::Empty(path.into()));
     }
     Ok(s)
 }
 
-const W: f64 = 900.0;
-const PANEL_H: f64 = 150.0;
-const LEFT: f64 = 60.0;
-const COLOURS: [&str; 4] = ["#1f77b4", "#2ca02c", "#d62728", "#9467bd"];
+/// Picture width and the heights of its panels (px).
+const WIDTH: u32 = 1200;
+const SPECTROGRAM_H: u32 = 320;
+const PANEL_H: u32 = 190;
 
-struct Panel {
-    top: f64,
-    t: (f64, f64),
-    y: (f64, f64),
-}
-
-impl Panel {
-    fn x(&self, t: f64) -> f64 {
-        LEFT + (t - self.t.0) / (self.t.1 - self.t.0).max(1e-9) * (W - LEFT - 20.0)
-    }
-    fn y(&self, v: f64) -> f64 {
-        self.top + PANEL_H - (v - self.y.0) / (self.y.1 - self.y.0).max(1e-9) * PANEL_H
-    }
-}
-
-fn range(values: impl Iterator<Item = f64>) -> (f64, f64) {
-    let (lo, hi) = values
-        .filter(|v| v.is_finite())
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
-            (a.min(v), b.max(v))
-        });
-    if !lo.is_finite() {
-        return (0.0, 1.0);
-    }
-    let pad = ((hi - lo) * 0.05).max(1e-3);
-    (lo - pad, hi + pad)
-}
-
-fn polyline(
-    svg: &mut String,
-    p: &Panel,
-    pts: impl Iterator<Item = (f64, f64)>,
-    colour: &str,
-    dash: bool,
-) {
-    let mut d = String::new();
-    for (t, v) in pts.filter(|(_, v)| v.is_finite()) {
-        let _ = write!(d, "{:.1},{:.1} ", p.x(t), p.y(v));
-    }
-    let dash = if dash {
-        " stroke-dasharray=\"4 3\""
+/// Draws `s` as an SVG at `path` (titled `title`).
+pub fn draw(s: &Series, title: &str, path: &Path) -> Result<(), DrawError> {
+    let t_end = s
+        .commanded
+        .iter()
+        .map(|c| c.0)
+        .chain(s.chunks.iter().map(|c| c.0))
+        .fold(0.1, f64::max);
+    let t = 0.0..t_end;
+    let has_frames = !s.frames.is_empty();
+    let height = 4 * PANEL_H + if has_frames { SPECTROGRAM_H } else { 0 } + 40;
+    let root = SVGBackend::new(path, (WIDTH, height)).into_drawing_area();
+    root.fill(&WHITE).map_err(draw_err)?;
+    let root = root.titled(title, ("sans-serif", 18)).map_err(draw_err)?;
+    let rest = if has_frames {
+        let (top, rest) = root.split_vertically(SPECTROGRAM_H);
+        let mut chart = spectrogram_panel(
+            &top,
+            "log-Mel the host received",
+            &s.frames,
+            s.frames_t0,
+            t.clone(),
+        )?;
+        event_lines(&mut chart, &markers(s), 0.0..avp_edge::N_MELS as f64)?;
+        rest
     } else {
-        ""
+        root
     };
-    let _ = writeln!(
-        svg,
-        "<polyline fill=\"none\" stroke=\"{colour}\" stroke-width=\"1.2\"{dash} points=\"{d}\"/>"
-    );
+    let panels = rest.split_evenly((4, 1));
+    tilt_panel(&panels[0], s, t.clone())?;
+    position_panel(&panels[1], s, t.clone())?;
+    closure_panel(&panels[2], s, t.clone())?;
+    latency_panel(&panels[3], s, t)?;
+    rest.present().map_err(draw_err)
 }
 
-fn frame(svg: &mut String, p: &Panel, title: &str, holds: &[(f64, f64)]) {
-    for &(a, b) in holds {
-        let _ = writeln!(
-            svg,
-            "<rect x=\"{:.1}\" y=\"{:.1}\" width=\"{:.1}\" height=\"{PANEL_H}\" fill=\"#fdd\"/>",
-            p.x(a),
-            p.top,
-            (p.x(b) - p.x(a)).max(1.0)
-        );
-    }
-    let _ = writeln!(svg, "<rect x=\"{LEFT}\" y=\"{:.1}\" width=\"{:.1}\" height=\"{PANEL_H}\" fill=\"none\" stroke=\"#888\"/>", p.top, W - LEFT - 20.0);
-    let _ = writeln!(
-        svg,
-        "<text x=\"{LEFT}\" y=\"{:.1}\" font-size=\"12\">{title}</text>",
-        p.top - 4.0
-    );
-    for v in [p.y.0, p.y.1] {
-        let _ = writeln!(
-            svg,
-            "<text x=\"4\" y=\"{:.1}\" font-size=\"10\">{v:.3}</text>",
-            p.y(v) + 4.0
-        );
-    }
+/// Refused chunks (orange).
+fn refusals(s: &Series) -> Vec<Marker> {
+    let refused = s.refused.iter().map(|&t| Marker {
+        t,
+        colour: ORANGE,
+        name: "refused chunk",
+    });
+    refused.collect()
 }
 
-/// Draws `series` as SVG text.
-pub fn svg(s: &Series) -> String {
-    let t = range(
+/// Hold starts (red) and refused chunks.
+fn markers(s: &Series) -> Vec<Marker> {
+    let holds = s.holds.iter().map(|h| Marker {
+        t: h.0,
+        colour: RED,
+        name: "hold",
+    });
+    holds.chain(refusals(s)).collect()
+}
+
+/// Holds (shaded) and refusals (lines) behind a panel's lines.
+fn backdrop(chart: &mut Chart, s: &Series, y: Range<f64>) -> Result<(), DrawError> {
+    spans(chart, &s.holds, y.clone(), RED)?;
+    event_lines(chart, &refusals(s), y)
+}
+
+fn tilt_panel(area: &Area, s: &Series, t: Range<f64>) -> Result<(), DrawError> {
+    let deg: Vec<(f64, f64)> = s.tilt.iter().map(|&(t, a)| (t, a.to_degrees())).collect();
+    let y = 0.0..deg.iter().map(|p| p.1).fold(10.0, f64::max) * 1.1;
+    let mut chart = time_chart(area, None, t, y.clone(), "tilt from vertical (deg)", false)?;
+    backdrop(&mut chart, s, y)?;
+    line(&mut chart, deg, RED.stroke_width(2), "commanded tilt")?;
+    marker_legend(&mut chart, &markers(s))?;
+    legend(&mut chart)
+}
+
+fn position_panel(area: &Area, s: &Series, t: Range<f64>) -> Result<(), DrawError> {
+    let start = s.commanded[0].1;
+    let cm = |v: f64, axis: usize| (v - start[axis]) * 100.0;
+    let commanded = |axis: usize| -> Vec<(f64, f64)> {
         s.commanded
             .iter()
-            .map(|c| c.0)
-            .chain(s.chunks.iter().map(|c| c.0)),
-    );
-    let mut svg = String::new();
-    let height = 5.0 * (PANEL_H + 30.0) + 30.0;
-    let _ = writeln!(svg, "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{W}\" height=\"{height}\" font-family=\"sans-serif\">");
-    let names = ["x (m)", "y (m)", "z (m)", "closure"];
-    for (axis, name) in names.iter().enumerate() {
-        let values = s.commanded.iter().map(|c| c.1[axis]).chain(
-            s.measured
-                .iter()
-                .filter(|_| axis < 3)
-                .map(|m| m.1[axis.min(2)]),
-        );
-        let p = Panel {
-            top: 30.0 + axis as f64 * (PANEL_H + 30.0),
-            t,
-            y: range(values),
-        };
-        frame(
-            &mut svg,
-            &p,
-            &format!("{name}: commanded (solid), measured (dashed); holds shaded"),
-            &s.holds,
-        );
-        polyline(
-            &mut svg,
-            &p,
-            s.commanded.iter().map(|c| (c.0, c.1[axis])),
-            COLOURS[axis],
-            false,
-        );
-        if axis < 3 {
-            polyline(
-                &mut svg,
-                &p,
-                s.measured.iter().map(|m| (m.0, m.1[axis])),
-                "#555",
-                true,
-            );
-        }
-    }
-    let p = Panel {
-        top: 30.0 + 4.0 * (PANEL_H + 30.0),
-        t,
-        y: range(s.chunks.iter().map(|c| c.1 * 1e3).chain([0.0])),
+            .map(|c| (c.0, cm(c.1[axis], axis)))
+            .collect()
     };
-    frame(
-        &mut svg,
-        &p,
-        "inference latency (ms) per chunk; red: late or refused",
-        &s.holds,
-    );
-    for &(at, lat, ok) in &s.chunks {
-        let colour = if ok { "#1f77b4" } else { "#d62728" };
-        let _ = writeln!(
-            svg,
-            "<circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"2.5\" fill=\"{colour}\"/>",
-            p.x(at),
-            p.y(lat * 1e3)
-        );
+    let measured = |axis: usize| -> Vec<(f64, f64)> {
+        s.measured
+            .iter()
+            .map(|m| (m.0, cm(m.1[axis], axis)))
+            .collect()
+    };
+    let all = (0..3).flat_map(|a| commanded(a).into_iter().chain(measured(a)));
+    let y = padded_range(all.map(|p| p.1), 0.5, -1.0..1.0);
+    let mut chart = time_chart(area, None, t, y.clone(), "position from start (cm)", false)?;
+    backdrop(&mut chart, s, y)?;
+    let colours = [BLUE, GREEN, MAGENTA];
+    for (axis, name) in ["x", "y", "z"].iter().enumerate() {
+        let c = colours[axis];
+        line(&mut chart, commanded(axis), c.stroke_width(2), name)?;
+        let label = format!("{name} measured");
+        line(
+            &mut chart,
+            measured(axis),
+            c.mix(0.4).stroke_width(1),
+            &label,
+        )?;
     }
-    svg.push_str("</svg>\n");
-    svg
+    legend(&mut chart)
+}
+
+fn closure_panel(area: &Area, s: &Series, t: Range<f64>) -> Result<(), DrawError> {
+    let y = -0.05..1.05;
+    let mut chart = time_chart(area, None, t, y.clone(), "closure (0 open … 1 shut)", false)?;
+    backdrop(&mut chart, s, y)?;
+    let pts = s.commanded.iter().map(|c| (c.0, c.1[3])).collect();
+    line(&mut chart, pts, BLACK.stroke_width(2), "commanded closure")?;
+    legend(&mut chart)
+}
+
+fn latency_panel(area: &Area, s: &Series, t: Range<f64>) -> Result<(), DrawError> {
+    let hi = s.chunks.iter().map(|c| c.1 * 1e3).fold(1.0, f64::max) * 1.15;
+    let y = 0.0..hi;
+    let mut chart = time_chart(area, None, t, y.clone(), "inference latency (ms)", true)?;
+    backdrop(&mut chart, s, y)?;
+    for (ok, colour, label) in [(true, BLUE, "chunk"), (false, RED, "late or refused")] {
+        let dots = s
+            .chunks
+            .iter()
+            .filter(move |c| c.2 == ok)
+            .map(move |c| Circle::new((c.0, c.1 * 1e3), 3, colour.filled()));
+        chart
+            .draw_series(dots)
+            .map_err(draw_err)?
+            .label(label)
+            .legend(move |(x, y)| Circle::new((x + 7, y), 3, colour.filled()));
+    }
+    legend(&mut chart)
 }
 
 /// Reads `log` and writes `out/run.svg`; returns its path.
 pub fn plot(log: &Path, out: &Path) -> Result<PathBuf, PlotError> {
     let series = read(log)?;
-    let io = |path: &Path| {
-        let path = path.to_path_buf();
-        move |e: std::io::Error| PlotError::Io {
-            path,
-            message: e.to_string(),
-        }
-    };
-    std::fs::create_dir_all(out).map_err(io(out))?;
+    std::fs::create_dir_all(out).map_err(|e| PlotError::Io {
+        path: out.into(),
+        message: e.to_string(),
+    })?;
     let file = out.join("run.svg");
-    std::fs::write(&file, svg(&series)).map_err(io(&file))?;
+    let title = format!(
+        "{} — {:.1} s, {} chunks, {} holds",
+        log.display(),
+        series.commanded.last().map_or(0.0, |c| c.0),
+        series.chunks.len(),
+        series.holds.len()
+    );
+    draw(&series, &title, &file).map_err(|error| PlotError::Draw {
+        path: file.clone(),
+        error,
+    })?;
     Ok(file)
 }
 
@@ -255,26 +289,80 @@ pub fn plot(log: &Path, out: &Path) -> Result<PathBuf, PlotError> {
 mod tests {
     use super::*;
 
+    fn frame_line(t: f64, seq: u32) -> String {
+        let mel = vec![120u8; avp_edge::N_MELS];
+        serde_json::json!({"type": "frame", "t": t + 0.004, "frame_t": t, "seq": seq, "mel": mel})
+            .to_string()
+    }
+
     #[test]
     fn a_log_becomes_series_and_svg() {
         let dir = tempfile::tempdir().unwrap();
         let log = dir.path().join("run.jsonl");
-        let lines = [
-            r#"{"type":"start","t":0.0}"#,
-            r#"{"type":"setpoint","t":0.1,"p":[0.5,0,0.3],"g":0.0,"measured":[0.5,0,0.3]}"#,
-            r#"{"type":"chunk","t":0.15,"latency_s":0.05,"late":false,"accepted":true}"#,
-            r#"{"type":"hold","t":0.2,"reason":"audio stale for 210 ms"}"#,
-            r#"{"type":"setpoint","t":0.3,"p":[0.51,0,0.3],"g":0.1,"measured":null}"#,
-            r#"{"type":"end","t":0.4}"#,
+        // Tool pointing down (180° about x), then tilted a further 30° about y.
+        let down = r#""q":[1,0,0,0]"#;
+        let tilted = r#""q":[0.965926,0,0.258819,0]"#;
+        let mut lines = vec![
+            r#"{"type":"start","t":10.0}"#.to_string(),
+            format!(r#"{{"type":"setpoint","t":10.1,"p":[0.5,0,0.3],{down},"g":0.0,"measured":[0.5,0,0.3]}}"#),
+            r#"{"type":"chunk","t":10.15,"t_obs":10.1,"latency_s":0.05,"late":false,"accepted":true,"error":null}"#.into(),
+            r#"{"type":"chunk","t":10.18,"t_obs":10.12,"latency_s":0.06,"late":false,"accepted":false,"error":"action 3: not finite"}"#.into(),
+            r#"{"type":"hold","t":10.2,"reason":"audio stale for 210 ms"}"#.into(),
+            format!(r#"{{"type":"setpoint","t":10.3,"p":[0.51,0,0.3],{tilted},"g":0.1,"measured":null}}"#),
         ];
+        lines.extend((0..30).map(|k| frame_line(10.0 + k as f64 * 0.01, k)));
+        lines.push(r#"{"type":"end","t":10.4}"#.into());
         std::fs::write(&log, lines.join("\n")).unwrap();
         let s = read(&log).unwrap();
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-9;
         assert_eq!(s.commanded.len(), 2);
+        assert!(close(s.commanded[0].0, 0.1), "times from the start");
         assert_eq!(s.measured.len(), 1);
-        assert_eq!(s.holds, vec![(0.2, 0.4)]);
-        assert_eq!(s.chunks, vec![(0.15, 0.05, true)]);
+        assert!(s.tilt[0].1.abs() < 1e-6, "pointing down is upright");
+        assert!(
+            (s.tilt[1].1.to_degrees() - 30.0).abs() < 1e-3,
+            "{:?}",
+            s.tilt
+        );
+        assert_eq!(s.holds.len(), 1);
+        assert!(close(s.holds[0].0, 0.2) && close(s.holds[0].1, 0.4));
+        assert_eq!(s.chunks.len(), 2);
+        assert!(s.chunks[0].2 && !s.chunks[1].2);
+        assert_eq!(s.refused.len(), 1);
+        assert!(close(s.refused[0], 0.12));
+        assert_eq!(s.frames.len(), 30 * avp_edge::N_MELS);
+        assert!(close(s.frames_t0, 0.0));
         let file = plot(&log, &dir.path().join("fig")).unwrap();
         let text = std::fs::read_to_string(file).unwrap();
-        assert!(text.starts_with("<svg") && text.contains("polyline"));
+        assert!(text.starts_with("<svg"), "an SVG");
+        for label in [
+            "time (s)",
+            "tilt from vertical (deg)",
+            "position from start (cm)",
+            "mel band (centre Hz)",
+            "inference latency (ms)",
+        ] {
+            assert!(text.contains(label), "labelled {label}");
+        }
+    }
+
+    #[test]
+    fn without_frames_there_is_no_spectrogram() {
+        let dir = tempfile::tempdir().unwrap();
+        let log = dir.path().join("run.jsonl");
+        let line =
+            r#"{"type":"setpoint","t":1.0,"p":[0.5,0,0.3],"q":[1,0,0,0],"g":0.0,"measured":null}"#;
+        std::fs::write(&log, line).unwrap();
+        let file = plot(&log, dir.path()).unwrap();
+        let text = std::fs::read_to_string(file).unwrap();
+        assert!(!text.contains("mel band") && text.contains("tilt from vertical"));
+    }
+
+    #[test]
+    fn a_log_without_setpoints_is_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let log = dir.path().join("run.jsonl");
+        std::fs::write(&log, r#"{"type":"start","t":1.0}"#).unwrap();
+        assert!(matches!(read(&log), Err(PlotError::Empty(_))));
     }
 }

@@ -439,8 +439,12 @@ impl Loop {
 
     fn observe(&mut self, sample: Sample) {
         if let (Sample::Audio(f), Some(log)) = (&sample, self.log.as_mut()) {
+            let arrived = Seconds::now();
+            if self.config.log.frames {
+                log.frame(arrived, f);
+            }
             if f.frame.onset_us.is_some() {
-                log.onset(Seconds::now(), f);
+                log.onset(arrived, f);
             }
         }
         if let Some(r) = self.recorder.as_mut() {
