@@ -149,3 +149,56 @@ fn state_panel(
     }
     legend(&mut chart)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::container::ContainerId;
+    use crate::episode_trace::tests::trace;
+    use crate::world::{EpisodeSpec, World};
+
+    /// Draws a made-up episode of `task` (see [`trace`]) with frames all along and a hold.
+    fn drawn(task: TaskKind, flow_or_latched: &[f64]) -> String {
+        let mut trace = trace(task, flow_or_latched);
+        trace.frames = vec![vec![100; avp_edge::N_MELS]; flow_or_latched.len() * 10];
+        trace.holds.push((0.2, "audio stale for 201 ms".into()));
+        let spec = EpisodeSpec {
+            task,
+            container: ContainerId::I,
+            seed: trace.seed,
+        };
+        let verdict = Verdict::new(World::new(spec, 32).outcome(), false);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("episode.svg");
+        draw(&trace, &verdict, &path).unwrap();
+        std::fs::read_to_string(path).unwrap()
+    }
+
+    #[test]
+    fn a_pour_is_drawn_against_the_experts_target_with_its_markers() {
+        let svg = drawn(TaskKind::Pour, &[0.0, 0.0, 1e-5, 1e-5, 0.0]);
+        for label in [
+            "time (s)",
+            "mel band (centre Hz)",
+            "tilt (deg)",
+            "air column (cm)",
+            // (The SVG escapes the apostrophe.)
+            "expert&apos;s target",
+            "pouring starts",
+            "pouring stops",
+            "hold",
+        ] {
+            assert!(svg.contains(label), "labelled {label}");
+        }
+        assert!(!svg.contains("latch clicks"));
+    }
+
+    #[test]
+    fn the_cabinet_is_drawn_with_the_door_and_the_latch_click() {
+        let svg = drawn(TaskKind::Cabinet, &[1.0, 0.0, 0.0, 1.0, 1.0]);
+        for label in ["door angle (deg)", "latch clicks", "time (s)"] {
+            assert!(svg.contains(label), "labelled {label}");
+        }
+        assert!(!svg.contains("pouring starts") && !svg.contains("target"));
+    }
+}

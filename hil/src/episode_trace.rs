@@ -101,11 +101,13 @@ impl EpisodeTrace {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::container::ContainerId;
 
-    fn trace(task: TaskKind, flow_or_latched: &[f64]) -> EpisodeTrace {
+    /// A made-up trace of `task` with one 100 ms step per `flow_or_latched` value (a 5 cm
+    /// air column or door angle, a 0.3 rad tilt).
+    pub(crate) fn trace(task: TaskKind, flow_or_latched: &[f64]) -> EpisodeTrace {
         let spec = EpisodeSpec {
             task,
             container: ContainerId::I,
@@ -117,9 +119,9 @@ mod tests {
             .enumerate()
             .map(|(i, &f)| TraceStep {
                 t_s: i as f64 * 0.1,
-                decisive: 0.0,
-                tilt_commanded: 0.0,
-                tilt_measured: 0.0,
+                decisive: 0.05,
+                tilt_commanded: 0.3,
+                tilt_measured: 0.29,
                 flow_or_latched: f,
             })
             .collect();

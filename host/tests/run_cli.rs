@@ -130,7 +130,7 @@ fn a_short_run_exits_0_and_its_log_can_be_drawn() {
         &run_common::sim_cloud(clouds.addr),
         nuc.local_addr(),
         &format!(
-            "[log]\nfile = {:?}\nstore = {:?}\n",
+            "[log]\nfile = {:?}\nstore = {:?}\nframes = true\n",
             log.display().to_string(),
             store.display().to_string()
         ),
@@ -152,9 +152,24 @@ fn a_short_run_exits_0_and_its_log_can_be_drawn() {
                 .to_owned()
         })
         .collect();
-    for kind in ["start", "chunk", "setpoint", "status", "end"] {
+    for kind in ["start", "chunk", "setpoint", "status", "end", "frame"] {
         assert!(kinds.iter().any(|k| k == kind), "no {kind} record");
     }
+    // Every wire frame, as received: 100 a second, in order, 64 codes each.
+    let records = avp_host::run::log::read(&log).unwrap();
+    let frames: Vec<_> = records
+        .iter()
+        .filter_map(|r| match r {
+            avp_host::run::log::Record::Frame(f) => Some(f),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(frames.len(), kinds.iter().filter(|k| *k == "frame").count());
+    assert!(frames.len() >= 150, "{} frames in 2 s", frames.len());
+    assert!(frames.iter().all(|f| f.mel.len() == avp_edge::N_MELS));
+    assert!(frames
+        .windows(2)
+        .all(|w| w[1].seq > w[0].seq && w[1].t >= w[0].t));
     // The run as a replay buffer: what `avp-hil render` draws.
     let buf = avp_models::dataset::ReplayBuffer::open(&store).unwrap();
     assert_eq!(buf.n_episodes(), 1);
@@ -176,5 +191,7 @@ fn a_short_run_exits_0_and_its_log_can_be_drawn() {
         "{}",
         String::from_utf8_lossy(&plot.stderr)
     );
-    assert!(fig.join("run.svg").is_file());
+    let svg = std::fs::read_to_string(fig.join("run.svg")).unwrap();
+    assert!(svg.contains("mel band (centre Hz)"), "the frames drawn");
+    assert!(svg.contains("time (s)") && svg.contains("tilt from vertical (deg)"));
 }
