@@ -51,9 +51,8 @@ fn recoveries(noise: f64) -> (usize, usize) {
             if steady && (states[t] - labels[t - 1]).abs() > OFF_PATH_RAD {
                 off += 1;
                 // The label stays with the expert's path, not with where the arm is.
-                corrected += usize::from(
-                    (labels[t] - labels[t - 1]).abs() < (labels[t] - states[t]).abs(),
-                );
+                corrected +=
+                    usize::from((labels[t] - labels[t - 1]).abs() < (labels[t] - states[t]).abs());
             }
         }
     }
@@ -64,7 +63,10 @@ fn recoveries(noise: f64) -> (usize, usize) {
 fn noisy_demonstrations_show_the_expert_correcting_and_clean_ones_do_not() {
     let (off, corrected) = recoveries(1.0);
     assert!(off >= 10, "only {off} off-path steps in 4 noisy episodes");
-    assert_eq!(corrected, off, "every off-path step is labelled with the correction");
+    assert_eq!(
+        corrected, off,
+        "every off-path step is labelled with the correction"
+    );
     let (clean_off, _) = recoveries(0.0);
     println!("off-path steps in 4 episodes: noisy {off} (all corrected), clean {clean_off}");
     assert!(
