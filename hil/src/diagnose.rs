@@ -74,6 +74,20 @@ pub fn verdicts(
     seed: u64,
     threads: usize,
 ) -> Vec<Verdict> {
+    runs(spec, kind, episodes, seed, threads)
+        .into_iter()
+        .map(|(v, _)| v)
+        .collect()
+}
+
+/// Verdicts and control steps of `episodes` episodes of one controller.
+pub fn runs(
+    spec: (TaskKind, ContainerId),
+    kind: ControllerKind,
+    episodes: usize,
+    seed: u64,
+    threads: usize,
+) -> Vec<(Verdict, usize)> {
     let mut out = Vec::with_capacity(episodes);
     let run = |i: usize| {
         let spec = EpisodeSpec {
@@ -81,7 +95,8 @@ pub fn verdicts(
             container: spec.1,
             seed: episode_seed(seed, i),
         };
-        run_episode(spec, kind, N_POINTS, false).verdict
+        let ep = run_episode(spec, kind, N_POINTS, false);
+        (ep.verdict, ep.n_steps)
     };
     let _ = ordered_map(episodes, threads, run, |_, v| -> Result<(), ()> {
         out.push(v);

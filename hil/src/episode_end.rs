@@ -97,3 +97,46 @@ impl EpisodeEnd {
         self.done
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::container::ContainerId;
+    use crate::controller::ControllerKind;
+    use crate::episode::run_noisy_episode;
+    use crate::world::EpisodeSpec;
+
+    /// The first step at which the rule calls the expert's recorded targets done.
+    fn first_done(task: TaskKind, seed: u64, noise: f64) -> (Option<usize>, usize) {
+        let spec = EpisodeSpec {
+            task,
+            container: ContainerId::I,
+            seed,
+        };
+        let ep = run_noisy_episode(spec, ControllerKind::Expert, 16, true, noise);
+        let mut end = EpisodeEnd::new(DoneRule::for_task(task));
+        let at = ep
+            .steps
+            .iter()
+            .position(|s| end.watch(&Pose::from_vec10(&s.action)));
+        (at, ep.steps.len())
+    }
+
+    // A policy can only learn an ending its demonstrations show: the rule must recognise the
+    // expert's own, and only in its last rest (not at a mid-task dwell or during release).
+    #[test]
+    fn the_rule_ends_an_expert_demonstration_in_its_final_rest_and_not_before() {
+        for task in [TaskKind::Pour, TaskKind::Cabinet] {
+            for seed in [3, 11, 29] {
+                for noise in [0.0, 0.5] {
+                    let (at, n) = first_done(task, seed, noise);
+                    let at = at.unwrap_or_else(|| panic!("{task} seed {seed}: never done"));
+                    assert!(
+                        at + 26 >= n,
+                        "{task} seed {seed}: done at step {at} of {n}, before the final rest"
+                    );
+                }
+            }
+        }
+    }
+}

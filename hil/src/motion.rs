@@ -206,6 +206,8 @@ pub enum Ending {
     Release(usize),
     /// Back away from the door.
     Retract(usize),
+    /// Stay where the retreat ended, so a demonstration shows what follows the task: nothing.
+    Rest(usize),
     Done,
 }
 
@@ -213,6 +215,20 @@ pub enum Ending {
 const RELIEVE_STEPS: usize = 2;
 const RELEASE_STEPS: usize = 9;
 const RETRACT_STEPS: usize = 10;
+/// Longer than [`crate::episode_end::CABINET_STILL_STEPS`], so a policy that learned it ends
+/// its episode the way the bench recognises.
+const REST_STEPS: usize = 25;
+/// Where the retreat ends, from the anchor (m).
+const RETREAT: Vector3<f64> = Vector3::new(-0.10, 0.0, 0.06);
+
+/// The gripper open at the end of the retreat.
+fn retreated(anchor: Pose) -> Pose {
+    Pose {
+        position: anchor.position + RETREAT,
+        closure: 0.0,
+        ..anchor
+    }
+}
 
 /// One step of the ending: returns the target and the next phase. `anchor` is where the
 /// gripper was when the ending began.
@@ -242,9 +258,9 @@ pub fn ending_step(phase: Ending, anchor: Pose) -> (Pose, Ending) {
         }
         Ending::Retract(k) => {
             let s = smoothstep((k + 1) as f64 / RETRACT_STEPS as f64);
-            let p = anchor.position + Vector3::new(-0.10, 0.0, 0.06) * s;
+            let p = anchor.position + RETREAT * s;
             let next = if k + 1 >= RETRACT_STEPS {
-                Ending::Done
+                Ending::Rest(0)
             } else {
                 Ending::Retract(k + 1)
             };
@@ -257,16 +273,14 @@ pub fn ending_step(phase: Ending, anchor: Pose) -> (Pose, Ending) {
                 next,
             )
         }
-        Ending::Done => {
-            let p = anchor.position + Vector3::new(-0.10, 0.0, 0.06);
-            (
-                Pose {
-                    position: p,
-                    closure: 0.0,
-                    ..anchor
-                },
-                Ending::Done,
-            )
+        Ending::Rest(k) => {
+            let next = if k + 1 >= REST_STEPS {
+                Ending::Done
+            } else {
+                Ending::Rest(k + 1)
+            };
+            (retreated(anchor), next)
         }
+        Ending::Done => (retreated(anchor), Ending::Done),
     }
 }

@@ -545,25 +545,24 @@ pub fn run_eval(args: &EvalArgs) -> Result<Vec<PolicyRow>, HilError> {
     let mut rows = Vec::new();
     for &c in &containers {
         for &k in &args.baselines {
-            let vs = diagnose::verdicts((args.task, c), k, args.episodes, args.seed, threads);
+            let vs = diagnose::runs((args.task, c), k, args.episodes, args.seed, threads);
             let eps: Vec<PolicyEpisode> = vs
                 .iter()
                 .enumerate()
-                .map(|(i, &verdict)| PolicyEpisode {
+                .map(|(i, &(verdict, n_steps))| PolicyEpisode {
                     spec: EpisodeSpec {
                         task: args.task,
                         container: c,
                         seed: episode_seed(args.seed, i),
                     },
                     verdict,
-                    n_steps: 0,
+                    n_steps,
                     stats: PolicyStats::default(),
                     steps: Vec::new(),
                     trace: None,
                 })
                 .collect();
-            let mut row = summarise(k.name(), args.task, c, &eps);
-            row.steps = Stats::of(&[]);
+            let row = summarise(k.name(), args.task, c, &eps);
             push_json(&mut json_lines, k.name(), &eps);
             rows.push(row);
         }
