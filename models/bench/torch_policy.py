@@ -2,12 +2,15 @@
 
 Builds the encoders, the fusion variant and DP3's ConditionalUnet1D exactly as the Rust code
 does (same parameter names, so a Rust safetensors checkpoint loads here), and times one action
-chunk (encoders + fusion + 10 DDIM steps) at batch 1, fp32, eager.
+chunk (encoders + fusion + 10 DDIM steps) at batch 1, fp32, eager; or, with --train, training
+steps as `avp bench policy` times them (the diffusion loss, AdamW with DP3's settings, EMA).
 
     python models/bench/torch_policy.py --config dp3 --fusion hierarchical --threads 2 [--json]
+    python models/bench/torch_policy.py --config cpu --train --batch-size 16 [--optim fused] [--ema]
     python models/bench/torch_policy.py --count   # parameter counts of every variant
 """
 import argparse
+import copy
 import json
 import math
 import time
@@ -16,12 +19,15 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-CONFIGS = {
-    "cpu": dict(down_dims=[128, 256, 384]),
-    "dp3": dict(down_dims=[512, 1024, 2048]),
-}
 SHARED = dict(d=64, n_obs=2, horizon=16, action_dim=10, state_dim=10, n_points=1024,
-              audio_frames=100, n_mels=64, heads=4, kernel=5, groups=8, step_embed=128)
+              audio_frames=100, n_mels=64, audio_channels=64, heads=4, kernel=5, groups=8,
+              step_embed=128)
+# PolicyConfig::cpu(), dp3() and small() of models/src/config.rs.
+CONFIGS = {
+    "cpu": dict(SHARED, down_dims=[128, 256, 384]),
+    "dp3": dict(SHARED, down_dims=[512, 1024, 2048]),
+    "small": dict(SHARED, down_dims=[48, 96], d=32, audio_channels=32, step_embed=32, n_points=256),
+}
 FUSIONS = ["pc_state", "concat", "maniwav", "hierarchical", "bbfm_only", "imm_only"]
 
 
@@ -239,13 +245,14 @@ class Unet(nn.Module):
 class Policy(nn.Module):
     def __init__(self, config, fusion):
         super().__init__()
-        s = SHARED
-        self.audio = AudioEncoder(s["audio_frames"], s["n_mels"], s["d"]) if fusion != "pc_state" else None
+        s = CONFIGS[config]
+        self.audio = (AudioEncoder(s["audio_frames"], s["n_mels"], s["d"], s["audio_channels"])
+                      if fusion != "pc_state" else None)
         self.point = PointEncoder(s["d"])
         self.state = StateEncoder(s["state_dim"], s["d"])
         self.fusion = Fusion(fusion, s["d"], s["n_obs"], s["heads"])
         self.unet = Unet(s["action_dim"], fused_dim(fusion, s["d"], s["n_obs"]),
-                         CONFIGS[config]["down_dims"], s["kernel"], s["groups"], s["step_embed"])
+                         s["down_dims"], s["kernel"], s["groups"], s["step_embed"])
 
     def encode(self, mel, pts, state):  # (B, N_o, ...) each
         b, n = state.shape[:2]
@@ -279,6 +286,70 @@ def sample(policy, mel, pts, state, noise, steps=10, train_steps=100):
     return x
 
 
+def ema_decay(step, power=0.75, max_decay=0.9999):
+    """Diffusion Policy's EMAModel warm-up (models/src/ema.rs)."""
+    return min(max(1 - (1 + step) ** -power, 0.0), max_decay)
+
+
+def train(args):
+    """Training samples/s on random inputs, as `avp bench policy` measures it: one warm-up step,
+    then `--train-steps` timed steps of the diffusion loss, AdamW (DP3's settings) and, with
+    --ema, Diffusion Policy's per-parameter EMA update; also seconds per phase."""
+    s = CONFIGS[args.config]
+    b, n = args.batch_size, s["n_obs"]
+    policy = Policy(args.config, args.fusion).train()
+    params = list(policy.parameters())
+    ema = [p.detach().clone() for p in params] if args.ema else []
+    kw = dict(fused=True) if args.optim == "fused" else dict(foreach=True) if args.optim == "foreach" else {}
+    opt = torch.optim.AdamW(params, lr=1e-4, betas=(0.95, 0.999), eps=1e-8, weight_decay=1e-6, **kw)
+    mel = torch.randn(b, n, s["audio_frames"], s["n_mels"])
+    pts = torch.randn(b, n, s["n_points"], 3)
+    st = torch.randn(b, n, s["state_dim"])
+    action = torch.rand(b, s["horizon"], s["action_dim"]) * 2 - 1
+    noise = torch.randn_like(action)
+    t = (torch.arange(b) * 37) % 100
+    a = torch.tensor(ddim_tables(), dtype=torch.float32)[t].view(-1, 1, 1)
+    names = ["forward", "backward", "optimiser", "ema"]
+    wall, cpu = dict.fromkeys(names, 0.0), dict.fromkeys(names, 0.0)
+
+    def step(k):
+        # (wall, process CPU) at the end of each phase: on a busy machine the CPU time is what
+        # the wall time would be when idle (exactly so with one thread).
+        marks = [(time.perf_counter(), time.process_time())]
+        z = policy.encode(mel, pts, st)
+        noisy = action * a.sqrt() + noise * (1 - a).sqrt()
+        loss = F.mse_loss(policy.unet(noisy, t, z), action)
+        loss.item()
+        marks.append((time.perf_counter(), time.process_time()))
+        opt.zero_grad()
+        loss.backward()
+        marks.append((time.perf_counter(), time.process_time()))
+        opt.step()
+        marks.append((time.perf_counter(), time.process_time()))
+        with torch.no_grad():
+            d = ema_decay(k)
+            for e, p in zip(ema, params):
+                e.mul_(d).add_(p, alpha=1 - d)
+        marks.append((time.perf_counter(), time.process_time()))
+        return zip(names, marks, marks[1:])
+
+    step(0)
+    start, cpu0 = time.perf_counter(), time.process_time()
+    for k in range(args.train_steps):
+        for name, (w0, c0), (w1, c1) in step(k + 1):
+            wall[name] += (w1 - w0) * 1e3 / args.train_steps
+            cpu[name] += (c1 - c0) * 1e3 / args.train_steps
+    elapsed = time.perf_counter() - start
+    total_cpu = time.process_time() - cpu0
+    return dict(impl="pytorch-eager-fp32", torch=torch.__version__, config=args.config,
+                fusion=args.fusion, threads=args.threads, params=count(policy), what="train",
+                batch=b, optim=args.optim, ema=args.ema, steps=args.train_steps,
+                samples_per_s=args.train_steps * b / elapsed,
+                ms_per_step=dict(total=elapsed * 1e3 / args.train_steps,
+                                 cpu=total_cpu * 1e3 / args.train_steps, **wall),
+                cpu_ms_per_step=cpu)
+
+
 def count(module):
     return sum(p.numel() for p in module.parameters())
 
@@ -292,9 +363,19 @@ def main():
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--count", action="store_true")
     ap.add_argument("--unet-step", action="store_true", help="time one U-Net call instead of a chunk")
+    ap.add_argument("--train", action="store_true", help="time training steps instead of chunks")
+    ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--train-steps", type=int, default=10)
+    ap.add_argument("--optim", default="default", choices=["default", "foreach", "fused"],
+                    help="AdamW implementation (the default on CPU is the per-tensor loop)")
+    ap.add_argument("--ema", action="store_true", help="also update an EMA copy of the weights")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
+    if args.train:
+        out = train(args)
+        print(json.dumps(out) if args.json else out)
+        return
     if args.count:
         for cfg in CONFIGS:
             for f in FUSIONS:
@@ -303,7 +384,7 @@ def main():
                                       encoders=(count(m.audio) if m.audio else 0) + count(m.point) + count(m.state),
                                       fusion_params=count(m.fusion))))
         return
-    s = SHARED
+    s = CONFIGS[args.config]
     policy = Policy(args.config, args.fusion).eval()
     mel = torch.randn(1, s["n_obs"], s["audio_frames"], s["n_mels"])
     pts = torch.randn(1, s["n_obs"], s["n_points"], 3)

@@ -8,12 +8,14 @@ use tch::{nn, Device, Kind, Tensor};
 
 use crate::checkpoint::Manifest;
 use crate::config::{FusionKind, PolicyConfig};
+use crate::dataset::{ACTION_DIM, FRAMES_PER_STEP, N_MELS, STATE_DIM};
 use crate::error::ModelError;
 use crate::fast_unet::{Engine, Precision};
 use crate::normaliser::LimitsNormaliser;
 use crate::policy::{Observation, Policy};
-use crate::policy_net::{parameter_count, ObsTensors, PolicyNet};
-use crate::train::Trainer;
+use crate::policy_net::{parameter_count, PolicyNet};
+use crate::rng::SplitMix64;
+use crate::train::{BatchSource, StepTimes, TrainData, Trainer};
 
 #[derive(Debug, Clone)]
 pub struct BenchOptions {
@@ -83,6 +85,26 @@ pub struct BenchReport {
     pub max_abs_diff_vs_reference: Option<f64>,
     pub train_batch: usize,
     pub train_samples_per_s: f64,
+    /// Where a training step's time goes (absent when training was not timed).
+    pub train_ms_per_step: Option<TrainPhases>,
+}
+
+/// Mean milliseconds per training step, in total and by phase (see
+/// [`crate::train::StepTimes`]). Batches are assembled on a worker thread while the step before
+/// runs: `batch_wait` is how long a step waited for its batch, `batch_assembly` what assembling
+/// one costs (timed alone, the fastest of three).
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainPhases {
+    pub total: f64,
+    /// Process CPU time (all threads) per step: on a shared machine this tracks the idle wall
+    /// time on one thread.
+    pub cpu: f64,
+    pub batch_wait: f64,
+    pub forward: f64,
+    pub backward: f64,
+    pub optimiser: f64,
+    pub ema: f64,
+    pub batch_assembly: f64,
 }
 
 /// One stage of a native U-Net step.
@@ -201,37 +223,86 @@ fn max_deviation(
     Ok(worst)
 }
 
-fn train_throughput(opts: &BenchOptions) -> Result<f64, ModelError> {
+/// Episodes of random steps shaped for `cfg`, held in memory: what the training figure draws
+/// its batches from, as `avp train` does from a replay buffer.
+fn synthetic_data(cfg: &PolicyConfig, episodes: usize, steps_per_episode: usize) -> TrainData {
+    let steps = episodes * steps_per_episode;
+    let mut r = SplitMix64::new(7);
+    let mut uniform = |n: usize, lo: f64, hi: f64| -> Vec<f32> {
+        (0..n)
+            .map(|_| (lo + (hi - lo) * r.uniform()) as f32)
+            .collect()
+    };
+    let point_cloud = uniform(steps * cfg.n_points * 3, -0.5, 0.5);
+    let state = uniform(steps * STATE_DIM, -1.0, 1.0);
+    let action = uniform(steps * ACTION_DIM, -1.0, 1.0);
+    let audio_mel = uniform(steps * FRAMES_PER_STEP * N_MELS, 0.0, 192.0)
+        .into_iter()
+        .map(|q| q as u8)
+        .collect();
+    TrainData {
+        n_points: cfg.n_points,
+        point_cloud,
+        state,
+        action,
+        audio_mel,
+        episodes: (0..episodes)
+            .map(|e| e * steps_per_episode..(e + 1) * steps_per_episode)
+            .collect(),
+        fingerprint: String::new(),
+        path: "(synthetic)".into(),
+    }
+}
+
+/// Training steps as `avp train` runs them (batches assembled from an in-memory replay buffer,
+/// the diffusion loss, AdamW, EMA), after one warm-up step.
+fn train_throughput(opts: &BenchOptions) -> Result<Option<TrainBench>, ModelError> {
     if opts.train_steps == 0 || opts.train_batch == 0 {
-        return Ok(0.0);
+        return Ok(None);
     }
     let cfg = &opts.config;
+    let data = synthetic_data(cfg, 4, 100);
+    let source = BatchSource::new(&data, cfg, opts.fusion.uses_audio(), opts.train_batch, 1)?;
     let mut trainer = Trainer::new(cfg, opts.fusion, opts.device, 1)?;
-    let b = opts.train_batch as i64;
-    let n = cfg.n_obs as i64;
-    let obs = ObsTensors {
-        mel: opts.fusion.uses_audio().then(|| {
-            Tensor::randn(
-                [b, n, cfg.audio_frames as i64, cfg.n_mels as i64],
-                (Kind::Float, Device::Cpu),
-            )
-        }),
-        points: Tensor::randn([b, n, cfg.n_points as i64, 3], (Kind::Float, Device::Cpu)),
-        state: Tensor::randn([b, n, cfg.state_dim as i64], (Kind::Float, Device::Cpu)),
-    };
-    let action = Tensor::rand(
-        [b, cfg.horizon as i64, cfg.action_dim as i64],
-        (Kind::Float, Device::Cpu),
-    ) * 2.0
-        - 1.0;
-    let noise = Tensor::randn(action.size(), (Kind::Float, Device::Cpu));
-    let t: Vec<i64> = (0..b).map(|i| (i * 37) % cfg.train_steps as i64).collect();
-    trainer.step_on(&obs, &action, &t, &noise, 1e-4)?;
-    let start = Instant::now();
-    for _ in 0..opts.train_steps {
-        trainer.step_on(&obs, &action, &t, &noise, 1e-4)?;
-    }
-    Ok((opts.train_steps * opts.train_batch) as f64 / start.elapsed().as_secs_f64())
+    let batch_ms = (0..3)
+        .map(|step| {
+            let assembling = Instant::now();
+            let _ = source.batch(step);
+            assembling.elapsed().as_secs_f64() * 1e3
+        })
+        .fold(f64::INFINITY, f64::min);
+    trainer.step_on(&source.batch(0), 1e-4)?;
+    let steps = opts.train_steps as u64;
+    let mut total = StepTimes::default();
+    let (start, cpu0, mut waited) = (Instant::now(), process_cpu_ms(), 0.0);
+    let mut step_end = start;
+    source.for_each(1..steps + 1, |_, b| {
+        waited += step_end.elapsed().as_secs_f64();
+        total += trainer.timed_step_on(&b, 1e-4)?.1;
+        step_end = Instant::now();
+        Ok::<(), ModelError>(())
+    })?;
+    let elapsed = start.elapsed().as_secs_f64();
+    let cpu_ms = (process_cpu_ms() - cpu0) / steps as f64;
+    let ms = |s: f64| s * 1e3 / steps as f64;
+    Ok(Some(TrainBench {
+        samples_per_s: (opts.train_steps * opts.train_batch) as f64 / elapsed,
+        ms_per_step: TrainPhases {
+            total: ms(elapsed),
+            cpu: cpu_ms,
+            batch_wait: ms(waited),
+            forward: ms(total.forward),
+            backward: ms(total.backward),
+            optimiser: ms(total.optimiser),
+            ema: ms(total.ema),
+            batch_assembly: batch_ms,
+        },
+    }))
+}
+
+struct TrainBench {
+    samples_per_s: f64,
+    ms_per_step: TrainPhases,
 }
 
 /// Run the benchmark.
@@ -279,7 +350,7 @@ pub fn bench_policy(opts: &BenchOptions) -> Result<BenchReport, ModelError> {
         None => (None, None),
     };
     drop(policy);
-    let train_samples_per_s = train_throughput(opts)?;
+    let train = train_throughput(opts)?;
     Ok(BenchReport {
         config: cfg.name.clone(),
         fusion: opts.fusion.name().into(),
@@ -297,6 +368,7 @@ pub fn bench_policy(opts: &BenchOptions) -> Result<BenchReport, ModelError> {
         reference_ms_per_chunk_median: reference,
         max_abs_diff_vs_reference: deviation,
         train_batch: opts.train_batch,
-        train_samples_per_s,
+        train_samples_per_s: train.as_ref().map_or(0.0, |t| t.samples_per_s),
+        train_ms_per_step: train.map(|t| t.ms_per_step),
     })
 }

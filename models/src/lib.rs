@@ -18,6 +18,7 @@ pub mod error;
 pub mod fast_unet;
 pub mod fusion;
 pub mod layers;
+pub mod multi_tensor;
 pub mod native;
 pub mod normaliser;
 pub mod point_encoder;

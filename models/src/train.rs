@@ -27,6 +27,7 @@ use crate::ddim::Ddim;
 use crate::ema;
 use crate::error::{CheckpointError, ModelError};
 use crate::fast_unet::Precision;
+use crate::multi_tensor::{self, AdamWStep};
 use crate::normaliser::LimitsNormaliser;
 use crate::policy::Policy;
 use crate::policy_net::{parameter_count, ObsTensors, PolicyNet};
@@ -200,7 +201,8 @@ impl SequenceSampler {
     }
 }
 
-/// AdamW (decoupled weight decay) with its moments kept as named tensors so they can be saved.
+/// AdamW (decoupled weight decay) as libtorch's fused kernel runs it
+/// (`torch.optim.AdamW(fused=True)`), with its moments kept as named tensors so they can be saved.
 pub struct AdamW {
     pub lr: f64,
     pub betas: (f64, f64),
@@ -234,32 +236,24 @@ impl AdamW {
         }
     }
 
-    pub fn zero_grad(&mut self) {
-        for p in &mut self.params {
-            p.zero_grad();
-        }
+    /// Drop the gradients (PyTorch's `zero_grad(set_to_none=True)`): back-propagation then
+    /// writes fresh ones instead of zero-filling the old and adding into them.
+    pub fn zero_grad(&mut self) -> Result<(), ModelError> {
+        multi_tensor::clear_grads(&self.params)?;
+        Ok(())
     }
 
-    /// One update with learning rate `lr`.
+    /// One update with learning rate `lr` of every parameter that has a gradient.
     pub fn step(&mut self, lr: f64) -> Result<(), ModelError> {
         self.t += 1;
-        let (b1, b2) = self.betas;
-        let bc1 = 1.0 - b1.powi(self.t as i32);
-        let bc2 = 1.0 - b2.powi(self.t as i32);
-        tch::no_grad(|| {
-            for ((p, m), v) in self.params.iter_mut().zip(&mut self.m).zip(&mut self.v) {
-                let g = p.grad();
-                if !g.defined() {
-                    continue;
-                }
-                let _ = m.f_mul_scalar_(b1)?.f_add_(&(&g * (1.0 - b1)))?;
-                let _ = v.f_mul_scalar_(b2)?.f_add_(&(&g * &g * (1.0 - b2)))?;
-                let _ = p.f_mul_scalar_(1.0 - lr * self.weight_decay)?;
-                let update = &*m / ((&*v / bc2).sqrt() + self.eps) * (lr / bc1);
-                let _ = p.f_sub_(&update)?;
-            }
-            Ok::<(), tch::TchError>(())
-        })?;
+        let step = AdamWStep {
+            lr,
+            betas: self.betas,
+            eps: self.eps,
+            weight_decay: self.weight_decay,
+            step: self.t,
+        };
+        multi_tensor::fused_adamw(&self.params, &self.m, &self.v, step)?;
         Ok(())
     }
 
@@ -403,25 +397,149 @@ fn step_rng(seed: u64, step: u64) -> SplitMix64 {
     r
 }
 
-/// A training step's random draws.
-struct Draws {
-    picks: Vec<usize>,
-    t: Vec<i64>,
-    noise: Tensor,
+/// One optimisation step's inputs: a batch of windows, its diffusion steps and noise.
+#[derive(Debug)]
+pub struct StepBatch {
+    pub obs: ObsTensors,
+    /// Normalised actions (B, H, A).
+    pub action: Tensor,
+    pub t: Vec<i64>,
+    /// (B, H, A).
+    pub noise: Tensor,
 }
 
-fn draws(seed: u64, step: u64, batch: usize, windows: usize, cfg: &PolicyConfig) -> Draws {
-    let mut r = step_rng(seed, step);
-    let picks = (0..batch).map(|_| r.below(windows)).collect();
-    let t = (0..batch)
-        .map(|_| r.below(cfg.train_steps) as i64)
-        .collect();
-    let noise = Tensor::from_slice(&r.normals(batch * cfg.horizon * cfg.action_dim)).view([
-        batch as i64,
-        cfg.horizon as i64,
-        cfg.action_dim as i64,
-    ]);
-    Draws { picks, t, noise }
+/// What every step's batch is drawn from: a step's batch depends on (seed, step) alone, so it can
+/// be assembled ahead of the step, on any thread, and a resumed run draws what an uninterrupted
+/// one would.
+pub struct BatchSource<'a> {
+    data: &'a TrainData,
+    sampler: SequenceSampler,
+    state_norm: LimitsNormaliser,
+    action_norm: LimitsNormaliser,
+    cfg: PolicyConfig,
+    with_audio: bool,
+    batch_size: usize,
+    seed: u64,
+}
+
+impl<'a> BatchSource<'a> {
+    /// Windows of `data` for `cfg`, with limits normalisers fitted on the whole of it.
+    pub fn new(
+        data: &'a TrainData,
+        cfg: &PolicyConfig,
+        with_audio: bool,
+        batch_size: usize,
+        seed: u64,
+    ) -> Result<Self, ModelError> {
+        let sampler = SequenceSampler::new(data, cfg);
+        if sampler.is_empty() {
+            return Err(ModelError::Training(format!(
+                "{} has no episode long enough for a window",
+                data.path
+            )));
+        }
+        Ok(Self {
+            data,
+            sampler,
+            state_norm: LimitsNormaliser::fit(&data.state, STATE_DIM),
+            action_norm: LimitsNormaliser::fit(&data.action, ACTION_DIM),
+            cfg: cfg.clone(),
+            with_audio,
+            batch_size,
+            seed,
+        })
+    }
+
+    pub fn state_norm(&self) -> &LimitsNormaliser {
+        &self.state_norm
+    }
+
+    pub fn action_norm(&self) -> &LimitsNormaliser {
+        &self.action_norm
+    }
+
+    /// The batch of optimisation step `step`.
+    pub fn batch(&self, step: u64) -> StepBatch {
+        let (cfg, b) = (&self.cfg, self.batch_size);
+        let mut r = step_rng(self.seed, step);
+        let picks: Vec<usize> = (0..b).map(|_| r.below(self.sampler.len())).collect();
+        let t = (0..b).map(|_| r.below(cfg.train_steps) as i64).collect();
+        let noise = Tensor::from_slice(&r.normals(b * cfg.horizon * cfg.action_dim)).view([
+            b as i64,
+            cfg.horizon as i64,
+            cfg.action_dim as i64,
+        ]);
+        let (obs, action) = self.sampler.batch(
+            self.data,
+            &picks,
+            &self.state_norm,
+            &self.action_norm,
+            self.with_audio,
+        );
+        StepBatch {
+            obs,
+            action,
+            t,
+            noise,
+        }
+    }
+
+    /// Calls `each` with the batch of every step of `steps`, in order, while a worker thread
+    /// assembles the next one (so the CPU work of a batch overlaps the step before it); stops
+    /// at the first error.
+    pub fn for_each<E>(
+        &self,
+        steps: Range<u64>,
+        mut each: impl FnMut(u64, StepBatch) -> Result<(), E>,
+    ) -> Result<(), E> {
+        std::thread::scope(|scope| {
+            let (tx, rx) = std::sync::mpsc::sync_channel(1);
+            scope.spawn(move || {
+                for step in steps {
+                    // A closed channel means `each` failed: nothing more to assemble.
+                    if tx.send((step, self.batch(step))).is_err() {
+                        break;
+                    }
+                }
+            });
+            // Consuming `rx` drops it on return, which ends the worker before the scope joins it.
+            rx.into_iter()
+                .try_for_each(|(step, batch)| each(step, batch))
+        })
+    }
+}
+
+/// Seconds one training step spent in each phase. On the CPU libtorch runs each op before it
+/// returns, so the phases add up to the step; on CUDA they would time the launches only.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StepTimes {
+    /// Encoders, fusion, U-Net and loss (to its value).
+    pub forward: f64,
+    /// Clearing the gradients and back-propagation.
+    pub backward: f64,
+    pub optimiser: f64,
+    pub ema: f64,
+}
+
+impl std::ops::AddAssign for StepTimes {
+    fn add_assign(&mut self, o: Self) {
+        self.forward += o.forward;
+        self.backward += o.backward;
+        self.optimiser += o.optimiser;
+        self.ema += o.ema;
+    }
+}
+
+/// Seconds since the last lap.
+struct Laps(Instant);
+
+impl Laps {
+    fn lap(&mut self) -> f64 {
+        let now = Instant::now();
+        let s = now.duration_since(self.0).as_secs_f64();
+        self.0 = now;
+        s
+    }
 }
 
 /// The model being trained: raw weights, EMA weights and optimiser.
@@ -435,6 +553,7 @@ pub struct Trainer {
     pub opt: AdamW,
     pub ddim: Ddim,
     pub step: u64,
+    ema: ema::EmaPairs,
 }
 
 impl Trainer {
@@ -453,6 +572,7 @@ impl Trainer {
         let ema_vs = nn::VarStore::new(device);
         let ema_net = PolicyNet::new(&ema_vs.root(), cfg, fusion);
         ema::copy(&ema_vs, &vs)?;
+        let ema = ema::EmaPairs::new(&ema_vs, &vs)?;
         let opt = AdamW::new(&vs);
         Ok(Self {
             cfg: cfg.clone(),
@@ -464,26 +584,29 @@ impl Trainer {
             opt,
             ddim: Ddim::new(cfg.train_steps, cfg.inference_steps),
             step: 0,
+            ema,
         })
     }
 
-    /// One optimisation step on a prepared batch; returns the loss.
-    pub fn step_on(
+    /// One optimisation step on `batch`; returns the loss.
+    pub fn step_on(&mut self, batch: &StepBatch, lr: f64) -> Result<f64, ModelError> {
+        Ok(self.timed_step_on(batch, lr)?.0)
+    }
+
+    /// [`step_on`](Self::step_on), also returning the time of each phase.
+    pub fn timed_step_on(
         &mut self,
-        obs: &ObsTensors,
-        action: &Tensor,
-        t: &[i64],
-        noise: &Tensor,
+        batch: &StepBatch,
         lr: f64,
-    ) -> Result<f64, ModelError> {
+    ) -> Result<(f64, StepTimes), ModelError> {
+        let mut laps = Laps(Instant::now());
         let device = self.vs.device();
-        let obs = obs.to_device(device);
         let loss = self.net.loss(
-            &obs,
-            &action.to_device(device),
+            &batch.obs.to_device(device),
+            &batch.action.to_device(device),
             &self.ddim,
-            t,
-            &noise.to_device(device),
+            &batch.t,
+            &batch.noise.to_device(device),
         );
         let value = loss.double_value(&[]);
         if !value.is_finite() {
@@ -492,12 +615,24 @@ impl Trainer {
                 self.step
             )));
         }
-        self.opt.zero_grad();
+        let forward = laps.lap();
+        self.opt.zero_grad()?;
         loss.backward();
+        let backward = laps.lap();
         self.opt.step(lr)?;
-        ema::update(&self.ema_vs, &self.vs, self.step)?;
+        let optimiser = laps.lap();
+        self.ema.update(self.step)?;
+        let ema = laps.lap();
         self.step += 1;
-        Ok(value)
+        Ok((
+            value,
+            StepTimes {
+                forward,
+                backward,
+                optimiser,
+                ema,
+            },
+        ))
     }
 
     fn train_state(&self) -> Vec<(String, Tensor)> {
@@ -621,15 +756,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport, ModelError> {
     cfg.validate()?;
     let with_audio = opts.fusion.uses_audio();
     let data = TrainData::load(&opts.data, cfg, with_audio)?;
-    let sampler = SequenceSampler::new(&data, cfg);
-    if sampler.is_empty() {
-        return Err(ModelError::Training(format!(
-            "{} has no episode long enough for a window",
-            opts.data.display()
-        )));
-    }
-    let action_norm = LimitsNormaliser::fit(&data.action, ACTION_DIM);
-    let state_norm = LimitsNormaliser::fit(&data.state, STATE_DIM);
+    let source = BatchSource::new(&data, cfg, with_audio, opts.batch_size, opts.seed)?;
+    let (action_norm, state_norm) = (source.action_norm(), source.state_norm());
     let mut trainer = Trainer::new(cfg, opts.fusion, opts.device, opts.seed)?;
     trainer.opt.lr = opts.lr;
     if let Some(p) = &opts.audio_pretrained {
@@ -675,19 +803,17 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport, ModelError> {
     let started = Instant::now();
     let first_step = trainer.step;
     let mut last_loss = f64::NAN;
-    let budget = opts.stop_after.unwrap_or(u64::MAX);
-    while trainer.step < opts.steps && trainer.step - first_step < budget {
-        let step = trainer.step;
-        let d = draws(opts.seed, step, opts.batch_size, sampler.len(), cfg);
-        let (obs, action) = sampler.batch(&data, &d.picks, &state_norm, &action_norm, with_audio);
+    let last = opts
+        .steps
+        .min(first_step.saturating_add(opts.stop_after.unwrap_or(u64::MAX)));
+    source.for_each(first_step..last, |step, batch| {
         let lr = learning_rate(opts.lr, step, warmup, opts.steps);
-        last_loss = trainer.step_on(&obs, &action, &d.t, &d.noise, lr)?;
+        last_loss = trainer.step_on(&batch, lr)?;
         bar.set_message(format!("loss {last_loss:.4} lr {lr:.2e}"));
         bar.inc(1);
         let done = trainer.step;
-        let last_of_run = done == opts.steps || done - first_step == budget;
-        if done % opts.checkpoint_every.max(1) == 0 || last_of_run {
-            let manifest = manifest_for(opts, &data, &action_norm, &state_norm, done, params);
+        if done % opts.checkpoint_every.max(1) == 0 || done == last {
+            let manifest = manifest_for(opts, &data, action_norm, state_norm, done, params);
             let dir = checkpoint::checkpoints_dir(&opts.out).join(format!("step_{done:08}"));
             checkpoint::save(
                 &dir,
@@ -704,11 +830,12 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport, ModelError> {
                 );
             }
         }
-    }
+        Ok::<(), ModelError>(())
+    })?;
     bar.finish_and_clear();
     let elapsed = started.elapsed().as_secs_f64();
     let trained = trainer.step - first_step;
-    let manifest = manifest_for(opts, &data, &action_norm, &state_norm, trainer.step, params);
+    let manifest = manifest_for(opts, &data, action_norm, state_norm, trainer.step, params);
     let policy_dir = opts.out.join("policy");
     checkpoint::save(&policy_dir, &manifest, &trainer.ema_vs, &[])?;
     Ok(TrainReport {
@@ -830,7 +957,7 @@ pub fn pretrain_audio(opts: &PretrainOptions) -> Result<(f64, f64), ModelError> 
                 "pre-training loss became {value} at step {step}"
             )));
         }
-        opt.zero_grad();
+        opt.zero_grad()?;
         loss.backward();
         opt.step(1e-3 * learning_rate(1.0, step, opts.steps / 20, opts.steps))?;
         if step == 0 {
@@ -854,6 +981,87 @@ pub fn pretrain_audio(opts: &PretrainOptions) -> Result<(f64, f64), ModelError> 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// AdamW as PyTorch documents it (torch.optim.AdamW), in f64, for one flat parameter.
+    struct Reference {
+        p: Vec<f64>,
+        m: Vec<f64>,
+        v: Vec<f64>,
+    }
+
+    impl Reference {
+        fn step(&mut self, g: &[f64], lr: f64, opt: &AdamW, t: i32) {
+            let (b1, b2) = opt.betas;
+            let moments = self.m.iter_mut().zip(&mut self.v);
+            for ((p, (m, v)), g) in self.p.iter_mut().zip(moments).zip(g) {
+                *p *= 1.0 - lr * opt.weight_decay;
+                *m = b1 * *m + (1.0 - b1) * g;
+                *v = b2 * *v + (1.0 - b2) * g * g;
+                let m_hat = *m / (1.0 - b1.powi(t));
+                let v_hat = *v / (1.0 - b2.powi(t));
+                *p -= lr * m_hat / (v_hat.sqrt() + opt.eps);
+            }
+        }
+    }
+
+    fn values(t: &Tensor) -> Vec<f64> {
+        Vec::<f64>::try_from(t.to_kind(tch::Kind::Double).flatten(0, -1)).unwrap()
+    }
+
+    fn assert_close(got: &[f64], want: &[f64], what: &str) {
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
+            assert!(
+                (g - w).abs() <= 1e-6 * w.abs().max(1e-3),
+                "{what}[{i}]: {g} against {w}"
+            );
+        }
+    }
+
+    #[test]
+    fn adamw_matches_the_textbook_update_and_skips_unused_parameters() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let w0 = [0.5f32, -1.0, 2.0, 0.125, -0.75, 3.0];
+        let w = vs.root().var_copy("w", &Tensor::from_slice(&w0));
+        let unused = vs
+            .root()
+            .var_copy("unused", &Tensor::from_slice(&[1.0f32, 2.0]));
+        let mut opt = AdamW::new(&vs);
+        opt.weight_decay = 0.1;
+        let c = [1.0, -2.0, 0.5, 3.0, 1.5, -0.25];
+        let mut reference = Reference {
+            p: w0.iter().map(|&x| x as f64).collect(),
+            m: vec![0.0; 6],
+            v: vec![0.0; 6],
+        };
+        for t in 1..=6 {
+            let lr = 0.01 * t as f64;
+            opt.zero_grad().unwrap();
+            // loss = Σ c·w² + Σ w: gradient 2·c·w + 1, from the reference's own weights.
+            let loss = (&w * &w * Tensor::from_slice(&c).to_kind(tch::Kind::Float)).sum(None)
+                + w.sum(None);
+            loss.backward();
+            let g: Vec<f64> = reference
+                .p
+                .iter()
+                .zip(&c)
+                .map(|(p, c)| 2.0 * c * p + 1.0)
+                .collect();
+            opt.step(lr).unwrap();
+            reference.step(&g, lr, &opt, t);
+            assert_close(&values(&w), &reference.p, &format!("w after step {t}"));
+        }
+        let state: HashMap<String, Tensor> = opt.state().into_iter().collect();
+        assert_close(&values(&state["adam_m/w"]), &reference.m, "m");
+        assert_close(&values(&state["adam_v/w"]), &reference.v, "v");
+        assert_eq!(state["adam_t"].int64_value(&[0]), 6);
+        assert_eq!(values(&unused), vec![1.0, 2.0]);
+        assert_eq!(values(&state["adam_m/unused"]), vec![0.0, 0.0]);
+        opt.zero_grad().unwrap();
+        assert!(
+            !w.grad().defined(),
+            "zero_grad leaves no gradient to add into"
+        );
+    }
 
     #[test]
     fn progress_line_reports_step_loss_rate_and_time_left() {

@@ -10,7 +10,7 @@ use avp_models::native::{
 use avp_models::normaliser::LimitsNormaliser;
 use avp_models::policy::{Observation, Policy};
 use avp_models::policy_net::{parameter_count, ObsTensors, PolicyNet};
-use avp_models::train::{self, SequenceSampler, TrainData, TrainOptions, Trainer};
+use avp_models::train::{self, SequenceSampler, StepBatch, TrainData, TrainOptions, Trainer};
 use avp_models::{CheckpointError, Engine, ModelError, ObservationError, Precision};
 use std::path::Path;
 use tch::{nn, nn::Module, Device, Kind, Tensor};
@@ -159,11 +159,16 @@ fn one_batch_is_overfitted_to_near_zero_loss() {
     ) * 2.0
         - 1.0;
     let noise = Tensor::randn(action.size(), (Kind::Float, Device::Cpu));
-    let t = [3i64, 30, 60, 95];
-    let first = trainer.step_on(&obs, &action, &t, &noise, 1e-3).unwrap();
+    let batch = StepBatch {
+        obs,
+        action,
+        t: vec![3, 30, 60, 95],
+        noise,
+    };
+    let first = trainer.step_on(&batch, 1e-3).unwrap();
     let mut last = first;
     for _ in 0..100 {
-        last = trainer.step_on(&obs, &action, &t, &noise, 1e-3).unwrap();
+        last = trainer.step_on(&batch, 1e-3).unwrap();
     }
     // Measured: 0.37 → 3.6e-4 after 100 steps, 6e-7 after 225.
     assert!(last < 0.01 * first && last < 2e-3, "loss {first} -> {last}");
@@ -182,7 +187,7 @@ fn bimodal_toy_recovers_both_modes() {
     cfg.down_dims = vec![32, 64];
     let mut trainer = Trainer::new(&cfg, FusionKind::PcState, Device::Cpu, 3).unwrap();
     let b = 32i64;
-    let obs = ObsTensors {
+    let no_information = |b: i64| ObsTensors {
         mel: None,
         points: Tensor::zeros([b, 2, cfg.n_points as i64, 3], (Kind::Float, Device::Cpu)),
         state: Tensor::zeros([b, 2, cfg.state_dim as i64], (Kind::Float, Device::Cpu)),
@@ -203,14 +208,16 @@ fn bimodal_toy_recovers_both_modes() {
             1,
         ]);
         let lr = train::learning_rate(3e-3, step, 20, 250);
-        trainer.step_on(&obs, &action, &t, &noise, lr).unwrap();
+        let batch = StepBatch {
+            obs: no_information(b),
+            action,
+            t,
+            noise,
+        };
+        trainer.step_on(&batch, lr).unwrap();
     }
     let n = 200i64;
-    let obs = ObsTensors {
-        mel: None,
-        points: Tensor::zeros([n, 2, cfg.n_points as i64, 3], (Kind::Float, Device::Cpu)),
-        state: Tensor::zeros([n, 2, cfg.state_dim as i64], (Kind::Float, Device::Cpu)),
-    };
+    let obs = no_information(n);
     let noise = Tensor::from_slice(&rng.normals((n as usize) * cfg.horizon)).view([
         n,
         cfg.horizon as i64,

@@ -1,9 +1,9 @@
 //! `avp bench policy`: milliseconds per action chunk at batch 1 and training samples per second.
 //!
 //! ```text
-//! avp bench policy --config cpu|dp3 --fusion NAME [--device cpu|cuda] [--threads N]
+//! avp bench policy --config cpu|dp3|small --fusion NAME [--device cpu|cuda] [--threads N]
 //!                  [--precision reference|f32|bf16] [--engine native|libtorch] [--profile]
-//!                  [--json]
+//!                  [--train-batch B] [--train-steps N] [--json]
 //! ```
 use avp_models::bench::{bench_policy, BenchOptions};
 use avp_models::{Engine, FusionKind, PolicyConfig, Precision};
@@ -22,7 +22,7 @@ pub enum What {
 
 #[derive(Debug, clap::Args)]
 pub struct PolicyArgs {
-    /// cpu or dp3.
+    /// cpu, dp3, small or tiny.
     #[arg(long, default_value = "cpu")]
     pub config: String,
     #[arg(long, default_value = "hierarchical")]
@@ -45,6 +45,7 @@ pub struct PolicyArgs {
     /// Training batch for the samples/s figure (0 skips it).
     #[arg(long, default_value_t = 16)]
     pub train_batch: usize,
+    /// Timed training steps (after one warm-up step).
     #[arg(long, default_value_t = 3)]
     pub train_steps: usize,
     /// Also time each stage of one native U-Net step.
@@ -120,5 +121,15 @@ fn run_policy(args: PolicyArgs) -> anyhow::Result<()> {
         "  training: {:.1} samples/s (batch {})",
         r.train_samples_per_s, r.train_batch
     );
+    if let Some(p) = &r.train_ms_per_step {
+        println!(
+            "  ms per training step: {:.1} = waiting for the batch {:.1} + forward {:.1} + backward {:.1} + optimiser {:.1} + EMA {:.1}",
+            p.total, p.batch_wait, p.forward, p.backward, p.optimiser, p.ema
+        );
+        println!(
+            "  CPU time per step {:.1} ms; assembling a batch (overlapped) {:.1} ms",
+            p.cpu, p.batch_assembly
+        );
+    }
     Ok(())
 }
