@@ -90,21 +90,21 @@ pub struct BenchReport {
 }
 
 /// Mean milliseconds per training step, in total and by phase (see
-/// [`crate::train::StepTimes`]). Batches are assembled on a worker thread while the step before
-/// runs: `batch_wait` is how long a step waited for its batch, `batch_assembly` what assembling
-/// one costs (timed alone, the fastest of three).
+/// [`crate::train::StepTimes`]); `batch` is assembling the step's batch on the CPU.
 #[derive(Debug, Clone, Serialize)]
 pub struct TrainPhases {
     pub total: f64,
     /// Process CPU time (all threads) per step: on a shared machine this tracks the idle wall
     /// time on one thread.
     pub cpu: f64,
-    pub batch_wait: f64,
+    pub batch: f64,
     pub forward: f64,
     pub backward: f64,
     pub optimiser: f64,
     pub ema: f64,
-    pub batch_assembly: f64,
+    /// Minor page faults per step (not ms): memory the allocator had to take from the kernel
+    /// again (see [`crate::reuse_freed_memory`]).
+    pub page_faults: f64,
 }
 
 /// One stage of a native U-Net step.
@@ -144,15 +144,22 @@ fn random_observation(policy: &Policy) -> Observation {
     }
 }
 
-/// CPU time of this process (user + system, all threads), ms.
-pub fn process_cpu_ms() -> f64 {
+/// This process's resource usage so far.
+fn usage() -> Option<libc::rusage> {
     // SAFETY: getrusage only writes the struct we hand it.
     let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
-    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut usage) } != 0 {
-        return f64::NAN;
-    }
+    (unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut usage) } == 0).then_some(usage)
+}
+
+/// CPU time of this process (user + system, all threads), ms.
+pub fn process_cpu_ms() -> f64 {
     let ms = |t: libc::timeval| t.tv_sec as f64 * 1e3 + t.tv_usec as f64 / 1e3;
-    ms(usage.ru_utime) + ms(usage.ru_stime)
+    usage().map_or(f64::NAN, |u| ms(u.ru_utime) + ms(u.ru_stime))
+}
+
+/// Minor page faults of this process so far.
+fn page_faults() -> f64 {
+    usage().map_or(f64::NAN, |u| u.ru_minflt as f64)
 }
 
 /// Wall and CPU milliseconds of `iters` chunks (after two warm-up chunks).
@@ -261,41 +268,33 @@ fn train_throughput(opts: &BenchOptions) -> Result<Option<TrainBench>, ModelErro
         return Ok(None);
     }
     let cfg = &opts.config;
+    crate::reuse_freed_memory();
     let data = synthetic_data(cfg, 4, 100);
     let source = BatchSource::new(&data, cfg, opts.fusion.uses_audio(), opts.train_batch, 1)?;
     let mut trainer = Trainer::new(cfg, opts.fusion, opts.device, 1)?;
-    let batch_ms = (0..3)
-        .map(|step| {
-            let assembling = Instant::now();
-            let _ = source.batch(step);
-            assembling.elapsed().as_secs_f64() * 1e3
-        })
-        .fold(f64::INFINITY, f64::min);
     trainer.step_on(&source.batch(0), 1e-4)?;
     let steps = opts.train_steps as u64;
-    let mut total = StepTimes::default();
-    let (start, cpu0, mut waited) = (Instant::now(), process_cpu_ms(), 0.0);
-    let mut step_end = start;
-    source.for_each(1..steps + 1, |_, b| {
-        waited += step_end.elapsed().as_secs_f64();
-        total += trainer.timed_step_on(&b, 1e-4)?.1;
-        step_end = Instant::now();
-        Ok::<(), ModelError>(())
-    })?;
+    let (mut total, mut batch_s) = (StepTimes::default(), 0.0);
+    let (start, cpu0, faults0) = (Instant::now(), process_cpu_ms(), page_faults());
+    for step in 1..steps + 1 {
+        let assembling = Instant::now();
+        let batch = source.batch(step);
+        batch_s += assembling.elapsed().as_secs_f64();
+        total += trainer.timed_step_on(&batch, 1e-4)?.1;
+    }
     let elapsed = start.elapsed().as_secs_f64();
-    let cpu_ms = (process_cpu_ms() - cpu0) / steps as f64;
     let ms = |s: f64| s * 1e3 / steps as f64;
     Ok(Some(TrainBench {
         samples_per_s: (opts.train_steps * opts.train_batch) as f64 / elapsed,
         ms_per_step: TrainPhases {
             total: ms(elapsed),
-            cpu: cpu_ms,
-            batch_wait: ms(waited),
+            cpu: (process_cpu_ms() - cpu0) / steps as f64,
+            batch: ms(batch_s),
             forward: ms(total.forward),
             backward: ms(total.backward),
             optimiser: ms(total.optimiser),
             ema: ms(total.ema),
-            batch_assembly: batch_ms,
+            page_faults: (page_faults() - faults0) / steps as f64,
         },
     }))
 }

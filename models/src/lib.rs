@@ -40,3 +40,18 @@ pub use policy::{ActionChunk, Observation, Policy};
 pub fn set_num_threads(n: usize) {
     tch::set_num_threads(n.max(1) as i32);
 }
+
+/// Keep freed memory in the process for the next allocation instead of handing it back to the
+/// kernel. glibc's malloc maps blocks of 32 MB and more (some activations) afresh on each
+/// allocation, and returns the top of its heap when the tail is free: a training step frees and
+/// re-allocates the same few hundred MB of activations and gradients, so every step page-faulted
+/// them in again, zero-filled by the kernel: a third of a `cpu` step's CPU time (models/NOTES.md,
+/// Training speed). Process-wide; the training entry points call it.
+pub fn reuse_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters; glibc serialises it with allocations.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_MAX, 0);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, libc::c_int::MAX);
+    }
+}

@@ -408,9 +408,8 @@ pub struct StepBatch {
     pub noise: Tensor,
 }
 
-/// What every step's batch is drawn from: a step's batch depends on (seed, step) alone, so it can
-/// be assembled ahead of the step, on any thread, and a resumed run draws what an uninterrupted
-/// one would.
+/// What every step's batch is drawn from: a step's batch depends on (seed, step) alone, so a
+/// resumed run draws what an uninterrupted one would.
 pub struct BatchSource<'a> {
     data: &'a TrainData,
     sampler: SequenceSampler,
@@ -482,30 +481,6 @@ impl<'a> BatchSource<'a> {
             t,
             noise,
         }
-    }
-
-    /// Calls `each` with the batch of every step of `steps`, in order, while a worker thread
-    /// assembles the next one (so the CPU work of a batch overlaps the step before it); stops
-    /// at the first error.
-    pub fn for_each<E>(
-        &self,
-        steps: Range<u64>,
-        mut each: impl FnMut(u64, StepBatch) -> Result<(), E>,
-    ) -> Result<(), E> {
-        std::thread::scope(|scope| {
-            let (tx, rx) = std::sync::mpsc::sync_channel(1);
-            scope.spawn(move || {
-                for step in steps {
-                    // A closed channel means `each` failed: nothing more to assemble.
-                    if tx.send((step, self.batch(step))).is_err() {
-                        break;
-                    }
-                }
-            });
-            // Consuming `rx` drops it on return, which ends the worker before the scope joins it.
-            rx.into_iter()
-                .try_for_each(|(step, batch)| each(step, batch))
-        })
     }
 }
 
@@ -754,6 +729,7 @@ fn prune_checkpoints(out: &Path, keep: usize) {
 pub fn train(opts: &TrainOptions) -> Result<TrainReport, ModelError> {
     let cfg = &opts.config;
     cfg.validate()?;
+    crate::reuse_freed_memory();
     let with_audio = opts.fusion.uses_audio();
     let data = TrainData::load(&opts.data, cfg, with_audio)?;
     let source = BatchSource::new(&data, cfg, with_audio, opts.batch_size, opts.seed)?;
@@ -806,9 +782,9 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport, ModelError> {
     let last = opts
         .steps
         .min(first_step.saturating_add(opts.stop_after.unwrap_or(u64::MAX)));
-    source.for_each(first_step..last, |step, batch| {
+    for step in first_step..last {
         let lr = learning_rate(opts.lr, step, warmup, opts.steps);
-        last_loss = trainer.step_on(&batch, lr)?;
+        last_loss = trainer.step_on(&source.batch(step), lr)?;
         bar.set_message(format!("loss {last_loss:.4} lr {lr:.2e}"));
         bar.inc(1);
         let done = trainer.step;
@@ -830,8 +806,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport, ModelError> {
                 );
             }
         }
-        Ok::<(), ModelError>(())
-    })?;
+    }
     bar.finish_and_clear();
     let elapsed = started.elapsed().as_secs_f64();
     let trained = trainer.step - first_step;
@@ -923,6 +898,7 @@ pub struct PretrainOptions {
 pub fn pretrain_audio(opts: &PretrainOptions) -> Result<(f64, f64), ModelError> {
     let cfg = &opts.config;
     cfg.validate()?;
+    crate::reuse_freed_memory();
     let data = TrainData::load(&opts.data, cfg, true)?;
     let state_norm = LimitsNormaliser::fit(&data.state, STATE_DIM);
     let action_norm = LimitsNormaliser::fit(&data.action, ACTION_DIM);

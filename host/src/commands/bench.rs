@@ -123,12 +123,12 @@ fn run_policy(args: PolicyArgs) -> anyhow::Result<()> {
     );
     if let Some(p) = &r.train_ms_per_step {
         println!(
-            "  ms per training step: {:.1} = waiting for the batch {:.1} + forward {:.1} + backward {:.1} + optimiser {:.1} + EMA {:.1}",
-            p.total, p.batch_wait, p.forward, p.backward, p.optimiser, p.ema
+            "  ms per training step: {:.1} = batch {:.1} + forward {:.1} + backward {:.1} + optimiser {:.1} + EMA {:.1}",
+            p.total, p.batch, p.forward, p.backward, p.optimiser, p.ema
         );
         println!(
-            "  CPU time per step {:.1} ms; assembling a batch (overlapped) {:.1} ms",
-            p.cpu, p.batch_assembly
+            "  CPU time per step {:.1} ms; {:.0} page faults per step",
+            p.cpu, p.page_faults
         );
     }
     Ok(())
