@@ -119,6 +119,10 @@ pub struct ControlSection {
     pub inference_budget: Seconds,
     /// Stop by itself after this long (None: until Ctrl-C or `q`).
     pub duration: Option<Seconds>,
+    /// Control periods (100 ms) between inference requests: 1 re-plans at every tick, N_a
+    /// runs each chunk's executed actions to the end first (Diffusion Policy's receding
+    /// horizon). A policy with fewer executed actions re-plans when they run out.
+    pub replan_every: usize,
 }
 
 /// `[audio]`.
@@ -167,6 +171,8 @@ pub struct LogSection {
     pub store: Option<PathBuf>,
     /// Every n-th setpoint goes into the run log.
     pub setpoint_every: u32,
+    /// Every wire frame goes into the run log too (100 records a second: off unless asked).
+    pub frames: bool,
     /// The live one-line status on stderr.
     pub status: bool,
 }
@@ -497,8 +503,16 @@ fn control(s: &Section) -> Result<ControlSection, ConfigError> {
             format!("must be within 500..=10000 Hz, got {stream_rate_hz}"),
         ));
     }
+    let replan_every = s.int("replan_every", 1)?;
+    if !(1..=64).contains(&replan_every) {
+        return Err(s.err(
+            "replan_every",
+            format!("must be within 1..=64 control periods, got {replan_every}"),
+        ));
+    }
     let out = ControlSection {
         stream_rate_hz,
+        replan_every: replan_every as usize,
         inference_budget: Seconds(s.positive("inference_budget_s", 0.1)?),
         duration: s
             .opt_f64("duration_s")?
@@ -689,6 +703,7 @@ fn log(s: &Section) -> Result<LogSection, ConfigError> {
         file: s.opt_path("file")?,
         store: s.opt_path("store")?,
         setpoint_every: s.int("setpoint_every", 10)?.clamp(1, u64::from(u32::MAX)) as u32,
+        frames: s.bool("frames", false)?,
         status: s.bool("status", true)?,
     };
     s.finish()?;
@@ -760,6 +775,18 @@ mod tests {
         let e = parse("[policy]\ncheckpoint = \"p\"\nprecision = \"fp8\"\n").unwrap_err();
         assert_eq!(e.key, "policy.precision");
         assert!(e.to_string().contains("int8"), "names the known ones: {e}");
+    }
+
+    #[test]
+    fn logging_frames_is_asked_for_or_refused_in_one_line() {
+        assert!(!parse("").unwrap().log.frames, "off by default");
+        assert!(parse("[log]\nframes = true\n").unwrap().log.frames);
+        let e = parse("[log]\nframes = \"yes\"\n").unwrap_err();
+        assert_eq!(e.key, "log.frames");
+        assert_eq!(
+            e.to_string(),
+            "robot.toml: log.frames: must be true or false"
+        );
     }
 
     #[test]
