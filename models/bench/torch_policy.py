@@ -20,13 +20,14 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 SHARED = dict(d=64, n_obs=2, horizon=16, action_dim=10, state_dim=10, n_points=1024,
-              audio_frames=100, n_mels=64, audio_channels=64, heads=4, kernel=5, groups=8,
-              step_embed=128)
+              audio_frames=100, n_mels=64, audio_channels=64, audio_spectral="mean_max", heads=4,
+              kernel=5, groups=8, step_embed=128)
 # PolicyConfig::cpu(), dp3() and small() of models/src/config.rs.
 CONFIGS = {
     "cpu": dict(SHARED, down_dims=[128, 256, 384]),
     "dp3": dict(SHARED, down_dims=[512, 1024, 2048]),
-    "small": dict(SHARED, down_dims=[48, 96], d=32, audio_channels=32, step_embed=32, n_points=256),
+    "small": dict(SHARED, down_dims=[48, 96], d=32, audio_channels=32, audio_spectral="positional",
+                  step_embed=32, n_points=256),
 }
 FUSIONS = ["pc_state", "concat", "maniwav", "hierarchical", "bbfm_only", "imm_only"]
 
@@ -37,21 +38,27 @@ def fused_dim(fusion, d, n_obs):
 
 class AudioEncoder(nn.Module):
     """Dual path: temporal convs across frames (mels as channels) and spectral convs across mel
-    bins (frames as channels), each pooled by mean and max, concatenated, projected to D."""
+    bins (frames as channels), the temporal one pooled by mean and max, the spectral one the same
+    way ("mean_max") or flattened, every mel position kept ("positional"); concatenated,
+    projected to D (SpectralPooling in models/src/config.rs)."""
 
-    def __init__(self, frames, mels, d, c=64):
+    def __init__(self, frames, mels, d, c=64, spectral="mean_max"):
         super().__init__()
+        self.spectral = spectral
         self.t1 = nn.Conv1d(mels, c, 5, 2, 2)
         self.t2 = nn.Conv1d(c, c, 5, 2, 2)
         self.f1 = nn.Conv1d(frames, c, 5, 2, 2)
         self.f2 = nn.Conv1d(c, c, 5, 2, 2)
-        self.proj = nn.Linear(4 * c, d)
+        # The strided convolutions' output length (k 5, stride 2, padding 2), twice.
+        spectral_width = 2 * c if spectral == "mean_max" else c * (((mels + 1) // 2 + 1) // 2)
+        self.proj = nn.Linear(2 * c + spectral_width, d)
         self.norm = nn.LayerNorm(d)
 
     def forward(self, mel):  # (B, T, M), normalised
         t = F.relu(self.t2(F.relu(self.t1(mel.transpose(1, 2)))))
         f = F.relu(self.f2(F.relu(self.f1(mel))))
-        feats = torch.cat([t.mean(-1), t.amax(-1), f.mean(-1), f.amax(-1)], -1)
+        spectral = [f.mean(-1), f.amax(-1)] if self.spectral == "mean_max" else [f.flatten(1)]
+        feats = torch.cat([t.mean(-1), t.amax(-1)] + spectral, -1)
         return self.norm(self.proj(feats))
 
 
@@ -246,7 +253,8 @@ class Policy(nn.Module):
     def __init__(self, config, fusion):
         super().__init__()
         s = CONFIGS[config]
-        self.audio = (AudioEncoder(s["audio_frames"], s["n_mels"], s["d"], s["audio_channels"])
+        self.audio = (AudioEncoder(s["audio_frames"], s["n_mels"], s["d"], s["audio_channels"],
+                                   s["audio_spectral"])
                       if fusion != "pc_state" else None)
         self.point = PointEncoder(s["d"])
         self.state = StateEncoder(s["state_dim"], s["d"])

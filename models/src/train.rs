@@ -1034,6 +1034,69 @@ mod tests {
     }
 
     #[test]
+    fn adamw_matches_libtorchs_own_adamw_on_several_tensors() {
+        use tch::nn::OptimizerConfig;
+        // tch's nn::AdamW is libtorch's C++ torch::optim::AdamW, the per-tensor implementation.
+        let shapes: [&[i64]; 3] = [&[4, 3], &[7], &[2, 2, 5]];
+        tch::manual_seed(11);
+        let init: Vec<Tensor> = shapes
+            .iter()
+            .map(|s| Tensor::randn(*s, (tch::Kind::Float, Device::Cpu)))
+            .collect();
+        let (ours_vs, theirs_vs) = (
+            nn::VarStore::new(Device::Cpu),
+            nn::VarStore::new(Device::Cpu),
+        );
+        let vars = |vs: &nn::VarStore| -> Vec<Tensor> {
+            init.iter()
+                .enumerate()
+                .map(|(i, t)| vs.root().var_copy(&format!("p{i}"), t))
+                .collect()
+        };
+        let (ours, theirs) = (vars(&ours_vs), vars(&theirs_vs));
+        let mut opt = AdamW::new(&ours_vs);
+        opt.weight_decay = 0.05;
+        let mut reference = nn::AdamW {
+            beta1: opt.betas.0,
+            beta2: opt.betas.1,
+            wd: opt.weight_decay,
+            eps: opt.eps,
+            amsgrad: false,
+        }
+        .build(&theirs_vs, 0.0)
+        .unwrap();
+        // A loss whose gradient changes with the weights: Σ sin(p)·p² per tensor.
+        let loss = |ps: &[Tensor]| {
+            let parts: Vec<Tensor> = ps.iter().map(|p| (p.sin() * p * p).sum(None)).collect();
+            Tensor::stack(&parts, 0).sum(None)
+        };
+        for step in 0..20 {
+            let lr = learning_rate(3e-2, step, 5, 20);
+            opt.zero_grad().unwrap();
+            loss(&ours).backward();
+            opt.step(lr).unwrap();
+            reference.set_lr(lr);
+            reference.zero_grad();
+            loss(&theirs).backward();
+            reference.step();
+        }
+        for (i, (a, b)) in ours.iter().zip(&theirs).enumerate() {
+            let (a, b) = (values(a), values(b));
+            // Both moved far from the start (lr 3e-2 for 20 steps), and agree to f32 rounding.
+            assert!(a
+                .iter()
+                .zip(&values(&init[i]))
+                .any(|(x, y)| (x - y).abs() > 0.05));
+            for (j, (x, y)) in a.iter().zip(&b).enumerate() {
+                assert!(
+                    (x - y).abs() <= 1e-5 * y.abs().max(1.0),
+                    "p{i}[{j}]: {x} against {y}"
+                );
+            }
+        }
+    }
+
+    #[test]
     fn progress_line_reports_step_loss_rate_and_time_left() {
         let line = progress_line(1000, 16_000, 0.001234, 2.5e-4, 0.2);
         assert_eq!(

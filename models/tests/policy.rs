@@ -420,6 +420,24 @@ fn resumed_training_matches_an_uninterrupted_run() {
         .map(|(x, y)| (x - y).abs())
         .fold(0.0f32, f32::max);
     assert!(diff < 1e-5, "resumed run differs by {diff}");
+    // Bit for bit: the step-6 checkpoint's EMA weights, raw weights, AdamW moments and step
+    // count (the fused AdamW kernel, the EMA lerp and each step's batch, all functions of the
+    // saved state and (seed, step)).
+    let at_6 = |out: &Path| checkpoint::checkpoints_dir(out).join("step_00000006");
+    for file in [WEIGHTS_FILE, checkpoint::TRAIN_STATE_FILE] {
+        let read = |out: &Path| {
+            let mut t = Tensor::read_safetensors(at_6(out).join(file)).unwrap();
+            t.sort_by(|a, b| a.0.cmp(&b.0));
+            t
+        };
+        let (a, b) = (read(&straight), read(&split));
+        let names = |t: &[(String, Tensor)]| t.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
+        assert_eq!(names(&a), names(&b), "{file}");
+        assert!(a.iter().any(|(n, _)| n.starts_with("adam_m/")) || file == WEIGHTS_FILE);
+        for ((name, x), (_, y)) in a.iter().zip(&b) {
+            assert!(x.equal(y), "{file}: `{name}` differs after resuming");
+        }
+    }
 }
 
 fn trained_policy_dir(dir: &Path) -> std::path::PathBuf {
