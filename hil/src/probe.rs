@@ -189,7 +189,7 @@ pub fn run(args: &ProbeArgs) -> Result<ProbeReport, HilError> {
         }
         subsets.push((POURING_STEPS, pouring(&train), pouring(&heldout)));
     }
-    let features: [(&'static str, fn(&Sample) -> &[f64]); 2] = [
+    let features: [(&'static str, Feature); 2] = [
         (EMBEDDING, |s| &s.embedding),
         ("newest step's mean log-Mel (input)", |s| &s.spectrum),
     ];
@@ -335,11 +335,14 @@ fn ridge(
         })
 }
 
+/// A sample's feature vector.
+type Feature = fn(&Sample) -> &[f64];
+
 /// The features with a column of ones appended.
 fn design(samples: &[&Sample], features: &dyn Fn(&Sample) -> &[f64]) -> DMatrix<f64> {
     let d = samples.first().map_or(0, |s| features(s).len());
     DMatrix::from_fn(samples.len(), d + 1, |r, c| {
-        features(&samples[r]).get(c).copied().unwrap_or(1.0)
+        features(samples[r]).get(c).copied().unwrap_or(1.0)
     })
 }
 
