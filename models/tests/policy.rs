@@ -10,7 +10,7 @@ use avp_models::native::{
 use avp_models::normaliser::LimitsNormaliser;
 use avp_models::policy::{Observation, Policy};
 use avp_models::policy_net::{parameter_count, ObsTensors, PolicyNet};
-use avp_models::train::{self, SequenceSampler, TrainData, TrainOptions, Trainer};
+use avp_models::train::{self, SequenceSampler, StepBatch, TrainData, TrainOptions, Trainer};
 use avp_models::{CheckpointError, Engine, ModelError, ObservationError, Precision};
 use std::path::Path;
 use tch::{nn, nn::Module, Device, Kind, Tensor};
@@ -159,11 +159,16 @@ fn one_batch_is_overfitted_to_near_zero_loss() {
     ) * 2.0
         - 1.0;
     let noise = Tensor::randn(action.size(), (Kind::Float, Device::Cpu));
-    let t = [3i64, 30, 60, 95];
-    let first = trainer.step_on(&obs, &action, &t, &noise, 1e-3).unwrap();
+    let batch = StepBatch {
+        obs,
+        action,
+        t: vec![3, 30, 60, 95],
+        noise,
+    };
+    let first = trainer.step_on(&batch, 1e-3).unwrap();
     let mut last = first;
     for _ in 0..100 {
-        last = trainer.step_on(&obs, &action, &t, &noise, 1e-3).unwrap();
+        last = trainer.step_on(&batch, 1e-3).unwrap();
     }
     // Measured: 0.37 → 3.6e-4 after 100 steps, 6e-7 after 225.
     assert!(last < 0.01 * first && last < 2e-3, "loss {first} -> {last}");
@@ -182,7 +187,7 @@ fn bimodal_toy_recovers_both_modes() {
     cfg.down_dims = vec![32, 64];
     let mut trainer = Trainer::new(&cfg, FusionKind::PcState, Device::Cpu, 3).unwrap();
     let b = 32i64;
-    let obs = ObsTensors {
+    let no_information = |b: i64| ObsTensors {
         mel: None,
         points: Tensor::zeros([b, 2, cfg.n_points as i64, 3], (Kind::Float, Device::Cpu)),
         state: Tensor::zeros([b, 2, cfg.state_dim as i64], (Kind::Float, Device::Cpu)),
@@ -203,14 +208,16 @@ fn bimodal_toy_recovers_both_modes() {
             1,
         ]);
         let lr = train::learning_rate(3e-3, step, 20, 250);
-        trainer.step_on(&obs, &action, &t, &noise, lr).unwrap();
+        let batch = StepBatch {
+            obs: no_information(b),
+            action,
+            t,
+            noise,
+        };
+        trainer.step_on(&batch, lr).unwrap();
     }
     let n = 200i64;
-    let obs = ObsTensors {
-        mel: None,
-        points: Tensor::zeros([n, 2, cfg.n_points as i64, 3], (Kind::Float, Device::Cpu)),
-        state: Tensor::zeros([n, 2, cfg.state_dim as i64], (Kind::Float, Device::Cpu)),
-    };
+    let obs = no_information(n);
     let noise = Tensor::from_slice(&rng.normals((n as usize) * cfg.horizon)).view([
         n,
         cfg.horizon as i64,
@@ -413,6 +420,24 @@ fn resumed_training_matches_an_uninterrupted_run() {
         .map(|(x, y)| (x - y).abs())
         .fold(0.0f32, f32::max);
     assert!(diff < 1e-5, "resumed run differs by {diff}");
+    // Bit for bit: the step-6 checkpoint's EMA weights, raw weights, AdamW moments and step
+    // count (the fused AdamW kernel, the EMA lerp and each step's batch, all functions of the
+    // saved state and (seed, step)).
+    let at_6 = |out: &Path| checkpoint::checkpoints_dir(out).join("step_00000006");
+    for file in [WEIGHTS_FILE, checkpoint::TRAIN_STATE_FILE] {
+        let read = |out: &Path| {
+            let mut t = Tensor::read_safetensors(at_6(out).join(file)).unwrap();
+            t.sort_by(|a, b| a.0.cmp(&b.0));
+            t
+        };
+        let (a, b) = (read(&straight), read(&split));
+        let names = |t: &[(String, Tensor)]| t.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
+        assert_eq!(names(&a), names(&b), "{file}");
+        assert!(a.iter().any(|(n, _)| n.starts_with("adam_m/")) || file == WEIGHTS_FILE);
+        for ((name, x), (_, y)) in a.iter().zip(&b) {
+            assert!(x.equal(y), "{file}: `{name}` differs after resuming");
+        }
+    }
 }
 
 fn trained_policy_dir(dir: &Path) -> std::path::PathBuf {
