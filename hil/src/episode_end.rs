@@ -1,9 +1,15 @@
 //! When a learned policy's episode is over. A policy never says it is done, so the bench
 //! decides from the commanded (or measured) end-effector pose at the 10 Hz control rate
-//! ([`DoneRule`]): for pouring, once the source cup has been tilted past [`POURED_TILT`] and
+//! ([`DoneRule`]). The pose is still while it stays within [`STILL_M`] of the mean position
+//! since it came to rest, and within [`STILL_RAD`] of the rotation it came to rest in: a ball,
+//! not a per-step bound, since a diffusion policy's resting targets jitter by several
+//! millimetres from one chunk to the next. For pouring, once the source cup has been tilted past [`POURED_TILT`] and
 //! is upright again (below [`UPRIGHT_TILT`]) and still for [`STILL_STEPS`] steps; for the
-//! cabinet, after it has moved and then stayed still for [`CABINET_STILL_STEPS`] steps.
+//! cabinet, after it has moved and then stayed still with the gripper open for
+//! [`CABINET_STILL_STEPS`] steps.
 //! Otherwise the episode's time limit ([`crate::episode::max_duration_s`]) ends it.
+
+use nalgebra::Vector3;
 
 use crate::pose::Pose;
 use crate::pouring::tilt_of;
@@ -18,17 +24,21 @@ pub const UPRIGHT_TILT: f64 = 5.0 * std::f64::consts::PI / 180.0;
 pub const STILL_STEPS: usize = 5;
 /// Steps of stillness that end a cabinet episode (the expert dwells up to 8 steps mid-task).
 pub const CABINET_STILL_STEPS: usize = 20;
-/// Translation per step below which the target is still (m).
-pub const STILL_M: f64 = 0.002;
-/// Rotation per step below which the target is still (rad).
-pub const STILL_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
+/// How far the target may be from the mean of its resting positions and still be still (m);
+/// the slowest deliberate motion (the cabinet push, about 2 mm a step) leaves it within 12
+/// steps, fewer than [`CABINET_STILL_STEPS`].
+pub const STILL_M: f64 = 0.012;
+/// Gripper closure below which the cabinet's handle counts as let go.
+pub const RELEASED_CLOSURE: f64 = 0.5;
+/// How far it may turn from the rotation it came to rest in (rad).
+pub const STILL_RAD: f64 = 3.0 * std::f64::consts::PI / 180.0;
 
 /// When a policy episode counts as finished.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DoneRule {
     /// Poured, upright again and still.
     Pour,
-    /// Moved, then still for [`CABINET_STILL_STEPS`].
+    /// Moved, then still with the gripper open for [`CABINET_STILL_STEPS`].
     Cabinet,
     /// Never: the episode runs to its time limit.
     TimeLimit,
@@ -49,6 +59,8 @@ impl DoneRule {
 pub struct EpisodeEnd {
     rule: DoneRule,
     last: Option<Pose>,
+    /// The pose the current stillness began in, and the sum of its positions since.
+    rest: Option<(Pose, Vector3<f64>)>,
     poured: bool,
     moved_m: f64,
     still: usize,
@@ -61,6 +73,7 @@ impl EpisodeEnd {
         Self {
             rule,
             last: None,
+            rest: None,
             poured: false,
             moved_m: 0.0,
             still: 0,
@@ -71,11 +84,25 @@ impl EpisodeEnd {
     /// Takes the pose of the next control step; true once the episode is over (and after).
     pub fn watch(&mut self, pose: &Pose) -> bool {
         if let Some(prev) = self.last {
-            let dp = (pose.position - prev.position).norm();
-            let dr = pose.rotation.angle_to(&prev.rotation);
-            self.moved_m += dp;
-            let still = dp < STILL_M && dr < STILL_RAD;
-            self.still = if still { self.still + 1 } else { 0 };
+            self.moved_m += (pose.position - prev.position).norm();
+        }
+        let n = (self.still + 1) as f64;
+        // A cabinet is finished with the handle let go: holding it still is the push's dwell.
+        let holding = self.rule == DoneRule::Cabinet && pose.closure >= RELEASED_CLOSURE;
+        let near = |(first, sum): &(Pose, Vector3<f64>)| {
+            !holding
+                && (pose.position - sum / n).norm() < STILL_M
+                && pose.rotation.angle_to(&first.rotation) < STILL_RAD
+        };
+        match &mut self.rest {
+            Some(rest) if near(rest) => {
+                rest.1 += pose.position;
+                self.still += 1;
+            }
+            _ => {
+                self.rest = Some((*pose, pose.position));
+                self.still = 0;
+            }
         }
         self.last = Some(*pose);
         let tilt = tilt_of(&pose.rotation);
@@ -138,5 +165,33 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Feeds `n` cabinet poses, the k-th from `at(k)`, after a 10 cm approach; the step at which
+    /// the rule first says done.
+    fn cabinet_done_at(n: usize, at: impl Fn(usize) -> [f64; 3]) -> Option<usize> {
+        let mut end = EpisodeEnd::new(DoneRule::Cabinet);
+        let pose = |p: [f64; 3]| Pose {
+            position: p.into(),
+            ..Pose::from_vec10(&[0.0; 10])
+        };
+        for k in 0..10 {
+            end.watch(&pose([0.4 + 0.01 * k as f64, 0.0, 0.2]));
+        }
+        (0..n).position(|k| end.watch(&pose(at(k))))
+    }
+
+    #[test]
+    fn a_rest_that_jitters_by_millimetres_is_still_and_a_slow_push_is_not() {
+        // A policy's resting targets, ±4 mm from chunk to chunk.
+        let jitter = |k: usize| {
+            let j = if k % 2 == 0 { 0.004 } else { -0.004 };
+            [0.5 + j, 0.1 - j, 0.26]
+        };
+        let at = cabinet_done_at(40, jitter).expect("a jittering rest ends the episode");
+        assert!(at >= CABINET_STILL_STEPS, "done after {at} steps");
+        // The slowest deliberate motion: 2 mm a step for 40 steps.
+        let push = |k: usize| [0.5 + 0.002 * k as f64, 0.1, 0.2];
+        assert_eq!(cabinet_done_at(40, push), None);
     }
 }

@@ -24,6 +24,12 @@ pub struct TraceStep {
     pub tilt_measured: f64,
     /// Pouring: outflow at the lip (m³/s); cabinet: 1 while latched, else 0.
     pub flow_or_latched: f64,
+    /// The commanded end-effector position (m, robot base frame) and gripper closure (0 open,
+    /// 1 closed): where a policy went, for the episodes a picture does not explain.
+    #[serde(default)]
+    pub position_commanded: [f64; 3],
+    #[serde(default)]
+    pub closure_commanded: f64,
 }
 
 /// An episode's trace.
@@ -73,6 +79,8 @@ impl EpisodeTrace {
             tilt_commanded: tilt_of(&commanded.rotation),
             tilt_measured: tilt_of(&measured.rotation),
             flow_or_latched,
+            position_commanded: commanded.position.into(),
+            closure_commanded: commanded.closure,
         });
     }
 
@@ -123,6 +131,8 @@ pub(crate) mod tests {
                 tilt_commanded: 0.3,
                 tilt_measured: 0.29,
                 flow_or_latched: f,
+                position_commanded: [0.5, 0.0, 0.2],
+                closure_commanded: 0.0,
             })
             .collect();
         t
