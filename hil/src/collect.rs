@@ -277,13 +277,29 @@ pub fn sidecar_path(store: &Path, index: usize) -> PathBuf {
     store.join("hil").join(format!("episode_{index:06}.json"))
 }
 
+/// Drop the temporary files of sidecar writes that a kill interrupted.
+fn remove_stale_temporaries(dir: &Path) -> Result<(), HilError> {
+    let entries = std::fs::read_dir(dir).map_err(|e| HilError::io(dir, e))?;
+    for path in entries.flatten().map(|e| e.path()) {
+        if path.extension().is_some_and(|x| x == "tmp") {
+            std::fs::remove_file(&path).map_err(|e| HilError::io(&path, e))?;
+        }
+    }
+    Ok(())
+}
+
 /// Runs the collection.
 pub fn run(args: &CollectArgs) -> Result<CollectSummary, HilError> {
     let mut writer = open_writer(args)?;
     let done = writer.n_episodes();
     check_resumed(args, done)?;
     let partial = partial_path(&args.out);
-    std::fs::create_dir_all(partial.join("hil")).map_err(|e| HilError::io(&partial, e))?;
+    let sidecars = partial.join("hil");
+    if !sidecars.is_dir() {
+        std::fs::create_dir(&sidecars).map_err(|e| HilError::io(&sidecars, e))?;
+        avp_models::durable::sync_dir(&partial).map_err(|e| HilError::io(&partial, e))?;
+    }
+    remove_stale_temporaries(&sidecars)?;
     let todo = args.episodes.saturating_sub(done);
     let threads = args.threads.unwrap_or_else(default_threads).max(1);
     tracing::info!(task = %args.task, container = %args.container, todo, done, threads, "collecting");
@@ -320,8 +336,9 @@ pub fn run(args: &CollectArgs) -> Result<CollectSummary, HilError> {
             seed: r.spec.seed,
             outcome: r.verdict.metric(),
         };
+        // Durable before the episode is published, so a finished episode has its sidecar.
         let side = sidecar_path(&partial, i);
-        std::fs::write(&side, sidecar(i, &r, args.noise).to_string())
+        avp_models::durable::write_atomic(&side, sidecar(i, &r, args.noise).to_string().as_bytes())
             .map_err(|e| HilError::io(&side, e))?;
         writer.append_episode(&ep, &meta)?;
         metrics.push(r.verdict.score());

@@ -26,6 +26,7 @@ impl HilError {
     pub fn exit_code(&self) -> u8 {
         match self {
             HilError::BadInput(_) => 2,
+            HilError::Dataset(e) if e.is_bad_input() => 2,
             _ => 1,
         }
     }

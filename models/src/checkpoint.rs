@@ -6,7 +6,14 @@
 //! Loading checks, in order: the manifest parses and is ours (format, version, a valid
 //! configuration) → the weights file's sha256 matches (a corrupt or truncated file is caught
 //! before libtorch reads it) → every tensor the network needs is there with its exact shape and
-//! nothing else is. Each failure is a [`CheckpointError`].
+//! nothing else is. Each failure is a [`CheckpointError`]. The manifest is input: it is refused
+//! above [`MAX_MANIFEST_BYTES`], and its configuration must pass [`PolicyConfig::validate`]
+//! (bounded sizes, at most [`crate::config::MAX_PARAMETERS`] parameters) before any tensor is
+//! allocated from it.
+//!
+//! Saving is crash-safe: a checkpoint is written and fsynced under `DIR.tmp`, then swapped in
+//! for `DIR` in one atomic step, so `DIR` always holds a complete checkpoint (the old one until
+//! the new one is complete); pruning renames a folder away before deleting it.
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -15,6 +22,7 @@ use sha2::{Digest, Sha256};
 use tch::{nn::VarStore, Device, Tensor};
 
 use crate::config::{FusionKind, PolicyConfig};
+use crate::durable;
 use crate::error::CheckpointError;
 use crate::normaliser::LimitsNormaliser;
 
@@ -109,15 +117,17 @@ pub fn write_tensors(tensors: &[(String, Tensor)], path: &Path) -> Result<(), Ch
     Tensor::write_safetensors(&named, path).map_err(|e| io_err(path, e))
 }
 
-/// Save a checkpoint folder atomically: written under `DIR.tmp`, then renamed over `dir`.
-/// `extra` files (name, tensors) are written beside the weights.
+/// Save a checkpoint folder atomically: written under `DIR.tmp` and fsynced, then swapped in
+/// for `dir` in one step ([`durable::replace_dir`]), so `dir` is always a complete checkpoint,
+/// the old one until the new one is. `extra` files (name, tensors) are written beside the
+/// weights.
 pub fn save(
     dir: &Path,
     manifest: &Manifest,
     weights: &VarStore,
     extra: &[(&str, Vec<(String, Tensor)>)],
 ) -> Result<Manifest, CheckpointError> {
-    let tmp = dir.with_extension("tmp");
+    let tmp = durable::with_suffix(dir, ".tmp");
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(|e| io_err(&tmp, e))?;
     }
@@ -131,18 +141,27 @@ pub fn save(
     manifest.weights_sha256 = sha256_file(&weights_path)?;
     let text = serde_json::to_string_pretty(&manifest).map_err(|e| io_err(&tmp, e))?;
     std::fs::write(tmp.join(MANIFEST_FILE), text).map_err(|e| io_err(&tmp, e))?;
-    if dir.exists() {
-        std::fs::remove_dir_all(dir).map_err(|e| io_err(dir, e))?;
-    }
-    std::fs::rename(&tmp, dir).map_err(|e| io_err(dir, e))?;
+    // libtorch does not fsync: the whole tree is made durable before it is published.
+    durable::sync_tree(&tmp).map_err(|e| io_err(&tmp, e))?;
+    durable::replace_dir(&tmp, dir).map_err(|e| io_err(dir, e))?;
     Ok(manifest)
 }
+
+/// A manifest is a few kilobytes: a larger file is refused before it is read.
+pub const MAX_MANIFEST_BYTES: u64 = 1 << 20;
 
 /// Read and check a manifest (format, version, configuration).
 pub fn read_manifest(dir: &Path) -> Result<Manifest, CheckpointError> {
     let path = dir.join(MANIFEST_FILE);
     if !path.is_file() {
         return Err(CheckpointError::NotFound(dir.to_path_buf()));
+    }
+    let size = std::fs::metadata(&path).map_err(|e| io_err(&path, e))?.len();
+    if size > MAX_MANIFEST_BYTES {
+        return Err(CheckpointError::BadManifest {
+            path,
+            message: format!("{size} bytes, at most {MAX_MANIFEST_BYTES} accepted"),
+        });
     }
     let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
     let manifest: Manifest =
@@ -168,25 +187,20 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest, CheckpointError> {
     if let Err(e) = manifest.config.validate() {
         return mismatch(e.to_string());
     }
-    let dims = [
-        (
-            "action",
-            manifest.action_normaliser.dim(),
-            manifest.config.action_dim,
-        ),
-        (
-            "state",
-            manifest.state_normaliser.dim(),
-            manifest.config.state_dim,
-        ),
+    let normalisers = [
+        ("action", &manifest.action_normaliser, manifest.config.action_dim),
+        ("state", &manifest.state_normaliser, manifest.config.state_dim),
     ];
-    for (what, got, want) in dims {
-        if got != want
-            || manifest.action_normaliser.max.len() != manifest.action_normaliser.min.len()
-        {
+    for (what, n, want) in normalisers {
+        if n.min.len() != want || n.max.len() != want {
             return mismatch(format!(
-                "{what} normaliser has {got} dimensions, configuration says {want}"
+                "{what} normaliser has {} / {} dimensions, configuration says {want}",
+                n.min.len(),
+                n.max.len()
             ));
+        }
+        if n.min.iter().chain(&n.max).any(|v| !v.is_finite()) {
+            return mismatch(format!("{what} normaliser has a non-finite limit"));
         }
     }
     Ok(manifest)
@@ -254,22 +268,50 @@ pub fn checkpoints_dir(out: &Path) -> PathBuf {
     out.join("checkpoints")
 }
 
+/// The step of a periodic checkpoint folder named `step_N` (None for anything else, such as
+/// the `step_N.tmp` of a save in progress).
+fn step_of(name: &str) -> Option<u64> {
+    name.strip_prefix("step_")?.parse().ok()
+}
+
+/// The periodic checkpoints under `out`, oldest first.
+fn periodic_checkpoints(out: &Path) -> Vec<(u64, PathBuf)> {
+    let Ok(entries) = std::fs::read_dir(checkpoints_dir(out)) else {
+        return Vec::new();
+    };
+    let mut steps: Vec<(u64, PathBuf)> = entries
+        .flatten()
+        .filter_map(|e| Some((step_of(&e.file_name().to_string_lossy())?, e.path())))
+        .collect();
+    steps.sort();
+    steps
+}
+
 /// The newest periodic checkpoint under `out` (by step number in the folder name).
 pub fn latest_checkpoint(out: &Path) -> Option<PathBuf> {
-    let dir = checkpoints_dir(out);
-    let mut best: Option<(u64, PathBuf)> = None;
-    for entry in std::fs::read_dir(&dir).ok()?.flatten() {
-        let name = entry.file_name().to_string_lossy().to_string();
-        if let Some(step) = name
-            .strip_prefix("step_")
-            .and_then(|s| s.parse::<u64>().ok())
-        {
-            if entry.path().join(MANIFEST_FILE).is_file()
-                && best.as_ref().is_none_or(|(b, _)| step > *b)
-            {
-                best = Some((step, entry.path()));
-            }
+    periodic_checkpoints(out)
+        .into_iter()
+        .rev()
+        .map(|(_, p)| p)
+        .find(|p| p.join(MANIFEST_FILE).is_file())
+}
+
+/// Keep only the newest `keep` periodic checkpoints, and drop what killed saves left (their
+/// `.tmp`, `.old` and `.trash` folders). A deletion cut short never leaves a damaged
+/// checkpoint under a `step_N` name ([`durable::remove_dir`]).
+pub fn prune(out: &Path, keep: usize) {
+    let all = periodic_checkpoints(out);
+    let excess = all.len().saturating_sub(keep);
+    for (_, p) in all.into_iter().take(excess) {
+        let _ = durable::remove_dir(&p);
+    }
+    let Ok(entries) = std::fs::read_dir(checkpoints_dir(out)) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().to_string();
+        if name.starts_with("step_") && [".tmp", ".old", ".trash"].iter().any(|s| name.ends_with(s)) {
+            let _ = std::fs::remove_dir_all(e.path());
         }
     }
-    best.map(|(_, p)| p)
 }

@@ -212,57 +212,135 @@ impl PolicyConfig {
         self.n_obs * fusion.width_in_d() * self.d
     }
 
-    /// The constraints the networks rely on; a manifest's configuration is checked with this.
+    /// The constraints the networks rely on, and bounds on every size: a manifest's
+    /// configuration is input, checked with this before any tensor is allocated from it. A
+    /// valid configuration's network has at most [`MAX_PARAMETERS`] parameters
+    /// ([`parameter_bound`](Self::parameter_bound)).
     pub fn validate(&self) -> Result<(), ModelError> {
         let bad = |why: String| Err(ModelError::BadConfig(why));
-        if self.d == 0 || !self.d.is_multiple_of(self.heads.max(1)) {
+        for (name, value, lo, hi) in self.bounded_fields() {
+            if !(lo..=hi).contains(&value) {
+                return bad(format!("{name} = {value} must be between {lo} and {hi}"));
+            }
+        }
+        if !(1..=MAX_LEVELS).contains(&self.down_dims.len()) {
             return bad(format!(
-                "d = {} must be a positive multiple of heads = {}",
+                "down_dims has {} levels, expected 1 to {MAX_LEVELS}",
+                self.down_dims.len()
+            ));
+        }
+        if !self.d.is_multiple_of(self.heads) {
+            return bad(format!(
+                "d = {} must be a multiple of heads = {}",
                 self.d, self.heads
             ));
         }
-        if self.down_dims.is_empty()
-            || self
-                .down_dims
-                .iter()
-                .any(|&c| c == 0 || !c.is_multiple_of(self.groups.max(1)))
+        if self
+            .down_dims
+            .iter()
+            .any(|&c| !(1..=MAX_WIDTH).contains(&c) || !c.is_multiple_of(self.groups))
         {
             return bad(format!(
-                "down_dims {:?} must be non-empty multiples of groups = {}",
+                "down_dims {:?} must be multiples of groups = {} up to {MAX_WIDTH}",
                 self.down_dims, self.groups
             ));
         }
         let factor = 1usize << (self.down_dims.len() - 1);
-        if self.horizon == 0 || !self.horizon.is_multiple_of(factor) {
+        if !self.horizon.is_multiple_of(factor) {
             return bad(format!(
                 "horizon {} must be a multiple of {factor} for {} U-Net levels",
                 self.horizon,
                 self.down_dims.len()
             ));
         }
-        if self.kernel.is_multiple_of(2)
-            || self.step_embed < 4
-            || !self.step_embed.is_multiple_of(2)
-        {
-            return bad("kernel must be odd and step_embed even (≥ 4)".into());
+        if self.kernel.is_multiple_of(2) || !self.step_embed.is_multiple_of(2) {
+            return bad("kernel must be odd and step_embed even".into());
         }
-        if self.inference_steps == 0 || !self.train_steps.is_multiple_of(self.inference_steps) {
+        if !self.train_steps.is_multiple_of(self.inference_steps) {
             return bad(format!(
                 "train_steps {} must be a multiple of inference_steps {}",
                 self.train_steps, self.inference_steps
             ));
         }
-        if self.n_obs == 0
-            || self.n_points == 0
-            || self.audio_frames < 4
-            || self.n_mels < 4
-            || self.n_action_exec > self.horizon
-        {
-            return bad(
-                "n_obs, n_points must be positive, audio window ≥ 4×4, n_action_exec ≤ horizon"
-                    .into(),
-            );
+        if self.n_action_exec > self.horizon {
+            return bad(format!(
+                "n_action_exec {} must be at most horizon {}",
+                self.n_action_exec, self.horizon
+            ));
+        }
+        let params = self.parameter_bound();
+        if params > MAX_PARAMETERS as u128 {
+            return bad(format!(
+                "the network would have up to {params} parameters, at most {MAX_PARAMETERS} accepted"
+            ));
         }
         Ok(())
     }
+
+    /// (name, value, least, most) of every scalar size.
+    fn bounded_fields(&self) -> [(&'static str, usize, usize, usize); 16] {
+        [
+            ("d", self.d, 1, MAX_WIDTH),
+            ("n_obs", self.n_obs, 1, MAX_OBS),
+            ("horizon", self.horizon, 1, MAX_HORIZON),
+            ("n_action_exec", self.n_action_exec, 1, MAX_HORIZON),
+            ("action_dim", self.action_dim, 1, MAX_VECTOR),
+            ("state_dim", self.state_dim, 1, MAX_VECTOR),
+            ("n_points", self.n_points, 1, crate::dataset::MAX_POINTS),
+            ("audio_frames", self.audio_frames, 4, MAX_AUDIO_FRAMES),
+            ("n_mels", self.n_mels, 4, MAX_MELS),
+            ("audio_channels", self.audio_channels, 1, MAX_WIDTH),
+            ("heads", self.heads, 1, MAX_HEADS),
+            ("kernel", self.kernel, 1, MAX_KERNEL),
+            ("groups", self.groups, 1, MAX_WIDTH),
+            ("step_embed", self.step_embed, 4, MAX_WIDTH),
+            ("train_steps", self.train_steps, 1, MAX_TRAIN_STEPS),
+            ("inference_steps", self.inference_steps, 1, MAX_TRAIN_STEPS),
+        ]
+    }
+
+    /// An upper bound on the parameter count of the network of any fusion, counted from the
+    /// layer shapes (U-Net, encoders, fusion modules; a test checks it against the networks).
+    /// Exact integers: a hostile configuration cannot overflow it.
+    pub fn parameter_bound(&self) -> u128 {
+        let n = |v: usize| v as u128;
+        let (d, c, s, k) = (n(self.d), n(self.audio_channels), n(self.step_embed), n(self.kernel));
+        let levels = n(self.down_dims.len());
+        let w = n(self.down_dims.iter().copied().max().unwrap_or(0).max(self.action_dim));
+        let cond = s + n(self.n_obs) * 3 * d;
+        // Residual blocks take at most 2W channels to W: two convolutions, FiLM, residual.
+        let res_block = (3 * k + 2) * w * w + 2 * cond * w + 8 * w;
+        let unet = 4 * levels * res_block + levels * (7 * w * w + 2 * w) + 8 * s * s + 5 * s
+            + (k + 1) * w * w
+            + 4 * w;
+        let audio = 5 * c * n(self.n_mels + self.audio_frames) + 10 * c * c + 4 * c * d + 4 * c;
+        let point = 42_496 + 259 * d;
+        let state = n(self.state_dim) * d + d * d + 2 * d;
+        let fusion = 30 * d * d + 40 * d + 3 * n(self.n_obs) * d;
+        unet + audio + point + state + fusion + 3 * d
+    }
 }
+
+/// Bounds of [`PolicyConfig::validate`]: widths (D, audio channels, step embedding, U-Net
+/// channels, GroupNorm groups).
+pub const MAX_WIDTH: usize = 4096;
+/// U-Net levels.
+pub const MAX_LEVELS: usize = 8;
+/// Attention heads.
+pub const MAX_HEADS: usize = 64;
+/// Observation steps.
+pub const MAX_OBS: usize = 64;
+/// Action chunk length.
+pub const MAX_HORIZON: usize = 1024;
+/// State and action widths.
+pub const MAX_VECTOR: usize = 64;
+/// Audio window, frames.
+pub const MAX_AUDIO_FRAMES: usize = 4096;
+/// Mel bands.
+pub const MAX_MELS: usize = 256;
+/// U-Net kernel size.
+pub const MAX_KERNEL: usize = 31;
+/// DDIM training (and inference) steps.
+pub const MAX_TRAIN_STEPS: usize = 100_000;
+/// Parameters of a network (4 GiB of f32 weights; `dp3` has 259 M).
+pub const MAX_PARAMETERS: u64 = 1 << 30;

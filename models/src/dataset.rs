@@ -18,10 +18,40 @@
 //! Every array is chunked along time and compressed with zstd (numcodecs' `Zstd`, which
 //! Python's zarr reads without extra configuration).
 //!
-//! Writing is crash-safe: the writer works in `PATH.partial` and renames it to `PATH` in
-//! [`ReplayBufferWriter::finish`], so a store at `PATH` is always complete. Inside the partial
-//! store `meta/episode_ends` is written last for each episode, so an interrupted append leaves
-//! at most some rows past the last end, which [`ReplayBufferWriter::resume`] cuts off.
+//! # Crash safety
+//!
+//! A store at `PATH` is always complete: the writer works in `PATH.partial` and renames it to
+//! `PATH` in [`ReplayBufferWriter::finish`]. Inside the partial store, a kill, crash or power
+//! cut at any moment loses at most the episode being appended:
+//!
+//! - **No file is rewritten in place.** Chunks span episodes (zarr v2 chunks are a regular
+//!   grid), so appending rewrites the chunk that holds the previous episode's last rows.
+//!   zarrs' filesystem store truncates and rewrites such a file, and a kill in between left an
+//!   empty chunk and a store that could not be opened. Our store (`store::DurableStore`)
+//!   writes each file as a new one under `.avp-tmp/`, fsyncs it and renames it over the old:
+//!   every chunk and metadata file is its old version or its new one.
+//! - **An episode is published by one atomic step, after its data is durable.** The published
+//!   length of `meta/episode_ends` (its `.zarray` shape) is the single source of truth. An
+//!   append writes (1) every chunk, including the new slot of `episode_ends`, all beyond the
+//!   published shapes, then fsyncs their directories; (2) the grown `.zarray` shapes of the
+//!   data and per-episode arrays and the task names, fsync; (3) `meta/episode_ends/.zarray`,
+//!   fsync: the episode exists from that rename on. Readers use the published ends;
+//!   [`ReplayBufferWriter::resume`] cuts every array back to them.
+//! - A new store's skeleton is built in `PATH.partial.new` and renamed to `PATH.partial`
+//!   once complete, so a partial store always opens.
+//!
+//! Between steps (2) and (3) the data arrays may hold more rows than the published ends (a
+//! store in the middle of an append): our reader accepts that, Diffusion Policy's
+//! `ReplayBuffer`, which asserts equal lengths, does not; a resumed or finished store has
+//! them equal again. Why not a chunk per episode: zarr v2 has no variable chunking, and one
+//! row per chunk would mean a file per step and array.
+//!
+//! # Bounds
+//!
+//! A store is input: every array's rank, row shape and dtype are checked before it is
+//! opened, and its declared size is bounded ([`MAX_POINTS`], [`MAX_STEPS`], [`MAX_EPISODES`],
+//! [`MAX_CHUNK_BYTES`], [`MAX_ARRAY_BYTES`], [`MAX_METADATA_BYTES`]); a violation is a
+//! one-line [`DatasetError::Layout`]. No read allocates more than [`MAX_ARRAY_BYTES`].
 //!
 //! ```no_run
 //! use avp_models::dataset::{Episode, EpisodeMeta, ReplayBuffer, ReplayBufferWriter, Step};
@@ -51,10 +81,19 @@ use std::sync::Arc;
 use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
 use zarrs::array::{Array, ArrayMetadata, ArrayMetadataV2, Element, ElementOwned};
-use zarrs::filesystem::FilesystemStore;
 use zarrs::group::Group;
 use zarrs::metadata::v2::GroupMetadataV2;
 use zarrs::metadata::GroupMetadata;
+
+use crate::durable;
+use store::DurableStore;
+
+mod layout;
+mod store;
+
+pub use layout::{
+    MAX_ARRAY_BYTES, MAX_CHUNK_BYTES, MAX_EPISODES, MAX_METADATA_BYTES, MAX_POINTS, MAX_STEPS,
+};
 
 /// Robot state and action width: position 3, 6-D rotation, gripper.
 pub const STATE_DIM: usize = 10;
@@ -95,6 +134,22 @@ pub enum DatasetError {
     NonFinite(&'static str),
     #[error("empty episode")]
     EmptyEpisode,
+    #[error("`{array}`: {message}")]
+    Layout { array: String, message: String },
+}
+
+impl DatasetError {
+    /// Whether the store or the request is at fault (exit code 2) rather than the system.
+    pub fn is_bad_input(&self) -> bool {
+        !matches!(self, DatasetError::Io { .. } | DatasetError::Zarr(_))
+    }
+}
+
+fn io_err(path: &Path, e: impl std::fmt::Display) -> DatasetError {
+    DatasetError::Io {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
 }
 
 fn zerr(e: impl std::fmt::Display) -> DatasetError {
@@ -259,22 +314,29 @@ fn data_arrays(n_points: usize) -> [(&'static str, &'static str, Vec<u64>); 6] {
     ]
 }
 
+/// The per-episode arrays of `meta/`: name, numpy dtype.
+const META_ARRAYS: [(&str, &str); 3] = [
+    ("episode_ends", "<i8"),
+    ("episode_seed", "<u8"),
+    ("episode_outcome", "<f8"),
+];
+
 /// Rows per chunk: about 1 MiB per chunk, at least 16 and at most 1024 rows.
 fn time_chunk(row_bytes: u64) -> u64 {
     ((1 << 20) / row_bytes.max(1)).clamp(16, 1024)
 }
 
-fn v2_metadata(
-    dtype: &str,
-    row: &[u64],
-    item_bytes: u64,
-    fill: Value,
-) -> Result<ArrayMetadata, DatasetError> {
-    let row_bytes = row.iter().product::<u64>() * item_bytes;
+fn v2_metadata(dtype: &str, row: &[u64]) -> Result<ArrayMetadata, DatasetError> {
+    let row_bytes = row.iter().product::<u64>() * item_bytes(dtype);
     let mut shape = vec![0u64];
     shape.extend_from_slice(row);
     let mut chunks = vec![time_chunk(row_bytes)];
     chunks.extend_from_slice(row);
+    let fill = if dtype.contains('f') {
+        json!(0.0)
+    } else {
+        json!(0)
+    };
     let meta: ArrayMetadataV2 = serde_json::from_value(json!({
         "zarr_format": 2,
         "shape": shape,
@@ -293,15 +355,16 @@ fn item_bytes(dtype: &str) -> u64 {
     dtype[2..].parse().unwrap_or(1)
 }
 
-type Store = FilesystemStore;
+type Store = DurableStore;
 
 fn open_store(path: &Path) -> Result<Arc<Store>, DatasetError> {
-    FilesystemStore::new(path)
+    DurableStore::new(path)
         .map(Arc::new)
-        .map_err(|e| DatasetError::Io {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })
+        .map_err(|e| io_err(path, e))
+}
+
+fn sync(store: &Store, path: &Path) -> Result<(), DatasetError> {
+    store.sync().map_err(|e| io_err(path, e))
 }
 
 fn create_group(
@@ -316,13 +379,93 @@ fn create_group(
     group.store_metadata().map_err(zerr)
 }
 
-fn open_array(store: &Arc<Store>, path: &str) -> Result<Array<Store>, DatasetError> {
-    Array::open(store.clone(), path).map_err(|e| match e {
-        zarrs::array::ArrayCreateError::MissingMetadata => {
-            DatasetError::MissingArray(path.to_string())
+fn open_group(store: &Arc<Store>, path: &str) -> Result<Group<Store>, DatasetError> {
+    layout::check_metadata_size(store, &format!("{path}/.zattrs"))?;
+    Group::open(store.clone(), path).map_err(zerr)
+}
+
+fn create_array(store: &Arc<Store>, path: &str, dtype: &str, row: &[u64]) -> Result<(), DatasetError> {
+    let array = Array::new_with_metadata(store.clone(), path, v2_metadata(dtype, row)?)
+        .map_err(zerr)?;
+    array.store_metadata().map_err(zerr)
+}
+
+/// A data array of the layout, checked (see [`layout`]); None when the store lacks it.
+fn open_data(
+    store: &Arc<Store>,
+    name: &str,
+    dtype: &str,
+    row: &[u64],
+) -> Result<Option<Array<Store>>, DatasetError> {
+    let spec = layout::Spec {
+        dtype,
+        row,
+        max_rows: MAX_STEPS,
+    };
+    match layout::open_checked(store, &format!("/data/{name}"), &spec) {
+        Ok(a) => Ok(Some(a)),
+        Err(DatasetError::MissingArray(_)) => Ok(None),
+        Err(e) => Err(e),
+    }
+}
+
+/// A per-episode array of `meta/`, checked.
+fn open_meta(store: &Arc<Store>, name: &str) -> Result<Array<Store>, DatasetError> {
+    let (_, dtype) = META_ARRAYS
+        .iter()
+        .find(|(n, _)| *n == name)
+        .ok_or_else(|| DatasetError::MissingArray(name.to_string()))?;
+    let spec = layout::Spec {
+        dtype,
+        row: &[],
+        max_rows: MAX_EPISODES,
+    };
+    layout::open_checked(store, &format!("/meta/{name}"), &spec)
+}
+
+/// Points per cloud that `data/point_cloud` declares (None without point clouds).
+fn declared_points(store: &Store) -> Result<Option<usize>, DatasetError> {
+    let Some(meta) = layout::read_metadata(store, "/data/point_cloud")? else {
+        return Ok(None);
+    };
+    match meta.shape[..] {
+        [_, n, 3] if (1..=MAX_POINTS as u64).contains(&n) => Ok(Some(n as usize)),
+        _ => Err(DatasetError::Layout {
+            array: "data/point_cloud".into(),
+            message: format!(
+                "shape {:?}, expected (T, N, 3) with 1 ≤ N ≤ {MAX_POINTS}",
+                meta.shape
+            ),
+        }),
+    }
+}
+
+/// Every data array the store has, checked against the layout for `n_points`, each at least
+/// `steps` rows long.
+fn open_data_arrays(
+    store: &Arc<Store>,
+    n_points: usize,
+    steps: u64,
+) -> Result<Vec<(&'static str, Array<Store>)>, DatasetError> {
+    let mut arrays = Vec::new();
+    for (name, dtype, row) in data_arrays(n_points) {
+        let Some(array) = open_data(store, name, dtype, &row)? else {
+            continue;
+        };
+        if rows(&array) < steps {
+            return Err(DatasetError::Inconsistent(format!(
+                "data/{name} has {} rows, episode_ends says {steps}",
+                rows(&array)
+            )));
         }
-        other => zerr(other),
-    })
+        arrays.push((name, array));
+    }
+    Ok(arrays)
+}
+
+/// Rows of a checked array (its rank is at least 1).
+fn rows(array: &Array<Store>) -> u64 {
+    array.shape()[0]
 }
 
 fn row_len(array: &Array<Store>) -> u64 {
@@ -335,38 +478,64 @@ fn rows_subset(array: &Array<Store>, rows: Range<u64>) -> Vec<Range<u64>> {
     subset
 }
 
-/// Grow `array` by `values.len() / row_len` rows and write them; the metadata goes last so a
-/// crash mid-write leaves the old shape.
-fn append_rows<T: Element>(array: &mut Array<Store>, values: &[T]) -> Result<(), DatasetError> {
-    let start = array.shape()[0];
-    let rows = values.len() as u64 / row_len(array).max(1);
-    let mut shape = array.shape().to_vec();
-    shape[0] = start + rows;
-    array.set_shape(shape).map_err(zerr)?;
-    let subset = rows_subset(array, start..start + rows);
-    array.store_array_subset(&subset, values).map_err(zerr)?;
-    array.store_metadata().map_err(zerr)
+/// Write `values` as new rows after the array's end, leaving its stored shape (the rows a
+/// reader sees) as it was: [`store_rows`] publishes them.
+fn write_rows<T: Element>(array: &mut Array<Store>, values: &[T]) -> Result<(), DatasetError> {
+    let start = rows(array);
+    let n = values.len() as u64 / row_len(array).max(1);
+    resize(array, start + n)?;
+    let subset = rows_subset(array, start..start + n);
+    array.store_array_subset(&subset, values).map_err(zerr)
 }
 
-fn set_rows(array: &mut Array<Store>, rows: u64) -> Result<(), DatasetError> {
+fn resize(array: &mut Array<Store>, rows: u64) -> Result<(), DatasetError> {
     let mut shape = array.shape().to_vec();
     shape[0] = rows;
     array.set_shape(shape).map_err(zerr)?;
+    Ok(())
+}
+
+/// Publish the array's current shape.
+fn store_rows(array: &Array<Store>) -> Result<(), DatasetError> {
     array.store_metadata().map_err(zerr)
+}
+
+/// Cut the array back to `n` rows (a no-op when it has them).
+fn truncate(array: &mut Array<Store>, n: u64) -> Result<(), DatasetError> {
+    if rows(array) == n {
+        return Ok(());
+    }
+    resize(array, n)?;
+    store_rows(array)
 }
 
 fn read_rows<T: ElementOwned>(
     array: &Array<Store>,
     rows: Range<u64>,
 ) -> Result<Vec<T>, DatasetError> {
-    if rows.end > array.shape()[0] || rows.start > rows.end {
+    if rows.end > self::rows(array) || rows.start > rows.end {
         return Err(DatasetError::Inconsistent(format!(
             "rows {rows:?} outside an array of {} rows",
-            array.shape()[0]
+            self::rows(array)
         )));
     }
     let subset = rows_subset(array, rows);
     array.retrieve_array_subset::<Vec<T>>(&subset).map_err(zerr)
+}
+
+/// The published episode ends, checked to increase.
+fn read_ends(ends: &Array<Store>) -> Result<Vec<i64>, DatasetError> {
+    let values: Vec<i64> = read_rows(ends, 0..rows(ends))?;
+    let mut previous = 0i64;
+    for &end in &values {
+        if end <= previous {
+            return Err(DatasetError::Inconsistent(format!(
+                "episode_ends not increasing at {end}"
+            )));
+        }
+        previous = end;
+    }
+    Ok(values)
 }
 
 fn string_list(attributes: &serde_json::Map<String, Value>, key: &str) -> Option<Vec<String>> {
@@ -378,11 +547,44 @@ fn string_list(attributes: &serde_json::Map<String, Value>, key: &str) -> Option
         .collect()
 }
 
+/// The per-episode records of the first `n` episodes.
+fn read_metas(store: &Arc<Store>, n: usize) -> Result<Vec<EpisodeMeta>, DatasetError> {
+    let group = open_group(store, "/meta")?;
+    let names = |key: &str| match string_list(group.attributes(), key) {
+        None => Err(DatasetError::MissingArray(format!("meta {key}"))),
+        Some(l) if l.len() < n => Err(DatasetError::Inconsistent(format!(
+            "fewer {key} names than episodes"
+        ))),
+        Some(l) => Ok(l),
+    };
+    let (tasks, containers) = (names("episode_task")?, names("episode_container")?);
+    let seeds: Vec<u64> = read_rows(&open_meta(store, "episode_seed")?, 0..n as u64)?;
+    let outcomes: Vec<f64> = read_rows(&open_meta(store, "episode_outcome")?, 0..n as u64)?;
+    Ok((0..n)
+        .map(|i| EpisodeMeta {
+            task: tasks[i].clone(),
+            container: containers[i].clone(),
+            seed: seeds[i],
+            outcome: outcomes[i],
+        })
+        .collect())
+}
+
 /// The per-episode arrays of `meta/`.
 struct MetaArrays {
     ends: Array<Store>,
     seed: Array<Store>,
     outcome: Array<Store>,
+}
+
+impl MetaArrays {
+    fn open(store: &Arc<Store>) -> Result<Self, DatasetError> {
+        Ok(Self {
+            ends: open_meta(store, "episode_ends")?,
+            seed: open_meta(store, "episode_seed")?,
+            outcome: open_meta(store, "episode_outcome")?,
+        })
+    }
 }
 
 /// Writes a replay buffer episode by episode; see the module documentation.
@@ -398,9 +600,33 @@ pub struct ReplayBufferWriter {
 }
 
 fn partial_path(path: &Path) -> PathBuf {
-    let mut name = path.as_os_str().to_owned();
-    name.push(".partial");
-    PathBuf::from(name)
+    durable::with_suffix(path, ".partial")
+}
+
+/// Build an empty store in `dir` (which must not exist) and make it durable.
+fn write_skeleton(dir: &Path, n_points: usize) -> Result<(), DatasetError> {
+    std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
+    let store = open_store(dir)?;
+    let root_attrs = json!({
+        "avp_format": FORMAT_VERSION,
+        "n_points": n_points,
+        "control_rate_hz": CONTROL_RATE_HZ,
+        "frames_per_step": FRAMES_PER_STEP,
+        "n_mels": N_MELS,
+    });
+    let object = |v: Value| v.as_object().cloned().unwrap_or_default();
+    create_group(&store, "/", object(root_attrs))?;
+    create_group(&store, "/data", Default::default())?;
+    let meta_attrs = json!({"episode_task": [], "episode_container": []});
+    create_group(&store, "/meta", object(meta_attrs))?;
+    for (name, dtype, row) in data_arrays(n_points) {
+        create_array(&store, &format!("/data/{name}"), dtype, &row)?;
+    }
+    for (name, dtype) in META_ARRAYS {
+        create_array(&store, &format!("/meta/{name}"), dtype, &[])?;
+    }
+    sync(&store, dir)?;
+    durable::sync_dir(dir).map_err(|e| io_err(dir, e))
 }
 
 impl ReplayBufferWriter {
@@ -408,147 +634,77 @@ impl ReplayBufferWriter {
     /// or an unfinished `path.partial` exists (use [`resume`](Self::resume) for the latter).
     pub fn create(path: impl AsRef<Path>, n_points: usize) -> Result<Self, DatasetError> {
         let final_path = path.as_ref().to_path_buf();
+        if !(1..=MAX_POINTS).contains(&n_points) {
+            return Err(DatasetError::Layout {
+                array: "data/point_cloud".into(),
+                message: format!("{n_points} points per cloud, expected 1 to {MAX_POINTS}"),
+            });
+        }
         let partial = partial_path(&final_path);
         for p in [&final_path, &partial] {
             if p.exists() {
                 return Err(DatasetError::Exists(p.clone()));
             }
         }
-        std::fs::create_dir_all(&partial).map_err(|e| DatasetError::Io {
-            path: partial.clone(),
-            message: e.to_string(),
-        })?;
-        let store = open_store(&partial)?;
-        let root_attrs = json!({
-            "avp_format": FORMAT_VERSION,
-            "n_points": n_points,
-            "control_rate_hz": CONTROL_RATE_HZ,
-            "frames_per_step": FRAMES_PER_STEP,
-            "n_mels": N_MELS,
-        });
-        create_group(
-            &store,
-            "/",
-            root_attrs.as_object().cloned().unwrap_or_default(),
-        )?;
-        create_group(&store, "/data", Default::default())?;
-        let meta_attrs = json!({"episode_task": [], "episode_container": []});
-        create_group(
-            &store,
-            "/meta",
-            meta_attrs.as_object().cloned().unwrap_or_default(),
-        )?;
-        let mut data = Vec::new();
-        for (name, dtype, row) in data_arrays(n_points) {
-            let fill = if dtype.contains('f') {
-                json!(0.0)
-            } else {
-                json!(0)
-            };
-            let md = v2_metadata(dtype, &row, item_bytes(dtype), fill)?;
-            let array = Array::new_with_metadata(store.clone(), &format!("/data/{name}"), md)
-                .map_err(zerr)?;
-            array.store_metadata().map_err(zerr)?;
-            data.push(array);
+        // A skeleton left by a create that was killed is ours to replace.
+        let staging = durable::with_suffix(&partial, ".new");
+        if staging.exists() {
+            std::fs::remove_dir_all(&staging).map_err(|e| io_err(&staging, e))?;
         }
-        let meta_array =
-            |name: &str, dtype: &str, fill: Value| -> Result<Array<Store>, DatasetError> {
-                let md = v2_metadata(dtype, &[], 8, fill)?;
-                let array = Array::new_with_metadata(store.clone(), &format!("/meta/{name}"), md)
-                    .map_err(zerr)?;
-                array.store_metadata().map_err(zerr)?;
-                Ok(array)
-            };
-        let meta = MetaArrays {
-            ends: meta_array("episode_ends", "<i8", json!(0))?,
-            seed: meta_array("episode_seed", "<u8", json!(0))?,
-            outcome: meta_array("episode_outcome", "<f8", json!(0.0))?,
-        };
-        Ok(Self {
-            final_path,
-            partial_path: partial,
-            store,
-            n_points,
-            data,
-            meta,
-            ends: Vec::new(),
-            metas: Vec::new(),
-        })
+        write_skeleton(&staging, n_points)?;
+        durable::rename(&staging, &partial).map_err(|e| io_err(&partial, e))?;
+        Self::resume(final_path)
     }
 
-    /// Continue an interrupted write of `path` (i.e. `path.partial`): complete episodes are kept,
-    /// rows of an episode whose append did not finish are dropped.
+    /// Continue an interrupted write of `path` (i.e. `path.partial`): the published episodes
+    /// are kept, every array is cut back to them (dropping what an unfinished append wrote).
     pub fn resume(path: impl AsRef<Path>) -> Result<Self, DatasetError> {
         let final_path = path.as_ref().to_path_buf();
         let partial = partial_path(&final_path);
-        if !partial.exists() {
+        if !partial.join(".zgroup").is_file() {
             return Err(DatasetError::NotFound(partial));
         }
         let store = open_store(&partial)?;
-        let root = Group::open(store.clone(), "/").map_err(zerr)?;
+        store.clear_staging().map_err(|e| io_err(&partial, e))?;
+        let root = open_group(&store, "/")?;
         let n_points = root
             .attributes()
             .get("n_points")
             .and_then(Value::as_u64)
-            .ok_or_else(|| DatasetError::Inconsistent("root attribute n_points missing".into()))?
-            as usize;
-        let meta_group = Group::open(store.clone(), "/meta").map_err(zerr)?;
-        let tasks = string_list(meta_group.attributes(), "episode_task").unwrap_or_default();
-        let containers =
-            string_list(meta_group.attributes(), "episode_container").unwrap_or_default();
-        let mut meta = MetaArrays {
-            ends: open_array(&store, "/meta/episode_ends")?,
-            seed: open_array(&store, "/meta/episode_seed")?,
-            outcome: open_array(&store, "/meta/episode_outcome")?,
-        };
-        // An episode counts only once all of its records exist; episode_ends is written last.
-        let n = [
-            meta.ends.shape()[0],
-            meta.seed.shape()[0],
-            meta.outcome.shape()[0],
-            tasks.len() as u64,
-            containers.len() as u64,
-        ]
-        .into_iter()
-        .min()
-        .unwrap_or(0);
-        let ends: Vec<i64> = read_rows(&meta.ends, 0..n)?;
-        let seeds: Vec<u64> = read_rows(&meta.seed, 0..n)?;
-        let outcomes: Vec<f64> = read_rows(&meta.outcome, 0..n)?;
+            .filter(|n| (1..=MAX_POINTS as u64).contains(n))
+            .ok_or_else(|| {
+                DatasetError::Inconsistent(format!(
+                    "root attribute n_points missing or not in 1..={MAX_POINTS}"
+                ))
+            })? as usize;
+        let mut meta = MetaArrays::open(&store)?;
+        let ends = read_ends(&meta.ends)?;
+        let n = ends.len();
+        let metas = read_metas(&store, n)?;
         let steps = ends.last().copied().unwrap_or(0) as u64;
         let mut data = Vec::new();
-        for (name, _, _) in data_arrays(n_points) {
-            let mut array = open_array(&store, &format!("/data/{name}"))?;
-            if array.shape()[0] < steps {
-                return Err(DatasetError::Inconsistent(format!(
-                    "data/{name} is shorter than episode_ends says"
-                )));
-            }
-            set_rows(&mut array, steps)?;
-            data.push(array);
+        for (name, mut array) in open_data_arrays(&store, n_points, steps)? {
+            truncate(&mut array, steps)?;
+            data.push((name, array));
         }
-        for array in [&mut meta.ends, &mut meta.seed, &mut meta.outcome] {
-            set_rows(array, n)?;
+        if data.len() != data_arrays(n_points).len() {
+            return Err(DatasetError::MissingArray("a data/ array".into()));
         }
-        let metas = (0..n as usize)
-            .map(|i| EpisodeMeta {
-                task: tasks[i].clone(),
-                container: containers[i].clone(),
-                seed: seeds[i],
-                outcome: outcomes[i],
-            })
-            .collect();
-        let mut writer = Self {
+        for array in [&mut meta.seed, &mut meta.outcome] {
+            truncate(array, n as u64)?;
+        }
+        let writer = Self {
             final_path,
             partial_path: partial,
             store,
             n_points,
-            data,
+            data: data.into_iter().map(|(_, a)| a).collect(),
             meta,
             ends,
             metas,
         };
         writer.store_meta_attributes()?;
+        sync(&writer.store, &writer.partial_path)?;
         Ok(writer)
     }
 
@@ -562,29 +718,17 @@ impl ReplayBufferWriter {
         self.n_points
     }
 
-    fn store_meta_attributes(&mut self) -> Result<(), DatasetError> {
+    fn store_meta_attributes(&self) -> Result<(), DatasetError> {
+        let names = |f: fn(&EpisodeMeta) -> &str| json!(self.metas.iter().map(f).collect::<Vec<_>>());
         let mut attrs = serde_json::Map::new();
-        attrs.insert(
-            "episode_task".into(),
-            json!(self
-                .metas
-                .iter()
-                .map(|m| m.task.as_str())
-                .collect::<Vec<_>>()),
-        );
-        attrs.insert(
-            "episode_container".into(),
-            json!(self
-                .metas
-                .iter()
-                .map(|m| m.container.as_str())
-                .collect::<Vec<_>>()),
-        );
+        attrs.insert("episode_task".into(), names(|m| &m.task));
+        attrs.insert("episode_container".into(), names(|m| &m.container));
         create_group(&self.store, "/meta", attrs)
     }
 
     /// Append one complete episode; when this returns Ok the episode is durable in the partial
-    /// store (a later [`resume`](Self::resume) keeps it).
+    /// store (a later [`resume`](Self::resume) keeps it). See the module documentation for the
+    /// order of the writes.
     pub fn append_episode(
         &mut self,
         episode: &Episode,
@@ -602,18 +746,28 @@ impl ReplayBufferWriter {
             });
         }
         episode.validate()?;
-        append_rows(&mut self.data[0], &episode.point_cloud)?;
-        append_rows(&mut self.data[1], &episode.state)?;
-        append_rows(&mut self.data[2], &episode.action)?;
-        append_rows(&mut self.data[3], &episode.audio_mel)?;
-        append_rows(&mut self.data[4], &episode.onset)?;
-        append_rows(&mut self.data[5], &episode.onset_strength)?;
-        append_rows(&mut self.meta.seed, &[meta.seed])?;
-        append_rows(&mut self.meta.outcome, &[meta.outcome])?;
+        let end = self.ends.last().copied().unwrap_or(0) + episode.len() as i64;
+        // (1) New rows, beyond every published shape.
+        write_rows(&mut self.data[0], &episode.point_cloud)?;
+        write_rows(&mut self.data[1], &episode.state)?;
+        write_rows(&mut self.data[2], &episode.action)?;
+        write_rows(&mut self.data[3], &episode.audio_mel)?;
+        write_rows(&mut self.data[4], &episode.onset)?;
+        write_rows(&mut self.data[5], &episode.onset_strength)?;
+        write_rows(&mut self.meta.seed, &[meta.seed])?;
+        write_rows(&mut self.meta.outcome, &[meta.outcome])?;
+        write_rows(&mut self.meta.ends, &[end])?;
+        sync(&self.store, &self.partial_path)?;
+        // (2) The grown shapes and names, still unpublished: episode_ends says where to stop.
+        for array in self.data.iter().chain([&self.meta.seed, &self.meta.outcome]) {
+            store_rows(array)?;
+        }
         self.metas.push(meta.clone());
         self.store_meta_attributes()?;
-        let end = self.ends.last().copied().unwrap_or(0) + episode.len() as i64;
-        append_rows(&mut self.meta.ends, &[end])?;
+        sync(&self.store, &self.partial_path)?;
+        // (3) Publish: one rename.
+        store_rows(&self.meta.ends)?;
+        sync(&self.store, &self.partial_path)?;
         self.ends.push(end);
         Ok(())
     }
@@ -623,90 +777,58 @@ impl ReplayBufferWriter {
         if self.final_path.exists() {
             return Err(DatasetError::Exists(self.final_path));
         }
-        std::fs::rename(&self.partial_path, &self.final_path).map_err(|e| DatasetError::Io {
-            path: self.final_path.clone(),
-            message: e.to_string(),
-        })?;
+        self.store
+            .clear_staging()
+            .map_err(|e| io_err(&self.partial_path, e))?;
+        durable::rename(&self.partial_path, &self.final_path)
+            .map_err(|e| io_err(&self.final_path, e))?;
         Ok(self.final_path)
     }
 }
 
 /// A replay buffer opened for reading (ours, or a DP3 / Diffusion-Policy store: arrays or
-/// per-episode records that a store lacks give [`DatasetError::MissingArray`] when read).
+/// per-episode records that a store lacks give [`DatasetError::MissingArray`] when read; arrays
+/// it has must have our layout).
 pub struct ReplayBuffer {
     path: PathBuf,
-    store: Arc<Store>,
     n_points: usize,
     ends: Vec<usize>,
     metas: Option<Vec<EpisodeMeta>>,
+    data: Vec<(&'static str, Array<Store>)>,
 }
 
 impl ReplayBuffer {
-    /// Open the store at `path` and check that its episode ends are consistent with its data.
+    /// Open the store at `path` and check its layout and that its episode ends are consistent
+    /// with its data.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, DatasetError> {
         let path = path.as_ref().to_path_buf();
         if !path.join(".zgroup").is_file() {
             return Err(DatasetError::NotFound(path));
         }
         let store = open_store(&path)?;
-        let ends_array = open_array(&store, "/meta/episode_ends")?;
-        let raw_ends: Vec<i64> = read_rows(&ends_array, 0..ends_array.shape()[0])?;
-        let mut ends = Vec::with_capacity(raw_ends.len());
-        let mut previous = 0i64;
-        for &end in &raw_ends {
-            if end <= previous {
-                return Err(DatasetError::Inconsistent(format!(
-                    "episode_ends not increasing at {end}"
-                )));
-            }
-            previous = end;
-            ends.push(end as usize);
-        }
+        let ends: Vec<usize> = read_ends(&open_meta(&store, "episode_ends")?)?
+            .into_iter()
+            .map(|e| e as usize)
+            .collect();
         let steps = ends.last().copied().unwrap_or(0) as u64;
-        let state = open_array(&store, "/data/state")?;
-        if state.shape()[0] < steps {
-            return Err(DatasetError::Inconsistent(format!(
-                "data/state has {} rows, episode_ends says {steps}",
-                state.shape()[0]
-            )));
+        let n_points = declared_points(&store)?;
+        let data = open_data_arrays(&store, n_points.unwrap_or(1), steps)?;
+        if !data.iter().any(|(name, _)| *name == "state") {
+            return Err(DatasetError::MissingArray("/data/state".into()));
         }
-        let n_points = match open_array(&store, "/data/point_cloud") {
-            Ok(a) => a.shape().get(1).copied().unwrap_or(0) as usize,
-            Err(DatasetError::MissingArray(_)) => 0,
+        // A foreign store may lack our per-episode records; damaged ones are an error.
+        let metas = match read_metas(&store, ends.len()) {
+            Ok(m) => Some(m),
+            Err(DatasetError::MissingArray(_)) => None,
             Err(e) => return Err(e),
         };
-        let metas = Self::read_metas(&store, ends.len()).ok();
         Ok(Self {
             path,
-            store,
-            n_points,
+            n_points: n_points.unwrap_or(0),
             ends,
             metas,
+            data,
         })
-    }
-
-    fn read_metas(store: &Arc<Store>, n: usize) -> Result<Vec<EpisodeMeta>, DatasetError> {
-        let group = Group::open(store.clone(), "/meta").map_err(zerr)?;
-        let tasks = string_list(group.attributes(), "episode_task")
-            .ok_or_else(|| DatasetError::MissingArray("meta episode_task".into()))?;
-        let containers = string_list(group.attributes(), "episode_container")
-            .ok_or_else(|| DatasetError::MissingArray("meta episode_container".into()))?;
-        let seeds: Vec<u64> = read_rows(&open_array(store, "/meta/episode_seed")?, 0..n as u64)?;
-        let outcomes: Vec<f64> =
-            read_rows(&open_array(store, "/meta/episode_outcome")?, 0..n as u64)?;
-        if tasks.len() < n || containers.len() < n {
-            return Err(DatasetError::Inconsistent(
-                "fewer task names than episodes".into(),
-            ));
-        }
-        Ok((0..n)
-            .map(|i| EpisodeMeta {
-                task: tasks[i].clone(),
-                container: containers[i].clone(),
-                seed: seeds[i],
-                outcome: outcomes[i],
-            })
-            .collect())
     }
 
     pub fn path(&self) -> &Path {
@@ -749,8 +871,12 @@ impl ReplayBuffer {
         name: &str,
         rows: Range<usize>,
     ) -> Result<Vec<T>, DatasetError> {
-        let array = open_array(&self.store, &format!("/data/{name}"))?;
-        read_rows(&array, rows.start as u64..rows.end as u64)
+        let (_, array) = self
+            .data
+            .iter()
+            .find(|(n, _)| *n == name)
+            .ok_or_else(|| DatasetError::MissingArray(format!("/data/{name}")))?;
+        read_rows(array, rows.start as u64..rows.end as u64)
     }
 
     /// `rows`×N×3 points.
@@ -803,19 +929,10 @@ impl ReplayBuffer {
     /// (cheap; recorded in checkpoints so a model can name the data it was trained on).
     pub fn fingerprint(&self) -> String {
         let mut hasher = Sha256::new();
-        for name in [
-            "point_cloud",
-            "state",
-            "action",
-            "audio_mel",
-            "onset",
-            "onset_strength",
-        ] {
-            if let Ok(a) = open_array(&self.store, &format!("/data/{name}")) {
-                hasher.update(name.as_bytes());
-                for d in a.shape() {
-                    hasher.update(d.to_le_bytes());
-                }
+        for (name, a) in &self.data {
+            hasher.update(name.as_bytes());
+            for d in a.shape() {
+                hasher.update(d.to_le_bytes());
             }
         }
         for e in &self.ends {

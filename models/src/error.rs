@@ -40,10 +40,9 @@ impl ModelError {
             | ModelError::BadConfig(_)
             | ModelError::Device(_)
             | ModelError::Observation(_) => true,
-            ModelError::Dataset(e) => {
-                matches!(e, DatasetError::NotFound(_) | DatasetError::Exists(_))
-            }
-            ModelError::Checkpoint(e) => matches!(e, CheckpointError::NotFound(_)),
+            ModelError::Dataset(e) => e.is_bad_input(),
+            // A damaged, hostile or foreign checkpoint is the file's fault, not the system's.
+            ModelError::Checkpoint(e) => !matches!(e, CheckpointError::Io { .. }),
             _ => false,
         }
     }

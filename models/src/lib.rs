@@ -12,6 +12,7 @@ pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod dataset;
+pub mod durable;
 pub mod ddim;
 pub mod ema;
 pub mod error;

@@ -592,28 +592,6 @@ fn manifest_for(
     m
 }
 
-/// Keep only the newest `keep` periodic checkpoints.
-fn prune_checkpoints(out: &Path, keep: usize) {
-    let dir = checkpoint::checkpoints_dir(out);
-    let Ok(entries) = std::fs::read_dir(&dir) else {
-        return;
-    };
-    let mut steps: Vec<(u64, PathBuf)> = entries
-        .flatten()
-        .filter_map(|e| {
-            let n = e.file_name().to_string_lossy().to_string();
-            n.strip_prefix("step_")
-                .and_then(|s| s.parse().ok())
-                .map(|s| (s, e.path()))
-        })
-        .collect();
-    steps.sort();
-    let excess = steps.len().saturating_sub(keep);
-    for (_, p) in steps.into_iter().take(excess) {
-        let _ = std::fs::remove_dir_all(p);
-    }
-}
-
 /// `avp train`: train a policy on a replay buffer; the result is `OUT/policy/` (EMA weights),
 /// with periodic checkpoints under `OUT/checkpoints/`.
 pub fn train(opts: &TrainOptions) -> Result<TrainReport, ModelError> {
@@ -695,7 +673,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport, ModelError> {
                 &trainer.ema_vs,
                 &[(checkpoint::TRAIN_STATE_FILE, trainer.train_state())],
             )?;
-            prune_checkpoints(&opts.out, 2);
+            checkpoint::prune(&opts.out, 2);
             if log_lines {
                 let per_step = started.elapsed().as_secs_f64() / (done - first_step) as f64;
                 eprintln!(

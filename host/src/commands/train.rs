@@ -13,6 +13,8 @@ use anyhow::Context;
 use avp_models::train::{self, PretrainOptions, TrainOptions};
 use avp_models::{FusionKind, PolicyConfig};
 
+use crate::BadInput;
+
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Replay buffer (Zarr v2, DP3 layout) to train on.
@@ -99,8 +101,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     opts.checkpoint_every = args.checkpoint_every;
     opts.audio_pretrained = audio_pretrained;
     opts.progress = !args.quiet;
-    let report =
-        train::train(&opts).with_context(|| format!("training on {}", args.data.display()))?;
+    // A damaged or hostile store or checkpoint is bad input: exit code 2.
+    let report = train::train(&opts).map_err(|e| {
+        let message = format!("training on {}: {e}", args.data.display());
+        if e.is_bad_input() {
+            BadInput::msg(message)
+        } else {
+            anyhow::anyhow!(message)
+        }
+    })?;
     if let Some(step) = report.resumed_from {
         eprintln!("resumed from step {step}");
     }

@@ -400,7 +400,7 @@ pub fn open_writer(
             return Err(DatasetError::Exists(store.to_path_buf()));
         }
         // The writer appends to a partial store only: reopen the published one as such.
-        std::fs::rename(store, &partial).map_err(|e| DatasetError::Io {
+        avp_models::durable::rename(store, &partial).map_err(|e| DatasetError::Io {
             path: store.to_path_buf(),
             message: e.to_string(),
         })?;

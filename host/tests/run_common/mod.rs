@@ -3,6 +3,8 @@
 //! cloud server on the simulator's stream, a small replay buffer, and config files.
 #![allow(dead_code)]
 
+pub mod record;
+
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
