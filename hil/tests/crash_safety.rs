@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use kill_common::{Landings, SplitMix64};
 
-const EPISODES: usize = 3;
+const EPISODES: usize = 4;
 
 fn collect(out: &Path, resume: bool) -> Child {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_avp-hil"));
@@ -96,7 +96,7 @@ fn killed_collections_resume_to_the_uninterrupted_store() {
             let resume = kill_common::partial(&out).exists();
             resumes += usize::from(resume);
             let mut child = collect(&out, resume);
-            let after = run_time.mul_f64(rng.uniform() * 1.2);
+            let after = run_time.mul_f64(rng.uniform() * 0.8);
             let staged = (rng.uniform() < 0.5).then(|| 1 + rng.below(8) as u32);
             if landings.kills >= target || !kill_later(&mut child, &out, after, staged) {
                 finish(child);

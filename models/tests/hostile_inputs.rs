@@ -67,7 +67,7 @@ fn hostile_manifests_are_one_line_errors() {
         ("inference_steps = 0", Box::new(|m| m["config"]["inference_steps"] = json!(0))),
         ("n_action_exec = 0", Box::new(|m| m["config"]["n_action_exec"] = json!(0))),
         ("state_dim = 0", Box::new(|m| m["config"]["state_dim"] = json!(0))),
-        ("short normaliser", Box::new(|m| m["action_normaliser"]["max"] = json!([1.0; 3]))),
+        ("short normaliser", Box::new(|m| m["action_normaliser"]["max"] = json!(vec![1.0; 3]))),
     ];
     for (what, edit) in cases {
         let case = dir.path().join(what.replace(' ', "_"));
