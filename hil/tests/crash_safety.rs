@@ -132,23 +132,88 @@ fn killed_collections_resume_to_the_uninterrupted_store() {
     );
 }
 
-/// Hostile stores and manifests stop the bench's commands with one line and exit code 2.
+/// Wait until `path` exists, at most `limit`.
+fn wait_for_file(path: &Path, child: &mut Child, limit: Duration) {
+    let deadline = Instant::now() + limit;
+    while !path.exists() {
+        assert!(Instant::now() < deadline, "{} never appeared", path.display());
+        assert!(child.try_wait().unwrap().is_none(), "it ended first");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+fn hil(args: &[&str], paths: &[(&str, &Path)]) -> std::process::Output {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_avp-hil"));
+    cmd.args(args);
+    for (flag, path) in paths {
+        if !flag.is_empty() {
+            cmd.arg(flag);
+        }
+        cmd.arg(path);
+    }
+    cmd.output().unwrap()
+}
+
+/// Copy the directory tree `from` to `to`.
+fn copy_tree(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_tree(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), target).unwrap();
+        }
+    }
+}
+
+/// Hostile stores and manifests stop the bench's commands (`collect --resume`, `render`,
+/// `eval`) with one line and exit code 2, never a panic.
 #[test]
 fn hostile_inputs_stop_the_bench_with_one_line() {
+    use serde_json::json;
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("c.zarr");
     let mut child = collect(&out, false);
     // Interrupted once it has begun: a partial store to resume.
-    while !kill_common::partial(&out).join("meta/episode_ends/.zarray").exists() {
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    let ends = kill_common::partial(&out).join("meta/episode_ends/.zarray");
+    wait_for_file(&ends, &mut child, Duration::from_secs(60));
     kill_common::kill(&mut child);
     let p = kill_common::partial(&out);
-    kill_common::edit_zarray(&p, "meta/episode_ends", "shape", serde_json::json!([]));
+    kill_common::edit_zarray(&p, "meta/episode_ends", "shape", json!([]));
     let resumed = collect(&out, true).wait_with_output().unwrap();
     let err = kill_common::assert_bad_input(&resumed, "zero-dimensional episode_ends");
     assert!(err.contains("episode_ends"), "{err}");
 
+    // `render` of a finished store whose arrays were edited.
+    let good = dir.path().join("good.zarr");
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_avp-hil"));
+    cmd.args(["collect", "--task", "cabinet", "--seed", "5", "--threads", "1"])
+        .args(["--points", "64", "--episodes", "1", "--out"])
+        .arg(&good);
+    assert!(cmd.output().unwrap().status.success());
+    let fig = dir.path().join("fig");
+    let drawn = hil(&["render"], &[("", &good), ("--out", &fig)]);
+    assert!(drawn.status.success(), "{}", String::from_utf8_lossy(&drawn.stderr));
+    let huge = 1u64 << 40;
+    let cases = [
+        ("zero-dimensional state", "data/state", json!([]), "state"),
+        ("mel rows 32 wide", "data/audio_mel", json!([1, 10, 32]), "audio_mel"),
+        ("state rows huge", "data/state", json!([huge, 10]), "state"),
+        ("points huge", "data/point_cloud", json!([1, huge, 3]), "point_cloud"),
+        ("episode_ends huge", "meta/episode_ends", json!([huge]), "episode_ends"),
+    ];
+    for (what, array, shape, needle) in cases {
+        let case = dir.path().join(format!("{}.zarr", what.replace(' ', "_")));
+        copy_tree(&good, &case);
+        kill_common::edit_zarray(&case, array, "shape", shape);
+        let rendered = hil(&["render"], &[("", &case), ("--out", &fig)]);
+        let err = kill_common::assert_bad_input(&rendered, what);
+        assert!(err.contains(needle), "{what}: {err}");
+    }
+
+    // `eval` of checkpoints whose manifest or weights were edited.
     let policy = dir.path().join("policy");
     let norm = avp_models::normaliser::LimitsNormaliser {
         min: vec![-1.0; 10],
@@ -161,16 +226,55 @@ fn hostile_inputs_stop_the_bench_with_one_line() {
         1,
     )
     .unwrap();
-    let manifest = policy.join(avp_models::checkpoint::MANIFEST_FILE);
-    let mut m: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&manifest).unwrap()).unwrap();
-    m["config"]["heads"] = serde_json::json!(0);
-    std::fs::write(&manifest, m.to_string()).unwrap();
-    let eval = Command::new(env!("CARGO_BIN_EXE_avp-hil"))
-        .args(["eval", "--episodes", "1", "--policy"])
-        .arg(&policy)
-        .output()
-        .unwrap();
-    let err = kill_common::assert_bad_input(&eval, "heads = 0");
-    assert!(err.contains("heads"), "{err}");
+    type Edit = Box<dyn Fn(&Path)>;
+    let manifest_edit = |f: fn(&mut serde_json::Value)| -> Edit {
+        Box::new(move |ckpt: &Path| {
+            let file = ckpt.join(avp_models::checkpoint::MANIFEST_FILE);
+            let mut m: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
+            f(&mut m);
+            std::fs::write(&file, m.to_string()).unwrap();
+        })
+    };
+    let cases: Vec<(&str, Edit, &str)> = vec![
+        ("heads = 0", manifest_edit(|m| m["config"]["heads"] = json!(0)), "heads"),
+        ("groups = 0", manifest_edit(|m| m["config"]["groups"] = json!(0)), "groups"),
+        (
+            "65 U-Net levels",
+            manifest_edit(|m| m["config"]["down_dims"] = json!(vec![32; 65])),
+            "down_dims",
+        ),
+        (
+            "d huge",
+            manifest_edit(|m| m["config"]["d"] = json!(1u64 << 40)),
+            "d = ",
+        ),
+        (
+            "truncated weights",
+            Box::new(|ckpt: &Path| {
+                let w = ckpt.join(avp_models::checkpoint::WEIGHTS_FILE);
+                let len = std::fs::metadata(&w).unwrap().len();
+                std::fs::OpenOptions::new().write(true).open(&w).unwrap().set_len(len / 2).unwrap();
+            }),
+            "sha256",
+        ),
+        (
+            "not a manifest",
+            Box::new(|ckpt: &Path| {
+                std::fs::write(ckpt.join(avp_models::checkpoint::MANIFEST_FILE), "{").unwrap();
+            }),
+            "manifest",
+        ),
+    ];
+    for (what, edit, needle) in cases {
+        let case = dir.path().join(what.replace([' ', '='], "_"));
+        copy_tree(&policy, &case);
+        edit(&case);
+        let eval = hil(
+            &["eval", "--episodes", "1"],
+            &[("--policy", &case), ("--out", &dir.path().join("eval"))],
+        );
+        let err = kill_common::assert_bad_input(&eval, what);
+        assert!(err.contains(needle), "{what}: {err}");
+    }
 }

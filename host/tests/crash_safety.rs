@@ -265,14 +265,140 @@ fn killed_training_resumes_from_its_newest_checkpoint() {
     );
 }
 
-/// A store with a mel row of the wrong width stops `avp train` with one line and exit code 2.
+/// Copy the directory tree `from` to `to`.
+fn copy_tree(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_tree(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), target).unwrap();
+        }
+    }
+}
+
+fn edit_manifest(ckpt: &Path, f: impl Fn(&mut serde_json::Value)) {
+    let file = ckpt.join(checkpoint::MANIFEST_FILE);
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
+    f(&mut m);
+    std::fs::write(&file, m.to_string()).unwrap();
+}
+
+/// Stores with hostile shapes, and a hostile checkpoint to resume from, stop `avp train` with
+/// one line and exit code 2, never a panic.
 #[test]
-fn a_hostile_store_stops_avp_train_with_one_line() {
+fn hostile_stores_and_checkpoints_stop_avp_train_with_one_line() {
+    use serde_json::json;
+    run_common::init();
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data.zarr");
     train_store(&data);
-    kill_common::edit_zarray(&data, "data/audio_mel", "shape", serde_json::json!([22, 10, 32]));
-    let out = train(&data, &dir.path().join("out")).wait_with_output().unwrap();
-    let err = kill_common::assert_bad_input(&out, "mel rows 32 wide");
-    assert!(err.contains("audio_mel"), "{err}");
+    let huge = 1u64 << 40;
+    let cases = [
+        ("mel rows 32 wide", "data/audio_mel", json!([22, 10, 32]), "audio_mel"),
+        ("zero-dimensional state", "data/state", json!([]), "state"),
+        ("state rows huge", "data/state", json!([huge, 10]), "state"),
+        ("episode_ends huge", "meta/episode_ends", json!([huge]), "episode_ends"),
+        ("zero-dimensional episode_ends", "meta/episode_ends", json!([]), "episode_ends"),
+    ];
+    for (i, (what, array, shape, needle)) in cases.into_iter().enumerate() {
+        let case = dir.path().join(format!("case{i}.zarr"));
+        copy_tree(&data, &case);
+        kill_common::edit_zarray(&case, array, "shape", shape);
+        let out = train(&case, &dir.path().join(format!("out{i}")))
+            .wait_with_output()
+            .unwrap();
+        let err = kill_common::assert_bad_input(&out, what);
+        assert!(err.contains(needle), "{what}: {err}");
+    }
+    // `--resume` from a checkpoint whose manifest was edited.
+    let policy = run_common::tiny_policy(dir.path());
+    let edits: [(&str, fn(&mut serde_json::Value), &str); 3] = [
+        ("heads = 0", |m| m["config"]["heads"] = json!(0), "heads"),
+        ("groups = 0", |m| m["config"]["groups"] = json!(0), "groups"),
+        ("65 U-Net levels", |m| m["config"]["down_dims"] = json!(vec![32; 65]), "down_dims"),
+    ];
+    for (i, (what, edit, needle)) in edits.into_iter().enumerate() {
+        let out = dir.path().join(format!("resume{i}"));
+        let ckpt = checkpoint::checkpoints_dir(&out).join("step_5");
+        copy_tree(&policy, &ckpt);
+        edit_manifest(&ckpt, edit);
+        let trained = train(&data, &out).wait_with_output().unwrap();
+        let err = kill_common::assert_bad_input(&trained, what);
+        assert!(err.contains(needle), "{what}: {err}");
+    }
+}
+
+fn avp_run(config: &Path) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_avp"))
+        .args(["run", "--duration", "1", "--quiet", "--config"])
+        .arg(config)
+        .stdin(Stdio::null())
+        .output()
+        .unwrap()
+}
+
+/// A hostile checkpoint or point-cloud store named in the run file stops `avp run` with one
+/// line and exit code 2 before the robot is commanded.
+#[test]
+fn hostile_checkpoints_and_stores_stop_avp_run_with_one_line() {
+    use serde_json::json;
+    run_common::init();
+    let dir = tempfile::tempdir().unwrap();
+    let policy = run_common::tiny_policy(dir.path());
+    let nuc: std::net::SocketAddr = "127.0.0.1:9".parse().unwrap();
+    let no_tty = dir.path().join("no-tty");
+    let sim = run_common::sim_cloud("127.0.0.1:9".parse().unwrap());
+    let edits: [(&str, fn(&Path), &str); 4] = [
+        ("heads = 0", |c| edit_manifest(c, |m| m["config"]["heads"] = json!(0)), "heads"),
+        ("groups = 0", |c| edit_manifest(c, |m| m["config"]["groups"] = json!(0)), "groups"),
+        (
+            "n_points huge",
+            |c| edit_manifest(c, |m| m["config"]["n_points"] = json!(1u64 << 40)),
+            "n_points",
+        ),
+        (
+            "truncated weights",
+            |c| {
+                let w = c.join(WEIGHTS_FILE);
+                let len = std::fs::metadata(&w).unwrap().len();
+                let f = std::fs::OpenOptions::new().write(true).open(&w).unwrap();
+                f.set_len(len / 2).unwrap();
+            },
+            "sha256",
+        ),
+    ];
+    for (i, (what, edit, needle)) in edits.into_iter().enumerate() {
+        let case = dir.path().join(format!("case{i}"));
+        let ckpt = case.join("policy");
+        copy_tree(&policy, &ckpt);
+        edit(&ckpt);
+        let cfg = run_common::config(&case, Some(&ckpt), &no_tty, &sim, nuc, "");
+        let err = kill_common::assert_bad_input(&avp_run(&cfg), what);
+        assert!(err.contains(needle), "{what}: {err}");
+    }
+    // Point clouds replayed from a store whose cloud array was edited.
+    let bench = run_common::bench();
+    let clouds = dir.path().join("clouds.zarr");
+    run_common::cloud_store(&clouds, 32, 20);
+    let cases = [
+        ("zero-dimensional point_cloud", json!([])),
+        ("points huge", json!([20, 1u64 << 40, 3])),
+    ];
+    for (i, (what, shape)) in cases.into_iter().enumerate() {
+        let case = dir.path().join(format!("store{i}"));
+        let store = case.join("clouds.zarr");
+        copy_tree(&clouds, &store);
+        kill_common::edit_zarray(&store, "data/point_cloud", "shape", shape);
+        let cloud = format!(
+            "source = \"replay\"\nn_points = 32\n[point_cloud.replay]\nstore = {:?}\n",
+            store.display().to_string()
+        );
+        let cfg = run_common::config(&case, Some(&policy), bench.path(), &cloud, nuc, "");
+        let err = kill_common::assert_bad_input(&avp_run(&cfg), what);
+        assert!(err.contains("point_cloud"), "{what}: {err}");
+    }
 }
