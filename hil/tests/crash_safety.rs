@@ -19,11 +19,25 @@ const EPISODES: usize = 4;
 
 fn collect(out: &Path, resume: bool) -> Child {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_avp-hil"));
-    cmd.args(["collect", "--task", "cabinet", "--seed", "5", "--threads", "1"])
-        .args(["--points", "64", "--episodes", &EPISODES.to_string(), "--out"])
-        .arg(out)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped());
+    cmd.args([
+        "collect",
+        "--task",
+        "cabinet",
+        "--seed",
+        "5",
+        "--threads",
+        "1",
+    ])
+    .args([
+        "--points",
+        "64",
+        "--episodes",
+        &EPISODES.to_string(),
+        "--out",
+    ])
+    .arg(out)
+    .stdout(Stdio::null())
+    .stderr(Stdio::piped());
     if resume {
         cmd.arg("--resume");
     }
@@ -136,7 +150,11 @@ fn killed_collections_resume_to_the_uninterrupted_store() {
 fn wait_for_file(path: &Path, child: &mut Child, limit: Duration) {
     let deadline = Instant::now() + limit;
     while !path.exists() {
-        assert!(Instant::now() < deadline, "{} never appeared", path.display());
+        assert!(
+            Instant::now() < deadline,
+            "{} never appeared",
+            path.display()
+        );
         assert!(child.try_wait().unwrap().is_none(), "it ended first");
         std::thread::sleep(Duration::from_millis(5));
     }
@@ -189,20 +207,47 @@ fn hostile_inputs_stop_the_bench_with_one_line() {
     // `render` of a finished store whose arrays were edited.
     let good = dir.path().join("good.zarr");
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_avp-hil"));
-    cmd.args(["collect", "--task", "cabinet", "--seed", "5", "--threads", "1"])
-        .args(["--points", "64", "--episodes", "1", "--out"])
-        .arg(&good);
+    cmd.args([
+        "collect",
+        "--task",
+        "cabinet",
+        "--seed",
+        "5",
+        "--threads",
+        "1",
+    ])
+    .args(["--points", "64", "--episodes", "1", "--out"])
+    .arg(&good);
     assert!(cmd.output().unwrap().status.success());
     let fig = dir.path().join("fig");
     let drawn = hil(&["render"], &[("", &good), ("--out", &fig)]);
-    assert!(drawn.status.success(), "{}", String::from_utf8_lossy(&drawn.stderr));
+    assert!(
+        drawn.status.success(),
+        "{}",
+        String::from_utf8_lossy(&drawn.stderr)
+    );
     let huge = 1u64 << 40;
     let cases = [
         ("zero-dimensional state", "data/state", json!([]), "state"),
-        ("mel rows 32 wide", "data/audio_mel", json!([1, 10, 32]), "audio_mel"),
+        (
+            "mel rows 32 wide",
+            "data/audio_mel",
+            json!([1, 10, 32]),
+            "audio_mel",
+        ),
         ("state rows huge", "data/state", json!([huge, 10]), "state"),
-        ("points huge", "data/point_cloud", json!([1, huge, 3]), "point_cloud"),
-        ("episode_ends huge", "meta/episode_ends", json!([huge]), "episode_ends"),
+        (
+            "points huge",
+            "data/point_cloud",
+            json!([1, huge, 3]),
+            "point_cloud",
+        ),
+        (
+            "episode_ends huge",
+            "meta/episode_ends",
+            json!([huge]),
+            "episode_ends",
+        ),
     ];
     for (what, array, shape, needle) in cases {
         let case = dir.path().join(format!("{}.zarr", what.replace(' ', "_")));
@@ -237,8 +282,16 @@ fn hostile_inputs_stop_the_bench_with_one_line() {
         })
     };
     let cases: Vec<(&str, Edit, &str)> = vec![
-        ("heads = 0", manifest_edit(|m| m["config"]["heads"] = json!(0)), "heads"),
-        ("groups = 0", manifest_edit(|m| m["config"]["groups"] = json!(0)), "groups"),
+        (
+            "heads = 0",
+            manifest_edit(|m| m["config"]["heads"] = json!(0)),
+            "heads",
+        ),
+        (
+            "groups = 0",
+            manifest_edit(|m| m["config"]["groups"] = json!(0)),
+            "groups",
+        ),
         (
             "65 U-Net levels",
             manifest_edit(|m| m["config"]["down_dims"] = json!(vec![32; 65])),
@@ -254,7 +307,12 @@ fn hostile_inputs_stop_the_bench_with_one_line() {
             Box::new(|ckpt: &Path| {
                 let w = ckpt.join(avp_models::checkpoint::WEIGHTS_FILE);
                 let len = std::fs::metadata(&w).unwrap().len();
-                std::fs::OpenOptions::new().write(true).open(&w).unwrap().set_len(len / 2).unwrap();
+                std::fs::OpenOptions::new()
+                    .write(true)
+                    .open(&w)
+                    .unwrap()
+                    .set_len(len / 2)
+                    .unwrap();
             }),
             "sha256",
         ),

@@ -10,9 +10,9 @@
 //!
 //! `AVP_KILL_POINTS=200` makes both a soak.
 
-mod run_common;
 #[path = "../../hil/tests/kill_common/mod.rs"]
 mod kill_common;
+mod run_common;
 
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
@@ -154,9 +154,24 @@ const TRAIN_STEPS: u64 = 24;
 
 fn train(data: &Path, out: &Path) -> Child {
     Command::new(env!("CARGO_BIN_EXE_avp"))
-        .args(["train", "--config", "tiny", "--fusion", "pc_state", "--quiet"])
-        .args(["--steps", &TRAIN_STEPS.to_string(), "--checkpoint-every", "1"])
-        .args(["--batch-size", "4", "--warmup-steps", "0", "--threads", "1", "--resume"])
+        .args([
+            "train", "--config", "tiny", "--fusion", "pc_state", "--quiet",
+        ])
+        .args([
+            "--steps",
+            &TRAIN_STEPS.to_string(),
+            "--checkpoint-every",
+            "1",
+        ])
+        .args([
+            "--batch-size",
+            "4",
+            "--warmup-steps",
+            "0",
+            "--threads",
+            "1",
+            "--resume",
+        ])
         .arg("--data")
         .arg(data)
         .arg("--out")
@@ -248,7 +263,10 @@ fn killed_training_resumes_from_its_newest_checkpoint() {
             kills += 1;
             during_save += usize::from(saving(&out));
             let step = assert_newest_loads(&out);
-            assert!(step >= last_step, "checkpoint went back from {last_step:?} to {step:?}");
+            assert!(
+                step >= last_step,
+                "checkpoint went back from {last_step:?} to {step:?}"
+            );
             last_step = step;
             if out.join("policy").exists() {
                 Policy::load(out.join("policy"), tch::Device::Cpu).unwrap();
@@ -298,11 +316,26 @@ fn hostile_stores_and_checkpoints_stop_avp_train_with_one_line() {
     train_store(&data);
     let huge = 1u64 << 40;
     let cases = [
-        ("mel rows 32 wide", "data/audio_mel", json!([22, 10, 32]), "audio_mel"),
+        (
+            "mel rows 32 wide",
+            "data/audio_mel",
+            json!([22, 10, 32]),
+            "audio_mel",
+        ),
         ("zero-dimensional state", "data/state", json!([]), "state"),
         ("state rows huge", "data/state", json!([huge, 10]), "state"),
-        ("episode_ends huge", "meta/episode_ends", json!([huge]), "episode_ends"),
-        ("zero-dimensional episode_ends", "meta/episode_ends", json!([]), "episode_ends"),
+        (
+            "episode_ends huge",
+            "meta/episode_ends",
+            json!([huge]),
+            "episode_ends",
+        ),
+        (
+            "zero-dimensional episode_ends",
+            "meta/episode_ends",
+            json!([]),
+            "episode_ends",
+        ),
     ];
     for (i, (what, array, shape, needle)) in cases.into_iter().enumerate() {
         let case = dir.path().join(format!("case{i}.zarr"));
@@ -319,7 +352,11 @@ fn hostile_stores_and_checkpoints_stop_avp_train_with_one_line() {
     let edits: [(&str, fn(&mut serde_json::Value), &str); 3] = [
         ("heads = 0", |m| m["config"]["heads"] = json!(0), "heads"),
         ("groups = 0", |m| m["config"]["groups"] = json!(0), "groups"),
-        ("65 U-Net levels", |m| m["config"]["down_dims"] = json!(vec![32; 65]), "down_dims"),
+        (
+            "65 U-Net levels",
+            |m| m["config"]["down_dims"] = json!(vec![32; 65]),
+            "down_dims",
+        ),
     ];
     for (i, (what, edit, needle)) in edits.into_iter().enumerate() {
         let out = dir.path().join(format!("resume{i}"));
@@ -353,8 +390,16 @@ fn hostile_checkpoints_and_stores_stop_avp_run_with_one_line() {
     let no_tty = dir.path().join("no-tty");
     let sim = run_common::sim_cloud("127.0.0.1:9".parse().unwrap());
     let edits: [(&str, fn(&Path), &str); 4] = [
-        ("heads = 0", |c| edit_manifest(c, |m| m["config"]["heads"] = json!(0)), "heads"),
-        ("groups = 0", |c| edit_manifest(c, |m| m["config"]["groups"] = json!(0)), "groups"),
+        (
+            "heads = 0",
+            |c| edit_manifest(c, |m| m["config"]["heads"] = json!(0)),
+            "heads",
+        ),
+        (
+            "groups = 0",
+            |c| edit_manifest(c, |m| m["config"]["groups"] = json!(0)),
+            "groups",
+        ),
         (
             "n_points huge",
             |c| edit_manifest(c, |m| m["config"]["n_points"] = json!(1u64 << 40)),
@@ -380,8 +425,10 @@ fn hostile_checkpoints_and_stores_stop_avp_run_with_one_line() {
         let err = kill_common::assert_bad_input(&avp_run(&cfg), what);
         assert!(err.contains(needle), "{what}: {err}");
     }
-    // Point clouds replayed from a store whose cloud array was edited.
+    // Point clouds replayed from a store whose cloud array was edited (the sensors and the
+    // NUC are opened before the clouds).
     let bench = run_common::bench();
+    let emulated = run_common::nuc();
     let clouds = dir.path().join("clouds.zarr");
     run_common::cloud_store(&clouds, 32, 20);
     let cases = [
@@ -397,7 +444,8 @@ fn hostile_checkpoints_and_stores_stop_avp_run_with_one_line() {
             "source = \"replay\"\nn_points = 32\n[point_cloud.replay]\nstore = {:?}\n",
             store.display().to_string()
         );
-        let cfg = run_common::config(&case, Some(&policy), bench.path(), &cloud, nuc, "");
+        let addr = emulated.local_addr();
+        let cfg = run_common::config(&case, Some(&policy), bench.path(), &cloud, addr, "");
         let err = kill_common::assert_bad_input(&avp_run(&cfg), what);
         assert!(err.contains("point_cloud"), "{what}: {err}");
     }

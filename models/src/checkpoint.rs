@@ -156,7 +156,9 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest, CheckpointError> {
     if !path.is_file() {
         return Err(CheckpointError::NotFound(dir.to_path_buf()));
     }
-    let size = std::fs::metadata(&path).map_err(|e| io_err(&path, e))?.len();
+    let size = std::fs::metadata(&path)
+        .map_err(|e| io_err(&path, e))?
+        .len();
     if size > MAX_MANIFEST_BYTES {
         return Err(CheckpointError::BadManifest {
             path,
@@ -188,8 +190,16 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest, CheckpointError> {
         return mismatch(e.to_string());
     }
     let normalisers = [
-        ("action", &manifest.action_normaliser, manifest.config.action_dim),
-        ("state", &manifest.state_normaliser, manifest.config.state_dim),
+        (
+            "action",
+            &manifest.action_normaliser,
+            manifest.config.action_dim,
+        ),
+        (
+            "state",
+            &manifest.state_normaliser,
+            manifest.config.state_dim,
+        ),
     ];
     for (what, n, want) in normalisers {
         if n.min.len() != want || n.max.len() != want {
@@ -310,7 +320,8 @@ pub fn prune(out: &Path, keep: usize) {
     };
     for e in entries.flatten() {
         let name = e.file_name().to_string_lossy().to_string();
-        if name.starts_with("step_") && [".tmp", ".old", ".trash"].iter().any(|s| name.ends_with(s)) {
+        if name.starts_with("step_") && [".tmp", ".old", ".trash"].iter().any(|s| name.ends_with(s))
+        {
             let _ = std::fs::remove_dir_all(e.path());
         }
     }

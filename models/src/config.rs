@@ -339,13 +339,27 @@ impl PolicyConfig {
     /// Exact integers: a hostile configuration cannot overflow it.
     pub fn parameter_bound(&self) -> u128 {
         let n = |v: usize| v as u128;
-        let (d, c, s, k) = (n(self.d), n(self.audio_channels), n(self.step_embed), n(self.kernel));
+        let (d, c, s, k) = (
+            n(self.d),
+            n(self.audio_channels),
+            n(self.step_embed),
+            n(self.kernel),
+        );
         let levels = n(self.down_dims.len());
-        let w = n(self.down_dims.iter().copied().max().unwrap_or(0).max(self.action_dim));
+        let w = n(self
+            .down_dims
+            .iter()
+            .copied()
+            .max()
+            .unwrap_or(0)
+            .max(self.action_dim));
         let cond = s + n(self.n_obs) * 3 * d;
         // Residual blocks take at most 2W channels to W: two convolutions, FiLM, residual.
         let res_block = (3 * k + 2) * w * w + 2 * cond * w + 8 * w;
-        let unet = 4 * levels * res_block + levels * (7 * w * w + 2 * w) + 8 * s * s + 5 * s
+        let unet = 4 * levels * res_block
+            + levels * (7 * w * w + 2 * w)
+            + 8 * s * s
+            + 5 * s
             + (k + 1) * w * w
             + 4 * w;
         let audio = 5 * c * n(self.n_mels + self.audio_frames) + 10 * c * c + 4 * c * d + 4 * c;

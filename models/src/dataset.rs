@@ -384,9 +384,14 @@ fn open_group(store: &Arc<Store>, path: &str) -> Result<Group<Store>, DatasetErr
     Group::open(store.clone(), path).map_err(zerr)
 }
 
-fn create_array(store: &Arc<Store>, path: &str, dtype: &str, row: &[u64]) -> Result<(), DatasetError> {
-    let array = Array::new_with_metadata(store.clone(), path, v2_metadata(dtype, row)?)
-        .map_err(zerr)?;
+fn create_array(
+    store: &Arc<Store>,
+    path: &str,
+    dtype: &str,
+    row: &[u64],
+) -> Result<(), DatasetError> {
+    let array =
+        Array::new_with_metadata(store.clone(), path, v2_metadata(dtype, row)?).map_err(zerr)?;
     array.store_metadata().map_err(zerr)
 }
 
@@ -719,7 +724,8 @@ impl ReplayBufferWriter {
     }
 
     fn store_meta_attributes(&self) -> Result<(), DatasetError> {
-        let names = |f: fn(&EpisodeMeta) -> &str| json!(self.metas.iter().map(f).collect::<Vec<_>>());
+        let names =
+            |f: fn(&EpisodeMeta) -> &str| json!(self.metas.iter().map(f).collect::<Vec<_>>());
         let mut attrs = serde_json::Map::new();
         attrs.insert("episode_task".into(), names(|m| &m.task));
         attrs.insert("episode_container".into(), names(|m| &m.container));
@@ -759,7 +765,11 @@ impl ReplayBufferWriter {
         write_rows(&mut self.meta.ends, &[end])?;
         sync(&self.store, &self.partial_path)?;
         // (2) The grown shapes and names, still unpublished: episode_ends says where to stop.
-        for array in self.data.iter().chain([&self.meta.seed, &self.meta.outcome]) {
+        for array in self
+            .data
+            .iter()
+            .chain([&self.meta.seed, &self.meta.outcome])
+        {
             store_rows(array)?;
         }
         self.metas.push(meta.clone());

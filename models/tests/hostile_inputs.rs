@@ -6,8 +6,7 @@ use std::path::{Path, PathBuf};
 use avp_models::checkpoint::{self, Manifest, MANIFEST_FILE};
 use avp_models::config::{FusionKind, PolicyConfig, MAX_PARAMETERS};
 use avp_models::dataset::{
-    DatasetError, Episode, EpisodeMeta, ReplayBuffer, ReplayBufferWriter, Step,
-    MAX_METADATA_BYTES,
+    DatasetError, Episode, EpisodeMeta, ReplayBuffer, ReplayBufferWriter, Step, MAX_METADATA_BYTES,
 };
 use avp_models::normaliser::LimitsNormaliser;
 use avp_models::policy::Policy;
@@ -53,21 +52,60 @@ fn hostile_manifests_are_one_line_errors() {
         ("heads = 0", Box::new(|m| m["config"]["heads"] = json!(0))),
         ("groups = 0", Box::new(|m| m["config"]["groups"] = json!(0))),
         ("d huge", Box::new(move |m| m["config"]["d"] = json!(huge))),
-        ("n_points huge", Box::new(move |m| m["config"]["n_points"] = json!(huge))),
-        ("audio_frames huge", Box::new(move |m| m["config"]["audio_frames"] = json!(huge))),
-        ("horizon huge", Box::new(move |m| m["config"]["horizon"] = json!(huge))),
-        ("train_steps huge", Box::new(move |m| m["config"]["train_steps"] = json!(huge))),
-        ("a channel width huge", Box::new(move |m| m["config"]["down_dims"] = json!([32, huge]))),
-        ("65 U-Net levels", Box::new(|m| m["config"]["down_dims"] = json!(vec![32; 65]))),
-        ("9 U-Net levels", Box::new(|m| m["config"]["down_dims"] = json!(vec![32; 9]))),
-        ("no U-Net level", Box::new(|m| m["config"]["down_dims"] = json!([]))),
+        (
+            "n_points huge",
+            Box::new(move |m| m["config"]["n_points"] = json!(huge)),
+        ),
+        (
+            "audio_frames huge",
+            Box::new(move |m| m["config"]["audio_frames"] = json!(huge)),
+        ),
+        (
+            "horizon huge",
+            Box::new(move |m| m["config"]["horizon"] = json!(huge)),
+        ),
+        (
+            "train_steps huge",
+            Box::new(move |m| m["config"]["train_steps"] = json!(huge)),
+        ),
+        (
+            "a channel width huge",
+            Box::new(move |m| m["config"]["down_dims"] = json!([32, huge])),
+        ),
+        (
+            "65 U-Net levels",
+            Box::new(|m| m["config"]["down_dims"] = json!(vec![32; 65])),
+        ),
+        (
+            "9 U-Net levels",
+            Box::new(|m| m["config"]["down_dims"] = json!(vec![32; 9])),
+        ),
+        (
+            "no U-Net level",
+            Box::new(|m| m["config"]["down_dims"] = json!([])),
+        ),
         // Each within its own bound, together over the parameter bound.
-        ("too many parameters", Box::new(|m| m["config"]["down_dims"] = json!([4096, 4096, 4096]))),
+        (
+            "too many parameters",
+            Box::new(|m| m["config"]["down_dims"] = json!([4096, 4096, 4096])),
+        ),
         ("kernel = 0", Box::new(|m| m["config"]["kernel"] = json!(0))),
-        ("inference_steps = 0", Box::new(|m| m["config"]["inference_steps"] = json!(0))),
-        ("n_action_exec = 0", Box::new(|m| m["config"]["n_action_exec"] = json!(0))),
-        ("state_dim = 0", Box::new(|m| m["config"]["state_dim"] = json!(0))),
-        ("short normaliser", Box::new(|m| m["action_normaliser"]["max"] = json!(vec![1.0; 3]))),
+        (
+            "inference_steps = 0",
+            Box::new(|m| m["config"]["inference_steps"] = json!(0)),
+        ),
+        (
+            "n_action_exec = 0",
+            Box::new(|m| m["config"]["n_action_exec"] = json!(0)),
+        ),
+        (
+            "state_dim = 0",
+            Box::new(|m| m["config"]["state_dim"] = json!(0)),
+        ),
+        (
+            "short normaliser",
+            Box::new(|m| m["action_normaliser"]["max"] = json!(vec![1.0; 3])),
+        ),
     ];
     for (what, edit) in cases {
         let case = dir.path().join(what.replace(' ', "_"));
@@ -76,9 +114,14 @@ fn hostile_manifests_are_one_line_errors() {
             std::fs::copy(good.join(f), case.join(f)).unwrap();
         }
         edit_json(&case.join(MANIFEST_FILE), edit);
-        let err = Policy::load(&case, Device::Cpu).err().unwrap_or_else(|| panic!("{what}: loaded"));
+        let err = Policy::load(&case, Device::Cpu)
+            .err()
+            .unwrap_or_else(|| panic!("{what}: loaded"));
         assert!(
-            matches!(err, ModelError::Checkpoint(CheckpointError::Mismatch { .. })),
+            matches!(
+                err,
+                ModelError::Checkpoint(CheckpointError::Mismatch { .. })
+            ),
             "{what}: {err}"
         );
         assert!(err.is_bad_input(), "{what}");
@@ -98,11 +141,20 @@ fn hostile_manifests_are_one_line_errors() {
 #[test]
 fn the_parameter_bound_holds_for_every_fusion() {
     tch::set_num_threads(1);
-    let mut configs = vec![PolicyConfig::tiny(), PolicyConfig::small(), PolicyConfig::cpu()];
+    let mut configs = vec![
+        PolicyConfig::tiny(),
+        PolicyConfig::small(),
+        PolicyConfig::cpu(),
+    ];
     let mut odd = PolicyConfig::tiny();
     (odd.d, odd.heads, odd.n_obs, odd.kernel) = (24, 3, 3, 3);
     (odd.down_dims, odd.groups, odd.action_dim) = (vec![16, 40, 8, 24], 8, 12);
-    (odd.audio_frames, odd.n_mels, odd.audio_channels, odd.step_embed) = (12, 6, 20, 6);
+    (
+        odd.audio_frames,
+        odd.n_mels,
+        odd.audio_channels,
+        odd.step_embed,
+    ) = (12, 6, 20, 6);
     configs.push(odd);
     for cfg in configs {
         cfg.validate().unwrap();
@@ -110,7 +162,11 @@ fn the_parameter_bound_holds_for_every_fusion() {
             let vs = nn::VarStore::new(Device::Cpu);
             let _net = PolicyNet::new(&vs.root(), &cfg, fusion);
             let n = parameter_count(&vs) as u128;
-            assert!(cfg.parameter_bound() >= n, "{}/{fusion}: {n} parameters", cfg.name);
+            assert!(
+                cfg.parameter_bound() >= n,
+                "{}/{fusion}: {n} parameters",
+                cfg.name
+            );
         }
     }
     assert!(PolicyConfig::dp3().parameter_bound() <= MAX_PARAMETERS as u128);
@@ -164,44 +220,102 @@ fn hostile_stores_are_one_line_errors() {
     let huge = 1u64 << 40;
     type Edit = Box<dyn Fn(&mut Value)>;
     let cases: Vec<(&str, &str, Edit)> = vec![
-        ("zero-dimensional state", "data/state", Box::new(|a| {
-            (a["shape"], a["chunks"]) = (json!([]), json!([]));
-        })),
-        ("zero-dimensional episode_ends", "meta/episode_ends", Box::new(|a| {
-            (a["shape"], a["chunks"]) = (json!([]), json!([]));
-        })),
-        ("zero-dimensional episode_seed", "meta/episode_seed", Box::new(|a| {
-            (a["shape"], a["chunks"]) = (json!([]), json!([]));
-        })),
-        ("zero-dimensional point_cloud", "data/point_cloud", Box::new(|a| {
-            (a["shape"], a["chunks"]) = (json!([]), json!([]));
-        })),
-        ("mel rows 32 wide", "data/audio_mel", Box::new(|a| {
-            (a["shape"], a["chunks"]) = (json!([5, 10, 32]), json!([16, 10, 32]));
-        })),
-        ("state rank 1", "data/state", Box::new(|a| {
-            (a["shape"], a["chunks"]) = (json!([50]), json!([64]));
-        })),
-        ("state of 9", "data/state", Box::new(|a| {
-            (a["shape"], a["chunks"]) = (json!([5, 9]), json!([16, 9]));
-        })),
-        ("state float64", "data/state", Box::new(|a| a["dtype"] = json!("<f8"))),
-        ("episode_ends float32", "meta/episode_ends", Box::new(|a| a["dtype"] = json!("<f4"))),
-        ("state rows huge", "data/state", Box::new(move |a| a["shape"] = json!([huge, 10]))),
-        ("episode_ends huge", "meta/episode_ends", Box::new(move |a| a["shape"] = json!([huge]))),
-        ("chunks huge", "data/state", Box::new(move |a| a["chunks"] = json!([huge, 10]))),
-        ("points huge", "data/point_cloud", Box::new(move |a| {
-            (a["shape"], a["chunks"]) = (json!([5, huge, 3]), json!([1, 1, 3]));
-        })),
-        ("points of 4 values", "data/point_cloud", Box::new(|a| {
-            (a["shape"], a["chunks"]) = (json!([5, 4, 4]), json!([16, 4, 4]));
-        })),
+        (
+            "zero-dimensional state",
+            "data/state",
+            Box::new(|a| {
+                (a["shape"], a["chunks"]) = (json!([]), json!([]));
+            }),
+        ),
+        (
+            "zero-dimensional episode_ends",
+            "meta/episode_ends",
+            Box::new(|a| {
+                (a["shape"], a["chunks"]) = (json!([]), json!([]));
+            }),
+        ),
+        (
+            "zero-dimensional episode_seed",
+            "meta/episode_seed",
+            Box::new(|a| {
+                (a["shape"], a["chunks"]) = (json!([]), json!([]));
+            }),
+        ),
+        (
+            "zero-dimensional point_cloud",
+            "data/point_cloud",
+            Box::new(|a| {
+                (a["shape"], a["chunks"]) = (json!([]), json!([]));
+            }),
+        ),
+        (
+            "mel rows 32 wide",
+            "data/audio_mel",
+            Box::new(|a| {
+                (a["shape"], a["chunks"]) = (json!([5, 10, 32]), json!([16, 10, 32]));
+            }),
+        ),
+        (
+            "state rank 1",
+            "data/state",
+            Box::new(|a| {
+                (a["shape"], a["chunks"]) = (json!([50]), json!([64]));
+            }),
+        ),
+        (
+            "state of 9",
+            "data/state",
+            Box::new(|a| {
+                (a["shape"], a["chunks"]) = (json!([5, 9]), json!([16, 9]));
+            }),
+        ),
+        (
+            "state float64",
+            "data/state",
+            Box::new(|a| a["dtype"] = json!("<f8")),
+        ),
+        (
+            "episode_ends float32",
+            "meta/episode_ends",
+            Box::new(|a| a["dtype"] = json!("<f4")),
+        ),
+        (
+            "state rows huge",
+            "data/state",
+            Box::new(move |a| a["shape"] = json!([huge, 10])),
+        ),
+        (
+            "episode_ends huge",
+            "meta/episode_ends",
+            Box::new(move |a| a["shape"] = json!([huge])),
+        ),
+        (
+            "chunks huge",
+            "data/state",
+            Box::new(move |a| a["chunks"] = json!([huge, 10])),
+        ),
+        (
+            "points huge",
+            "data/point_cloud",
+            Box::new(move |a| {
+                (a["shape"], a["chunks"]) = (json!([5, huge, 3]), json!([1, 1, 3]));
+            }),
+        ),
+        (
+            "points of 4 values",
+            "data/point_cloud",
+            Box::new(|a| {
+                (a["shape"], a["chunks"]) = (json!([5, 4, 4]), json!([16, 4, 4]));
+            }),
+        ),
     ];
     for (what, array, edit) in cases {
         let case = dir.path().join(what.replace(' ', "_"));
         copy_tree(&good, &case);
         edit_json(&case.join(array).join(".zarray"), edit);
-        let err = ReplayBuffer::open(&case).err().unwrap_or_else(|| panic!("{what}: opened"));
+        let err = ReplayBuffer::open(&case)
+            .err()
+            .unwrap_or_else(|| panic!("{what}: opened"));
         assert!(matches!(err, DatasetError::Layout { .. }), "{what}: {err}");
         assert!(err.is_bad_input(), "{what}");
         println!("{what}: {}", one_line(&err));

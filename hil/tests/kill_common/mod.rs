@@ -174,7 +174,10 @@ print(float(np.asarray(root["data"]["state"][:ends[-1]], dtype=np.float64).sum()
         .iter()
         .map(|&v| f64::from(v))
         .sum();
-    assert!((sum - ours).abs() <= 1e-6 * ours.abs().max(1.0), "{sum} vs {ours}");
+    assert!(
+        (sum - ours).abs() <= 1e-6 * ours.abs().max(1.0),
+        "{sum} vs {ours}"
+    );
 }
 
 /// A command refused bad input as the CLIs must: exit code 2 and one line on standard error.

@@ -132,4 +132,3 @@ pub fn rig() -> Rig {
         _nuc: nuc,
     }
 }
-

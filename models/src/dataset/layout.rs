@@ -82,7 +82,10 @@ pub fn check(path: &str, meta: &ArrayMetadataV2, spec: &Spec<'_>) -> Result<(), 
     if shape.len() != rank {
         return Err(layout(
             path,
-            format!("rank {} (shape {shape:?}), expected {rank} with time first", shape.len()),
+            format!(
+                "rank {} (shape {shape:?}), expected {rank} with time first",
+                shape.len()
+            ),
         ));
     }
     if shape[1..] != *spec.row {
@@ -124,7 +127,9 @@ pub fn check(path: &str, meta: &ArrayMetadataV2, spec: &Spec<'_>) -> Result<(), 
     if chunk_bytes > MAX_CHUNK_BYTES {
         return Err(layout(
             path,
-            format!("chunks {chunks:?} hold {chunk_bytes} bytes, at most {MAX_CHUNK_BYTES} accepted"),
+            format!(
+                "chunks {chunks:?} hold {chunk_bytes} bytes, at most {MAX_CHUNK_BYTES} accepted"
+            ),
         ));
     }
     let array_bytes = bytes(shape);
