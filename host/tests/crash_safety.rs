@@ -297,6 +297,11 @@ fn copy_tree(from: &Path, to: &Path) {
     }
 }
 
+/// (what, how the manifest is edited, a word the error must name).
+type ManifestCase = (&'static str, fn(&mut serde_json::Value), &'static str);
+/// (what, how the checkpoint folder is edited, a word the error must name).
+type CheckpointCase = (&'static str, fn(&Path), &'static str);
+
 fn edit_manifest(ckpt: &Path, f: impl Fn(&mut serde_json::Value)) {
     let file = ckpt.join(checkpoint::MANIFEST_FILE);
     let mut m: serde_json::Value =
@@ -349,7 +354,7 @@ fn hostile_stores_and_checkpoints_stop_avp_train_with_one_line() {
     }
     // `--resume` from a checkpoint whose manifest was edited.
     let policy = run_common::tiny_policy(dir.path());
-    let edits: [(&str, fn(&mut serde_json::Value), &str); 3] = [
+    let edits: [ManifestCase; 3] = [
         ("heads = 0", |m| m["config"]["heads"] = json!(0), "heads"),
         ("groups = 0", |m| m["config"]["groups"] = json!(0), "groups"),
         (
@@ -389,7 +394,7 @@ fn hostile_checkpoints_and_stores_stop_avp_run_with_one_line() {
     let nuc: std::net::SocketAddr = "127.0.0.1:9".parse().unwrap();
     let no_tty = dir.path().join("no-tty");
     let sim = run_common::sim_cloud("127.0.0.1:9".parse().unwrap());
-    let edits: [(&str, fn(&Path), &str); 4] = [
+    let edits: [CheckpointCase; 4] = [
         (
             "heads = 0",
             |c| edit_manifest(c, |m| m["config"]["heads"] = json!(0)),

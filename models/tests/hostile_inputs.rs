@@ -48,7 +48,8 @@ fn hostile_manifests_are_one_line_errors() {
     let good = tiny_checkpoint(dir.path());
     assert!(Policy::load(&good, Device::Cpu).is_ok());
     let huge = 1u64 << 40;
-    let cases: Vec<(&str, Box<dyn Fn(&mut Value)>)> = vec![
+    type Edit = Box<dyn Fn(&mut Value)>;
+    let cases: Vec<(&str, Edit)> = vec![
         ("heads = 0", Box::new(|m| m["config"]["heads"] = json!(0))),
         ("groups = 0", Box::new(|m| m["config"]["groups"] = json!(0))),
         ("d huge", Box::new(move |m| m["config"]["d"] = json!(huge))),
