@@ -15,6 +15,7 @@ pub mod config;
 pub mod cuda;
 pub mod dataset;
 pub mod ddim;
+pub mod durable;
 pub mod ema;
 pub mod error;
 pub mod fast_unet;
