@@ -185,7 +185,7 @@ mod tests {
     fn a_rest_that_jitters_by_millimetres_is_still_and_a_slow_push_is_not() {
         // A policy's resting targets, ±4 mm from chunk to chunk.
         let jitter = |k: usize| {
-            let j = if k % 2 == 0 { 0.004 } else { -0.004 };
+            let j = if k.is_multiple_of(2) { 0.004 } else { -0.004 };
             [0.5 + j, 0.1 - j, 0.26]
         };
         let at = cabinet_done_at(40, jitter).expect("a jittering rest ends the episode");
