@@ -172,20 +172,6 @@ fn hil(args: &[&str], paths: &[(&str, &Path)]) -> std::process::Output {
     cmd.output().unwrap()
 }
 
-/// Copy the directory tree `from` to `to`.
-fn copy_tree(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let entry = entry.unwrap();
-        let target = to.join(entry.file_name());
-        if entry.file_type().unwrap().is_dir() {
-            copy_tree(&entry.path(), &target);
-        } else {
-            std::fs::copy(entry.path(), target).unwrap();
-        }
-    }
-}
-
 /// Hostile stores and manifests stop the bench's commands (`collect --resume`, `render`,
 /// `eval`) with one line and exit code 2, never a panic.
 #[test]
@@ -251,7 +237,7 @@ fn hostile_inputs_stop_the_bench_with_one_line() {
     ];
     for (what, array, shape, needle) in cases {
         let case = dir.path().join(format!("{}.zarr", what.replace(' ', "_")));
-        copy_tree(&good, &case);
+        avp_testkit::copy_tree(&good, &case);
         kill_common::edit_zarray(&case, array, "shape", shape);
         let rendered = hil(&["render"], &[("", &case), ("--out", &fig)]);
         let err = kill_common::assert_bad_input(&rendered, what);
@@ -326,7 +312,7 @@ fn hostile_inputs_stop_the_bench_with_one_line() {
     ];
     for (what, edit, needle) in cases {
         let case = dir.path().join(what.replace([' ', '='], "_"));
-        copy_tree(&policy, &case);
+        avp_testkit::copy_tree(&policy, &case);
         edit(&case);
         let eval = hil(
             &["eval", "--episodes", "1"],

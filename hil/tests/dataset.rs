@@ -64,33 +64,8 @@ fn collected_store_reads_back() {
     python_reads(&out, 2, t);
 }
 
-/// A Python that can `import zarr`: $AVP_PYTHON, then the project's venvs, then python3.
-fn python_with_zarr() -> Option<PathBuf> {
-    let home = std::env::var("HOME").unwrap_or_default();
-    let mut candidates: Vec<PathBuf> = std::env::var("AVP_PYTHON")
-        .ok()
-        .map(PathBuf::from)
-        .into_iter()
-        .collect();
-    candidates.push(PathBuf::from(format!(
-        "{home}/.cache/avp/fixtures-venv/bin/python"
-    )));
-    candidates.push(PathBuf::from(format!(
-        "{home}/.cache/avp/py-torch-2.11.0/bin/python"
-    )));
-    candidates.push(PathBuf::from("python3"));
-    candidates.into_iter().find(|p| {
-        Command::new(p)
-            .args(["-c", "import zarr, numpy"])
-            .output()
-            .map(|o| o.status.success())
-            .unwrap_or(false)
-    })
-}
-
 fn python_reads(path: &std::path::Path, episodes: usize, last_len: usize) {
-    let Some(python) = python_with_zarr() else {
-        println!("SKIPPED python check: no Python with `zarr` found (set AVP_PYTHON)");
+    let Some(python) = avp_testkit::python_with_zarr("the Python zarr check") else {
         return;
     };
     let script = r#"

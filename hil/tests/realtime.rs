@@ -217,14 +217,12 @@ fn killing_the_nuc_holds_within_one_watchdog_period() {
 }
 
 /// The same with the real firmware under QEMU hearing the world live (skipped without QEMU or
-/// the firmware ELF: `cargo xtask firmware`).
+/// the firmware ELF, unless tools are required: `cargo xtask test` builds and installs both).
 #[test]
 fn the_real_firmware_under_qemu_hears_the_world_live() {
     let firmware = avp_hil::mcu::qemu::default_firmware();
-    let qemu = std::env::split_paths(&std::env::var_os("PATH").unwrap_or_default())
-        .any(|p| p.join("qemu-system-arm").is_file());
-    if !(qemu && firmware.is_file()) {
-        eprintln!("skipped: needs qemu-system-arm and {}", firmware.display());
+    let test = "the_real_firmware_under_qemu_hears_the_world_live";
+    if avp_testkit::qemu_with_firmware(test, &firmware).is_none() {
         return;
     }
     let (ep, _dir) = episode(5.0, Some(Kill::Mcu { at_s: 3.0 }), true);

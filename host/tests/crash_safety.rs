@@ -283,20 +283,6 @@ fn killed_training_resumes_from_its_newest_checkpoint() {
     );
 }
 
-/// Copy the directory tree `from` to `to`.
-fn copy_tree(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let entry = entry.unwrap();
-        let target = to.join(entry.file_name());
-        if entry.file_type().unwrap().is_dir() {
-            copy_tree(&entry.path(), &target);
-        } else {
-            std::fs::copy(entry.path(), target).unwrap();
-        }
-    }
-}
-
 /// (what, how the manifest is edited, a word the error must name).
 type ManifestCase = (&'static str, fn(&mut serde_json::Value), &'static str);
 /// (what, how the checkpoint folder is edited, a word the error must name).
@@ -344,7 +330,7 @@ fn hostile_stores_and_checkpoints_stop_avp_train_with_one_line() {
     ];
     for (i, (what, array, shape, needle)) in cases.into_iter().enumerate() {
         let case = dir.path().join(format!("case{i}.zarr"));
-        copy_tree(&data, &case);
+        avp_testkit::copy_tree(&data, &case);
         kill_common::edit_zarray(&case, array, "shape", shape);
         let out = train(&case, &dir.path().join(format!("out{i}")))
             .wait_with_output()
@@ -366,7 +352,7 @@ fn hostile_stores_and_checkpoints_stop_avp_train_with_one_line() {
     for (i, (what, edit, needle)) in edits.into_iter().enumerate() {
         let out = dir.path().join(format!("resume{i}"));
         let ckpt = checkpoint::checkpoints_dir(&out).join("step_5");
-        copy_tree(&policy, &ckpt);
+        avp_testkit::copy_tree(&policy, &ckpt);
         edit_manifest(&ckpt, edit);
         let trained = train(&data, &out).wait_with_output().unwrap();
         let err = kill_common::assert_bad_input(&trained, what);
@@ -424,7 +410,7 @@ fn hostile_checkpoints_and_stores_stop_avp_run_with_one_line() {
     for (i, (what, edit, needle)) in edits.into_iter().enumerate() {
         let case = dir.path().join(format!("case{i}"));
         let ckpt = case.join("policy");
-        copy_tree(&policy, &ckpt);
+        avp_testkit::copy_tree(&policy, &ckpt);
         edit(&ckpt);
         let cfg = run_common::config(&case, Some(&ckpt), &no_tty, &sim, nuc, "");
         let err = kill_common::assert_bad_input(&avp_run(&cfg), what);
@@ -443,7 +429,7 @@ fn hostile_checkpoints_and_stores_stop_avp_run_with_one_line() {
     for (i, (what, shape)) in cases.into_iter().enumerate() {
         let case = dir.path().join(format!("store{i}"));
         let store = case.join("clouds.zarr");
-        copy_tree(&clouds, &store);
+        avp_testkit::copy_tree(&clouds, &store);
         kill_common::edit_zarray(&store, "data/point_cloud", "shape", shape);
         let cloud = format!(
             "source = \"replay\"\nn_points = 32\n[point_cloud.replay]\nstore = {:?}\n",

@@ -164,34 +164,9 @@ fn interrupted_write_is_not_a_store_and_resumes() {
     assert_eq!(buf.episode_meta(1), Some(&meta(2)));
 }
 
-/// A Python that can `import zarr`: $AVP_PYTHON, then the project's venvs, then python3.
-fn python_with_zarr() -> Option<PathBuf> {
-    let home = std::env::var("HOME").unwrap_or_default();
-    let mut candidates: Vec<PathBuf> = std::env::var("AVP_PYTHON")
-        .ok()
-        .map(PathBuf::from)
-        .into_iter()
-        .collect();
-    candidates.push(PathBuf::from(format!(
-        "{home}/.cache/avp/fixtures-venv/bin/python"
-    )));
-    candidates.push(PathBuf::from(format!(
-        "{home}/.cache/avp/py-torch-2.11.0/bin/python"
-    )));
-    candidates.push(PathBuf::from("python3"));
-    candidates.into_iter().find(|py| {
-        Command::new(py)
-            .args(["-c", "import zarr, numpy"])
-            .output()
-            .map(|o| o.status.success())
-            .unwrap_or(false)
-    })
-}
-
 #[test]
 fn store_opens_in_python_zarr() {
-    let Some(python) = python_with_zarr() else {
-        println!("SKIPPED store_opens_in_python_zarr: no Python with `zarr` found (set AVP_PYTHON or pip install zarr into ~/.cache/avp/fixtures-venv)");
+    let Some(python) = avp_testkit::python_with_zarr("store_opens_in_python_zarr") else {
         return;
     };
     let dir = tempfile::tempdir().unwrap();

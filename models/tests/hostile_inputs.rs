@@ -200,19 +200,6 @@ fn store(dir: &Path) -> PathBuf {
     w.finish().unwrap()
 }
 
-fn copy_tree(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let entry = entry.unwrap();
-        let target = to.join(entry.file_name());
-        if entry.file_type().unwrap().is_dir() {
-            copy_tree(&entry.path(), &target);
-        } else {
-            std::fs::copy(entry.path(), target).unwrap();
-        }
-    }
-}
-
 #[test]
 fn hostile_stores_are_one_line_errors() {
     let dir = tempfile::tempdir().unwrap();
@@ -312,7 +299,7 @@ fn hostile_stores_are_one_line_errors() {
     ];
     for (what, array, edit) in cases {
         let case = dir.path().join(what.replace(' ', "_"));
-        copy_tree(&good, &case);
+        avp_testkit::copy_tree(&good, &case);
         edit_json(&case.join(array).join(".zarray"), edit);
         let err = ReplayBuffer::open(&case)
             .err()
@@ -332,7 +319,7 @@ fn hostile_stores_are_one_line_errors() {
     }
     // A metadata file too large to be one is not read.
     let case = dir.path().join("big_zarray");
-    copy_tree(&good, &case);
+    avp_testkit::copy_tree(&good, &case);
     let file = std::fs::File::create(case.join("data/state/.zarray")).unwrap();
     file.set_len(MAX_METADATA_BYTES + 1).unwrap();
     let err = ReplayBuffer::open(&case).err().unwrap();

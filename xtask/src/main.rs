@@ -161,6 +161,52 @@ fn test(root: &Path) -> Result {
     // Set-up installed the CUDA wheel, so models/tests/cuda_backend.rs must find libtorch's CUDA
     // backend loaded rather than accept a CPU-only libtorch.
     std::env::set_var("AVP_REQUIRE_CUDA_LIBTORCH", "1");
+    // Set-up installed python3, zarr and QEMU and the firmware is built: a test that would
+    // skip for want of one fails instead (avp-testkit), so CI cannot pass without running it.
+    std::env::set_var("AVP_REQUIRE_TOOLS", "1");
     cargo(root, &["test", "--workspace"])?;
-    fuzz::smoke(root)
+    fuzz::smoke(root)?;
+    report_kernels_not_run();
+    Ok(())
+}
+
+/// Kernels that only other CPUs can run are named, so a green run on this machine does not
+/// read as having tested them.
+fn report_kernels_not_run() {
+    let missing = cpu_features_missing(&[
+        (
+            "avx512f",
+            "AVX-512 kernels (native U-Net, point-cloud sampling)",
+        ),
+        (
+            "avx512bf16",
+            "bf16 kernels (native U-Net, `--precision bf16`)",
+        ),
+        (
+            "avx2",
+            "AVX2 kernels (native U-Net int8/f32, point-cloud sampling)",
+        ),
+    ]);
+    if missing.is_empty() {
+        println!("every CPU kernel ran on this machine");
+    }
+    for (feature, what) in missing {
+        println!("NOT RUN on this machine (the CPU lacks {feature}): {what}");
+    }
+}
+
+fn cpu_features_missing(
+    wanted: &[(&'static str, &'static str)],
+) -> Vec<(&'static str, &'static str)> {
+    let flags = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let has = |feature: &str| {
+        // cpuinfo spells the bf16 flag avx512_bf16.
+        let flag = if feature == "avx512bf16" {
+            "avx512_bf16"
+        } else {
+            feature
+        };
+        flags.split_whitespace().any(|f| f == flag)
+    };
+    wanted.iter().copied().filter(|(f, _)| !has(f)).collect()
 }

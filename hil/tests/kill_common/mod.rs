@@ -119,28 +119,11 @@ pub fn assert_keeps(before: &Snapshot, now: &Snapshot, what: &str) {
     }
 }
 
-/// A Python that can `import zarr`: $AVP_PYTHON, then the project's venvs.
-pub fn python_with_zarr() -> Option<PathBuf> {
-    let home = std::env::var("HOME").unwrap_or_default();
-    let candidates = std::env::var("AVP_PYTHON").ok().into_iter().chain([
-        format!("{home}/.cache/avp/fixtures-venv/bin/python"),
-        format!("{home}/.cache/avp/py-torch-2.11.0/bin/python"),
-        "python3".into(),
-    ]);
-    candidates.map(PathBuf::from).find(|py| {
-        Command::new(py)
-            .args(["-c", "import zarr, numpy"])
-            .output()
-            .is_ok_and(|o| o.status.success())
-    })
-}
-
 /// Diffusion Policy's `ReplayBuffer` checks through Python's zarr: ends int64 and increasing,
 /// every data array as long as the last end (`finished`; an interrupted store may hold rows
 /// of an unpublished episode beyond it), and the published states sum as our reader says.
 pub fn assert_dp_layout(path: &Path, finished: bool) {
-    let Some(python) = python_with_zarr() else {
-        println!("SKIPPED the Python check: no Python with `zarr` (set AVP_PYTHON)");
+    let Some(python) = avp_testkit::python_with_zarr("the Python ReplayBuffer check") else {
         return;
     };
     let script = r#"
