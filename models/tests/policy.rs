@@ -819,10 +819,11 @@ fn reduced_precisions_keep_the_trained_pour_policy_within_tolerance() {
     let obs = policy
         .observation_tensors(&observation(&policy, 3.0))
         .unwrap();
-    // bf16 keeps 8 bits of mantissa, and ten DDIM steps through trained weights compound its
-    // rounding: 1.4e-2 measured for bf16. 2e-2 normalised is at most 1.8 mm of position over
-    // this policy's action ranges (11 and 18 cm wide).
-    assert_reduced_precisions_within_tolerance(&mut policy, &obs, "pour_small", 2e-2);
+    // Ten DDIM steps through trained weights compound the rounding: measured 1.4e-2 for bf16
+    // and 3.2e-2 for int8 (the default on AVX2, with which this policy's closed-loop figures
+    // in the README were measured). 4e-2 normalised is at most 3.6 mm of position over its
+    // action ranges (11 and 18 cm wide); a wider gap would show as a regression here.
+    assert_reduced_precisions_within_tolerance(&mut policy, &obs, "pour_small", 4e-2);
 }
 
 #[test]
