@@ -3,27 +3,38 @@
 
 Copy this folder onto the NUC (the real-time PC connected to the arm) and run
 
-    python3 avp_nuc_bridge.py --robot 172.16.0.2            # the arm's FCI address
-    python3 avp_nuc_bridge.py --fake                        # no robot: a simulated arm
+    python3 avp_nuc_bridge.py --robot 172.16.0.2 --bind 10.0.0.5 --key-file ~/.avp/nuc.key
+    python3 avp_nuc_bridge.py --fake --bind 127.0.0.1 --key-file KEY   # a simulated arm
 
-It listens on UDP port 47800 (--port), answers the host's Hello, streams RobotState at 1 kHz to
-it, and tracks its Setpoints with panda-py's CartesianImpedance controller at 1 kHz. The rules
-(the same as avp_hil::nuc, the host's emulated NUC):
+It listens on UDP port 47800 (--port) of the address --bind names (no default: say which
+network may reach the arm), authenticates every datagram with the pre-shared key of --key-file
+(64 hex digits; the file must not be readable by group or others), answers the host's Hello,
+streams RobotState at 1 kHz to it, and tracks its Setpoints with panda-py's CartesianImpedance
+controller at 1 kHz. The rules (the same as avp_hil::nuc, the host's emulated NUC):
 
-- commands (Setpoint, Hold, Recover) are numbered; one not newer than the last applied is
-  dropped (UDP reorders);
-- Idle until a Hello, then Holding the pose the arm is at;
+- every datagram carries an HMAC-SHA256 tag; a session starts only when a command
+  authenticated with the key of both hellos' nonces arrives, so a replayed Hello opens nothing;
+- commands (Setpoint, Hold, Recover, Bye) are numbered, strictly increasing within a session;
+  an old or repeated one is dropped and counted, never applied;
+- Idle until a session opens, then Holding the pose the arm is at;
 - a valid Setpoint within 1 cm / 0.05 rad of the held pose starts Tracking; a farther one is
   refused (SETPOINT_REJECTED), so a host whose plan drifted cannot yank the arm;
+- while Tracking, a setpoint whose step exceeds the Panda's Cartesian velocity or acceleration
+  limits for its time step, or that leaves the workspace box, is refused and held on;
 - while Tracking, no Setpoint for 50 ms -> Holding the last commanded pose (WATCHDOG);
-- a Franka reflex or error -> Error, reported in RobotState.errors, until the host sends Recover.
+- a Franka reflex or error -> Error, reported in RobotState.errors, until the host sends Recover;
+- at most MAX_DATAGRAMS_PER_TICK datagrams are read per 1 ms tick, so a flood cannot starve
+  the watchdog.
 
 See README.md in this folder.
 """
 
 import argparse
 import math
+import os
+import secrets
 import socket
+import stat
 import sys
 import threading
 import time
@@ -35,6 +46,33 @@ STATE_RATE_HZ = 1000
 RESUME_MAX_DISTANCE_M = 0.01
 RESUME_MAX_ANGLE_RAD = 0.05
 BRIDGE_NAME = "panda-py"
+# Datagrams read per tick at most: the rest wait in the socket buffer (the kernel drops what
+# does not fit), so the tick, its watchdog and its state keep their period under a flood.
+MAX_DATAGRAMS_PER_TICK = 16
+# Hellos answered but not yet confirmed by a command under their session key.
+PENDING_SESSIONS = 4
+
+
+def load_key(path):
+    """The pre-shared key of a key file; raises KeyFileError with a one-line message."""
+    try:
+        st = os.stat(path)
+    except OSError as e:
+        raise KeyFileError(f"key file {path}: {e.strerror}") from e
+    if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise KeyFileError(
+            f"key file {path} is accessible by group or others (mode {stat.S_IMODE(st.st_mode):04o}); "
+            f"chmod 600 {path}"
+        )
+    try:
+        with open(path, encoding="ascii") as f:
+            return codec.parse_key(f.read())
+    except (OSError, UnicodeDecodeError, codec.KeyError_) as e:
+        raise KeyFileError(f"key file {path}: {e}") from e
+
+
+class KeyFileError(Exception):
+    pass
 
 
 # --- small quaternion helpers (x, y, z, w) ----------------------------------------------
@@ -48,6 +86,14 @@ def quat_angle(a, b):
 def quat_normalized(q):
     n = math.sqrt(sum(x * x for x in q))
     return [x / n for x in q] if n > 0.5 else None
+
+
+def _sub(a, b):
+    return [x - y for x, y in zip(a, b)]
+
+
+def _norm(v):
+    return math.sqrt(sum(x * x for x in v))
 
 
 def setpoint_valid(sp):
@@ -227,73 +273,110 @@ class PandaRobot:
 # --- the protocol state machine (mirrors hil/src/nuc/core.rs) ----------------------------
 
 class BridgeCore:
-    def __init__(self, robot, watchdog_s=WATCHDOG_S):
+    """Commands in (already authenticated and in order, see Gate), states out."""
+
+    def __init__(self, robot, watchdog_s=WATCHDOG_S, workspace=None):
         self.robot = robot
         self.mode = "Idle"
         self.watchdog_s = watchdog_s
-        self.last_seq = None
+        self.workspace = workspace or (codec.DEFAULT_WORKSPACE_MIN, codec.DEFAULT_WORKSPACE_MAX)
         self.last_command = (0, 0)
         self.last_setpoint_at = 0.0
         self.flags = 0
         self.state_seq = 0
+        self.refusal = "None"
+        self.refused_setpoints = 0
+        self.refused_datagrams = 0
+        # The last applied setpoint while tracking: (position, orientation, t_host_us) and the
+        # velocity (linear m/s, angular rad/s) of the step that led to it, for the step check.
+        self.reference = None
+        self.reference_velocity = None
         position, orientation, _, gripper = robot.measured()
         self.held = (position, orientation, gripper)
-
-    def _fresh(self, seq, t_host_us):
-        if not codec.seq_newer(seq, self.last_seq):
-            return False
-        self.last_seq = seq
-        self.last_command = (seq, t_host_us)
-        return True
 
     def _hold_at(self, pose):
         self.held = pose
         self.robot.command(*pose)
         self.mode = "Holding"
+        self.reference = None
+        self.reference_velocity = None
 
     def _hold_measured(self):
         position, orientation, _, gripper = self.robot.measured()
         self._hold_at((position, orientation, gripper))
 
+    def open_session(self):
+        """A session was opened (a command under a new session key): hold where the arm is."""
+        self.refusal = "None"
+        self.refused_setpoints = 0
+        self.last_command = (0, 0)
+        if self.mode != "Error":
+            self._hold_measured()
+
     def handle(self, msg, now):
-        """Applies one command; returns 'hello', 'bye' or None."""
+        """Applies one authenticated, in-order command; returns 'bye' or None."""
         kind = msg["type"]
-        if kind == "Hello":
-            self.last_seq = None
-            if self.mode != "Error":
-                self._hold_measured()
-            return "hello"
+        self.last_command = (msg["seq"], msg["t_host_us"])
         if kind == "Bye":
             if self.mode != "Error":
                 self._hold_at(self.held)
                 self.mode = "Idle"
             return "bye"
         if kind == "Hold":
-            if self._fresh(msg["seq"], msg["t_host_us"]) and self.mode == "Tracking":
+            if self.mode == "Tracking":
                 self._hold_at(self.held)
         elif kind == "Recover":
-            if self._fresh(msg["seq"], msg["t_host_us"]):
-                self.robot.recover()
-                self.flags = 0
-                self._hold_measured()
+            self.robot.recover()
+            self.flags = 0
+            self._hold_measured()
         elif kind == "Setpoint":
             self._on_setpoint(msg, now)
         return None
 
+    def _refuse(self, reason):
+        self.flags |= codec.SETPOINT_REJECTED
+        self.refusal = reason
+        self.refused_setpoints = (self.refused_setpoints + 1) & 0xFFFFFFFF
+        if self.mode == "Tracking":
+            self._hold_at(self.held)
+
+    def _step_refusal(self, position, orientation, t_host_us):
+        """Why a setpoint's step from the reference exceeds the Panda's limits (None: it does not)."""
+        p0, q0, t0 = self.reference
+        dt = max((t_host_us - t0) * 1e-6, codec.STEP_MIN_DT_S)
+        v = [d / dt for d in _sub(position, p0)]
+        w = quat_angle(orientation, q0) / dt
+        if _norm(v) > codec.PANDA_MAX_LINEAR_VELOCITY or w > codec.PANDA_MAX_ANGULAR_VELOCITY:
+            return "Velocity", None
+        if self.reference_velocity is not None:
+            v0, w0 = self.reference_velocity
+            if (_norm(_sub(v, v0)) / dt > codec.PANDA_MAX_LINEAR_ACCELERATION
+                    or abs(w - w0) / dt > codec.PANDA_MAX_ANGULAR_ACCELERATION):
+                return "Acceleration", None
+        return None, (v, w)
+
     def _on_setpoint(self, sp, now):
-        if not self._fresh(sp["seq"], sp["t_host_us"]):
-            return
-        if not setpoint_valid(sp) or self.mode not in ("Tracking", "Holding"):
-            self.flags |= codec.SETPOINT_REJECTED
-            return
+        if not setpoint_valid(sp):
+            return self._refuse("Invalid")
+        if self.mode not in ("Tracking", "Holding"):
+            return self._refuse("NotReady")
         pose = (sp["position"], quat_normalized(sp["orientation"]), sp["gripper"])
+        lo, hi = self.workspace
+        if not all(a <= x <= b for x, a, b in zip(pose[0], lo, hi)):
+            return self._refuse("Workspace")
+        velocity = None
         if self.mode == "Holding":
             dist = math.dist(pose[0], self.held[0])
             if dist > RESUME_MAX_DISTANCE_M or quat_angle(pose[1], self.held[1]) > RESUME_MAX_ANGLE_RAD:
-                self.flags |= codec.SETPOINT_REJECTED
-                return
+                return self._refuse("ResumeTooFar")
             self.mode = "Tracking"
             self.flags = 0
+        elif self.reference is not None:
+            reason, velocity = self._step_refusal(pose[0], pose[1], sp["t_host_us"])
+            if reason:
+                return self._refuse(reason)
+        self.reference = (pose[0], pose[1], sp["t_host_us"])
+        self.reference_velocity = velocity
         self.held = pose
         self.robot.command(*pose)
         self.last_setpoint_at = now
@@ -321,57 +404,162 @@ class BridgeCore:
             "gripper": gripper,
             "errors": robot_flags | self.flags,
             "mode": self.mode,
+            "refusal": self.refusal,
+            "refused_setpoints": self.refused_setpoints,
+            "refused_datagrams": self.refused_datagrams & 0xFFFFFFFF,
         }
         self.state_seq = (self.state_seq + 1) & 0xFFFFFFFF
         return state
 
 
+# --- authentication, the handshake, command numbers (mirrors hil/src/nuc.rs) -------------
+
+class Session:
+    def __init__(self, host_nonce, nuc_nonce, key, peer):
+        self.host_nonce = host_nonce
+        self.nuc_nonce = nuc_nonce
+        self.key = key
+        self.peer = peer
+        self.last_seq = 0
+
+
+REFUSAL_COUNTERS = ("malformed", "wrong_version", "bad_mac", "no_session", "stale", "wrong_peer")
+
+
+class Gate:
+    """Every datagram passes here: framing, MAC, handshake, strictly increasing numbers, peer.
+
+    on_datagram() returns (event, msg, reply): event None (dropped, or a hello answered),
+    "open" (a session just opened; msg is its first command) or "command"; reply is a
+    (datagram, address) to send, or None.
+    """
+
+    def __init__(self, psk, bridge_name, rate_hz=STATE_RATE_HZ, nonce=secrets.token_bytes):
+        self.psk = psk
+        self.hello = codec.hello_key(psk)
+        self.bridge_name = bridge_name
+        self.rate_hz = rate_hz
+        self.nonce = nonce
+        self.active = None
+        self.pending = []  # Sessions answered, not yet confirmed; newest last
+        self.counters = {k: 0 for k in REFUSAL_COUNTERS + ("hellos_answered", "sessions_opened")}
+
+    def refused(self):
+        return sum(self.counters[k] for k in REFUSAL_COUNTERS)
+
+    def _refuse(self, why):
+        self.counters[why] += 1
+        return None, None, None
+
+    def _nuc_hello(self, session, t_host_us):
+        hello = {
+            "type": "Hello",
+            "protocol_version": codec.PROTOCOL_VERSION,
+            "t_host_us": t_host_us,
+            "host_nonce": session.host_nonce,
+            "nuc_nonce": session.nuc_nonce,
+            "bridge": self.bridge_name,
+            "state_rate_hz": int(self.rate_hz),
+            "watchdog_ms": int(WATCHDOG_S * 1000),
+        }
+        return codec.encode_nuc_to_host(hello, self.hello)
+
+    def on_datagram(self, data, sender):
+        try:
+            covered, tag = codec.unframe(data)
+        except codec.FrameError as e:
+            return self._refuse("wrong_version" if e.kind == "UnknownVersion" else "malformed")
+        if codec.is_hello(covered):
+            if not self.hello.verify(codec.HOST_TO_NUC_DIR, covered, tag):
+                return self._refuse("bad_mac")
+            try:
+                msg = codec.deserialize("HostToNuc", covered[1:])
+            except codec.FrameError:
+                return self._refuse("malformed")
+            return self._on_hello(msg, sender)
+        session, opened = None, False
+        if self.active and self.active.key.verify(codec.HOST_TO_NUC_DIR, covered, tag):
+            session = self.active
+        else:
+            for p in self.pending:
+                if p.key.verify(codec.HOST_TO_NUC_DIR, covered, tag):
+                    session, opened = p, True
+                    break
+        if session is None:
+            return self._refuse("bad_mac" if self.active or self.pending else "no_session")
+        try:
+            msg = codec.deserialize("HostToNuc", covered[1:])
+        except codec.FrameError:
+            return self._refuse("malformed")
+        if msg["type"] == "Hello" or not codec.seq_newer(msg["seq"], session.last_seq):
+            return self._refuse("stale")
+        if sender != session.peer:
+            return self._refuse("wrong_peer")
+        session.last_seq = msg["seq"]
+        if opened:
+            self.active, self.pending = session, []
+            self.counters["sessions_opened"] += 1
+        if msg["type"] == "Bye":
+            self.active = None
+        return ("open" if opened else "command"), msg, None
+
+    def _on_hello(self, msg, sender):
+        if msg["protocol_version"] != codec.PROTOCOL_VERSION:
+            return self._refuse("wrong_version")
+        nonce = msg["host_nonce"]
+        if self.active and self.active.host_nonce == nonce:
+            # A repeat of the hello that opened the session (late, or replayed): answer it
+            # again, change nothing.
+            return None, None, (self._nuc_hello(self.active, msg["t_host_us"]), sender)
+        session = next((p for p in self.pending if p.host_nonce == nonce and p.peer == sender), None)
+        if session is None:
+            nuc_nonce = self.nonce(codec.NONCE_LEN)
+            session = Session(nonce, nuc_nonce, codec.session_key(self.psk, nonce, nuc_nonce), sender)
+            self.pending = (self.pending + [session])[-PENDING_SESSIONS:]
+        self.counters["hellos_answered"] += 1
+        return None, None, (self._nuc_hello(session, msg["t_host_us"]), sender)
+
+    def seal_state(self, state):
+        return codec.encode_nuc_to_host(state, self.active.key)
+
+
 # --- the UDP loop ------------------------------------------------------------------------
 
-def serve(robot, bind, port, rate_hz=STATE_RATE_HZ, max_runtime=None):
+def serve(robot, bind, port, psk, rate_hz=STATE_RATE_HZ, max_runtime=None, workspace=None):
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind((bind, port))
     sock.setblocking(False)
     print(f"avp NUC bridge listening on {sock.getsockname()[0]}:{sock.getsockname()[1]}", flush=True)
-    core = BridgeCore(robot)
-    peer = None
+    core = BridgeCore(robot, workspace=workspace)
+    gate = Gate(psk, BRIDGE_NAME if not isinstance(robot, FakeRobot) else "panda-py-fake", rate_hz)
     period = 1.0 / rate_hz
     start = time.monotonic()
     next_tick = start
     while max_runtime is None or time.monotonic() - start < max_runtime:
         now = time.monotonic() - start
-        # Drain every pending command before the tick.
-        while True:
+        # At most MAX_DATAGRAMS_PER_TICK before the tick: a flood cannot starve the watchdog.
+        for _ in range(MAX_DATAGRAMS_PER_TICK):
             try:
                 data, sender = sock.recvfrom(512)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:
                 break
-            try:
-                msg = codec.decode_host_to_nuc(data)
-            except (codec.FrameError, ValueError):
-                continue
-            if peer is not None and sender != peer and msg["type"] != "Hello":
-                continue
-            event = core.handle(msg, now)
-            if event == "hello":
-                peer = sender
-                hello = {
-                    "type": "Hello",
-                    "protocol_version": codec.PROTOCOL_VERSION,
-                    "t_host_us": msg["t_host_us"],
-                    "bridge": BRIDGE_NAME if not isinstance(robot, FakeRobot) else "panda-py-fake",
-                    "state_rate_hz": int(rate_hz),
-                    "watchdog_ms": int(WATCHDOG_S * 1000),
-                }
-                sock.sendto(codec.encode_nuc_to_host(hello), peer)
-            elif event == "bye":
-                peer = None
+            event, msg, reply = gate.on_datagram(data, sender)
+            if reply is not None:
+                try:
+                    sock.sendto(*reply)
+                except OSError:
+                    pass
+            if event == "open":
+                core.open_session()
+            if event is not None:
+                core.handle(msg, now)
+        core.refused_datagrams = gate.refused()
         state = core.tick(now)
-        if peer is not None:
+        if gate.active is not None:
             try:
-                sock.sendto(codec.encode_nuc_to_host(state), peer)
+                sock.sendto(gate.seal_state(state), gate.active.peer)
             except OSError:
                 pass  # a lost datagram; the host counts the gap
         next_tick += period
@@ -381,13 +569,21 @@ def serve(robot, bind, port, rate_hz=STATE_RATE_HZ, max_runtime=None):
         elif delay < -10 * period:
             next_tick = time.monotonic()  # fell behind: do not burst
     sock.close()
+    return gate, core
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--robot", help="the arm's FCI hostname or IP (e.g. 172.16.0.2)")
     parser.add_argument("--fake", action="store_true", help="simulate the arm (no panda-py needed)")
-    parser.add_argument("--bind", default="0.0.0.0", help="address to listen on (default 0.0.0.0)")
+    parser.add_argument("--bind", required=True,
+                        help="address to listen on: the NUC's address on the host's network (no default)")
+    parser.add_argument("--key-file", required=True,
+                        help="the pre-shared key: 64 hex digits, mode 0600 (e.g. `openssl rand -hex 32`)")
+    parser.add_argument("--workspace-min", type=float, nargs=3, default=codec.DEFAULT_WORKSPACE_MIN,
+                        metavar=("X", "Y", "Z"), help="lower corner of the workspace box, m (base frame)")
+    parser.add_argument("--workspace-max", type=float, nargs=3, default=codec.DEFAULT_WORKSPACE_MAX,
+                        metavar=("X", "Y", "Z"), help="upper corner of the workspace box, m (base frame)")
     parser.add_argument("--port", type=int, default=47800, help="UDP port (default 47800; 0: any)")
     parser.add_argument("--rate", type=float, default=STATE_RATE_HZ, help="state rate, Hz (default 1000)")
     parser.add_argument("--max-runtime", type=float, default=None, help="exit after this many seconds")
@@ -399,12 +595,18 @@ def main(argv=None):
     if args.fake == bool(args.robot):
         parser.error("give exactly one of --robot HOST or --fake")
     try:
+        psk = load_key(args.key_file)
+    except KeyFileError as e:
+        print(f"avp NUC bridge: {e}", file=sys.stderr)
+        return 2
+    try:
         robot = FakeRobot() if args.fake else PandaRobot(args.robot)
     except ImportError:
         print("panda-py is not installed: pip install panda-python (see README.md)", file=sys.stderr)
         return 1
     try:
-        serve(robot, args.bind, args.port, args.rate, args.max_runtime)
+        serve(robot, args.bind, args.port, psk, args.rate, args.max_runtime,
+              (args.workspace_min, args.workspace_max))
     except KeyboardInterrupt:
         pass
     finally:

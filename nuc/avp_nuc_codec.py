@@ -1,26 +1,48 @@
 #!/usr/bin/env python3
-"""The avp host <-> NUC wire format in plain Python 3 (no dependencies).
+"""The avp host <-> NUC wire format in plain Python 3 (standard library only).
 
-Implements protocol/README.md: frame = COBS(version || postcard(message) || CRC-32C) || 0x00,
-one frame per UDP datagram, and the messages of its section 11 (HostToNuc, NucToHost).
+Implements protocol/README.md section 11: one authenticated frame per UDP datagram,
+datagram = COBS(version || postcard(message) || tag || CRC-32C) || 0x00 with
+tag = HMAC-SHA256(key, direction || version || postcard(message))[:16], and the messages
+HostToNuc, NucToHost.
 
-    python3 avp_nuc_codec.py self-test      # decode the README's example frames
-    python3 avp_nuc_codec.py decode HEX     # one datagram (hex) -> JSON on stdout
-    python3 avp_nuc_codec.py encode JSON    # a message as JSON -> datagram hex on stdout
+    python3 avp_nuc_codec.py self-test                          # the README's example datagram
+    python3 avp_nuc_codec.py decode KEYHEX SESSION HEX [ENUM]   # one datagram -> JSON on stdout
+    python3 avp_nuc_codec.py encode KEYHEX SESSION JSON         # a message as JSON -> datagram hex
 
-The JSON form is {"type": "<Variant>", ...fields}; floats are f32 on the wire.
+KEYHEX is the 64-hex-digit pre-shared key; SESSION is HOSTNONCE:NUCNONCE (hex) for the session
+key, or "-" when only hellos are expected. The JSON form is {"type": "<Variant>", ...fields};
+floats are f32 on the wire, nonces hex strings.
 """
 
+import hashlib
+import hmac
 import json
 import struct
 import sys
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2  # the NUC link's version byte (NUC_LINK_VERSION; the edge link has its own)
+TAG_LEN = 16
+NONCE_LEN = 16
+KEY_LEN = 32
+HOST_TO_NUC_DIR = 1
+NUC_TO_HOST_DIR = 2
 
 # Variant indices (wire order) and field layouts. Keep in step with protocol/src/nuc_link.rs.
 HOST_TO_NUC = ["Hello", "Setpoint", "Hold", "Recover", "Bye"]
 NUC_TO_HOST = ["Hello", "State"]
 CONTROLLER_MODES = ["Idle", "Tracking", "Holding", "Error"]
+REFUSALS = ["None", "Invalid", "NotReady", "ResumeTooFar", "Velocity", "Acceleration", "Workspace"]
+
+# The Panda's Cartesian limits (Franka's "Robot and interface specifications"); the NUC refuses a
+# setpoint whose step exceeds them for its time step (never shorter than STEP_MIN_DT_S).
+PANDA_MAX_LINEAR_VELOCITY = 1.7
+PANDA_MAX_ANGULAR_VELOCITY = 2.5
+PANDA_MAX_LINEAR_ACCELERATION = 13.0
+PANDA_MAX_ANGULAR_ACCELERATION = 25.0
+STEP_MIN_DT_S = 0.001
+DEFAULT_WORKSPACE_MIN = [-0.855, -0.855, -0.2]
+DEFAULT_WORKSPACE_MAX = [0.855, 0.855, 1.19]
 
 # Error bits of RobotState.errors.
 REFLEX = 1 << 0
@@ -36,7 +58,7 @@ OTHER = 1 << 31
 # (field, kind) in wire order. Kinds: u8, u16, u32, u64 (varints but u8), f32, str24, and
 # fixed arrays written as ("f32", n).
 LAYOUTS = {
-    ("HostToNuc", "Hello"): [("protocol_version", "u8"), ("t_host_us", "u64")],
+    ("HostToNuc", "Hello"): [("protocol_version", "u8"), ("t_host_us", "u64"), ("host_nonce", "nonce")],
     ("HostToNuc", "Setpoint"): [
         ("seq", "u32"),
         ("t_host_us", "u64"),
@@ -48,10 +70,12 @@ LAYOUTS = {
     ],
     ("HostToNuc", "Hold"): [("seq", "u32"), ("t_host_us", "u64")],
     ("HostToNuc", "Recover"): [("seq", "u32"), ("t_host_us", "u64")],
-    ("HostToNuc", "Bye"): [],
+    ("HostToNuc", "Bye"): [("seq", "u32"), ("t_host_us", "u64")],
     ("NucToHost", "Hello"): [
         ("protocol_version", "u8"),
         ("t_host_us", "u64"),
+        ("host_nonce", "nonce"),
+        ("nuc_nonce", "nonce"),
         ("bridge", "str24"),
         ("state_rate_hz", "u16"),
         ("watchdog_ms", "u16"),
@@ -67,17 +91,24 @@ LAYOUTS = {
         ("gripper", "f32"),
         ("errors", "u32"),
         ("mode", "mode"),
+        ("refusal", "refusal"),
+        ("refused_setpoints", "u32"),
+        ("refused_datagrams", "u32"),
     ],
 }
 
 VARINT_MAX = {"u16": (1 << 16) - 1, "u32": (1 << 32) - 1, "u64": (1 << 64) - 1}
 
-# The README's example frames (protocol/README.md section 11, "readme-test: nuc-*" blocks):
-# a Setpoint and a RobotState. test_codec.py checks these against the README itself.
+# The README's example (protocol/README.md section 11, "readme-test: nuc-*" blocks): a Setpoint
+# sealed with the session key of EXAMPLE_KEY_HEX and the two example nonces. test_codec.py
+# checks these against the README itself.
+EXAMPLE_KEY_HEX = "000102030405060708090a0b0c0d0e0f101112131415161718191a1b1c1d1e1f"
+EXAMPLE_HOST_NONCE = bytes(range(0xA0, 0xB0))
+EXAMPLE_NUC_NONCE = bytes(range(0xB0, 0xC0))
 EXAMPLE_SETPOINT_HEX = (
-    "14 01 01 e9 07 c0 84 3d 66 66 e6 3e 06 81 15 bd 9a 99 99 3e 01 03 80 3f 01 01 01 01 01 01"
+    "14 02 01 e9 07 c0 84 3d 66 66 e6 3e 06 81 15 bd 9a 99 99 3e 01 03 80 3f 01 01 01 01 01 01"
     " 01 01 01 01 01 05 cd cc cc 3d 01 01 01 01 01 01 01 01 01 01 01 01 01 01 01 05 9a 99 19 3e"
-    " 01 07 40 3f d0 f6 f5 eb 00"
+    " 01 17 40 3f 37 7b 9a d5 c5 7c 49 de 37 1b b2 83 74 c9 62 cb 5b 43 5e 36 00"
 )
 EXAMPLE_SETPOINT = {
     "type": "Setpoint",
@@ -265,6 +296,13 @@ def _write_field(w, kind, value):
         w.string(value, 24)
     elif kind == "mode":
         w.varint(CONTROLLER_MODES.index(value), "u32")
+    elif kind == "refusal":
+        w.varint(REFUSALS.index(value), "u32")
+    elif kind == "nonce":
+        value = bytes(value)
+        if len(value) != NONCE_LEN:
+            raise ValueError(f"a nonce is {NONCE_LEN} bytes")
+        w.buf += value
     else:
         elem, n = kind
         if len(value) != n:
@@ -287,6 +325,13 @@ def _read_field(r, kind):
         if index >= len(CONTROLLER_MODES):
             raise FrameError("Malformed", f"unknown controller mode {index}")
         return CONTROLLER_MODES[index]
+    if kind == "refusal":
+        index = r.varint("u32")
+        if index >= len(REFUSALS):
+            raise FrameError("Malformed", f"unknown refusal {index}")
+        return REFUSALS[index]
+    if kind == "nonce":
+        return bytes(r.take(NONCE_LEN))
     elem, n = kind
     return [_read_field(r, elem) for _ in range(n)]
 
@@ -315,67 +360,146 @@ def deserialize(enum, data):
     return msg
 
 
+# --- keys and MACs -----------------------------------------------------------------------
+
+class KeyError_(ValueError):
+    """A key file that is not a key (one line, for the command line)."""
+
+
+def parse_key(text):
+    """The 32-byte key of a key file's text: 64 hex digits, whitespace around them ignored."""
+    text = text.strip()
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        key = b""
+    if len(key) != KEY_LEN or len(text) != 2 * KEY_LEN:
+        raise KeyError_("the key must be 64 hexadecimal digits (32 bytes), e.g. from `openssl rand -hex 32`")
+    if key == bytes(KEY_LEN):
+        raise KeyError_("the key is all zeros")
+    return key
+
+
+class MacKey:
+    """A derived key: HMAC-SHA256 with the pads absorbed once (copy() per datagram)."""
+
+    def __init__(self, key):
+        self._mac = hmac.new(key, digestmod=hashlib.sha256)
+
+    def tag(self, direction, covered):
+        mac = self._mac.copy()
+        mac.update(bytes([direction]))
+        mac.update(covered)
+        return mac.digest()[:TAG_LEN]
+
+    def verify(self, direction, covered, tag):
+        return hmac.compare_digest(self.tag(direction, covered), tag)
+
+
+def _derive(psk, label, *parts):
+    mac = hmac.new(psk, label, hashlib.sha256)
+    for p in parts:
+        mac.update(p)
+    return mac.digest()
+
+
+def hello_key_bytes(psk):
+    return _derive(psk, b"avp-nuc hello")
+
+
+def session_key_bytes(psk, host_nonce, nuc_nonce):
+    return _derive(psk, b"avp-nuc session", host_nonce, nuc_nonce)
+
+
+def hello_key(psk):
+    """The key both hellos are authenticated with."""
+    return MacKey(hello_key_bytes(psk))
+
+
+def session_key(psk, host_nonce, nuc_nonce):
+    """The key of the session the two nonces opened."""
+    return MacKey(session_key_bytes(psk, host_nonce, nuc_nonce))
+
+
 # --- framing -----------------------------------------------------------------------------
 
-def frame(body_message, version=PROTOCOL_VERSION):
-    """A complete frame, delimiter included, for postcard bytes `body_message`."""
-    body = bytes([version]) + body_message
+MIN_BODY = 1 + 1 + TAG_LEN + 4
+
+
+def frame(body_message, direction, key, version=PROTOCOL_VERSION):
+    """A complete authenticated datagram, delimiter included, for postcard bytes `body_message`."""
+    covered = bytes([version]) + body_message
+    body = covered + key.tag(direction, covered)
     return cobs_encode(body + struct.pack("<I", crc32c(body))) + b"\x00"
 
 
 def unframe(datagram, version=PROTOCOL_VERSION):
-    """The postcard bytes of one datagram (trailing 0x00 optional); README section 7 checks."""
+    """(covered, tag) of one datagram (trailing 0x00 optional): COBS, length, CRC, version.
+    The MAC is not checked yet; see verify()."""
     if datagram.endswith(b"\x00"):
         datagram = datagram[:-1]
+    if len(datagram) > 256:
+        raise FrameError("Oversize")
     body = cobs_decode(datagram)
-    if len(body) < 6:
+    if len(body) < MIN_BODY:
         raise FrameError("Truncated")
-    covered, crc = body[:-4], body[-4:]
-    if crc32c(covered) != struct.unpack("<I", crc)[0]:
+    signed, crc = body[:-4], body[-4:]
+    if crc32c(signed) != struct.unpack("<I", crc)[0]:
         raise FrameError("BadCrc")
-    if covered[0] != version:
-        raise FrameError("UnknownVersion", str(covered[0]))
+    if signed[0] != version:
+        raise FrameError("UnknownVersion", str(signed[0]))
+    return signed[:-TAG_LEN], signed[-TAG_LEN:]
+
+
+def is_hello(covered):
+    """A Hello (variant 0) is authenticated with the hello key, anything else with the session key."""
+    return len(covered) > 1 and covered[1] == 0
+
+
+def verify(covered, tag, direction, key):
+    """The postcard bytes if the MAC is right; raises FrameError('BadMac') if not."""
+    if key is None or not key.verify(direction, covered, tag):
+        raise FrameError("BadMac")
     return covered[1:]
 
 
-def encode(enum, msg):
-    """One datagram for a message dict."""
-    return frame(serialize(enum, msg))
+def _direction(enum):
+    return HOST_TO_NUC_DIR if enum == "HostToNuc" else NUC_TO_HOST_DIR
 
 
-def decode(enum, datagram):
-    """The message dict in one datagram; raises FrameError."""
-    return deserialize(enum, unframe(datagram))
+def encode(enum, msg, key):
+    """One datagram for a message dict; `key` the hello key for a Hello, else the session key."""
+    return frame(serialize(enum, msg), _direction(enum), key)
 
 
-def encode_host_to_nuc(msg):
-    return encode("HostToNuc", msg)
+def decode(enum, datagram, hello, session):
+    """The message dict in one datagram, its MAC checked with `hello` for a Hello and `session`
+    (None: no session) otherwise; raises FrameError (kind "BadMac" for a failed MAC)."""
+    covered, tag = unframe(datagram)
+    key = hello if is_hello(covered) else session
+    return deserialize(enum, verify(covered, tag, _direction(enum), key))
 
 
-def decode_host_to_nuc(datagram):
-    return decode("HostToNuc", datagram)
+def encode_host_to_nuc(msg, key):
+    return encode("HostToNuc", msg, key)
 
 
-def encode_nuc_to_host(msg):
-    return encode("NucToHost", msg)
+def decode_host_to_nuc(datagram, hello, session):
+    return decode("HostToNuc", datagram, hello, session)
 
 
-def decode_nuc_to_host(datagram):
-    return decode("NucToHost", datagram)
+def encode_nuc_to_host(msg, key):
+    return encode("NucToHost", msg, key)
+
+
+def decode_nuc_to_host(datagram, hello, session):
+    return decode("NucToHost", datagram, hello, session)
 
 
 def seq_newer(seq, last):
-    """Whether command/state number `seq` is newer than `last` (None: nothing yet), modulo 2^32
-    (README sections 7 and 11: anything ahead by at most 2^31, or a restart at 0, is newer)."""
-    if last is None:
-        return True
-    ahead = (seq - last) & 0xFFFFFFFF
-    if seq == 0 and last != 0:
-        return True
-    if 0 < ahead <= 1 << 31:
-        return True
-    behind = (last - seq) & 0xFFFFFFFF
-    return behind > 16
+    """Whether command number `seq` may be applied after `last` (None or 0: nothing yet):
+    strictly greater, no wrap, no restart (README section 11). Old or repeated: refused."""
+    return seq > (last or 0)
 
 
 # --- command line ------------------------------------------------------------------------
@@ -392,28 +516,57 @@ def _close(a, b):
     return a == b
 
 
+def example_keys():
+    psk = parse_key(EXAMPLE_KEY_HEX)
+    return hello_key(psk), session_key(psk, EXAMPLE_HOST_NONCE, EXAMPLE_NUC_NONCE)
+
+
 def self_test():
     """Decodes the README's example datagram and re-encodes it; returns an error or None."""
     wire = bytes.fromhex(EXAMPLE_SETPOINT_HEX)
-    msg = decode_host_to_nuc(wire)
+    hello, session = example_keys()
+    msg = decode_host_to_nuc(wire, hello, session)
     for k, v in EXAMPLE_SETPOINT.items():
         if not _close(v, msg[k]):
             return f"field {k}: decoded {msg[k]!r}, expected {v!r}"
-    if encode_host_to_nuc(msg) != wire:
+    if encode_host_to_nuc(msg, session) != wire:
         return "re-encoding the example does not give the same bytes"
+    try:
+        decode_host_to_nuc(wire, hello, hello)
+        return "the example verified with the wrong key"
+    except FrameError as e:
+        if e.kind != "BadMac":
+            return f"wrong key gave {e.kind}, not BadMac"
     if crc32c(b"123456789") != 0xE3069283:
         return "CRC-32C check value wrong"
     return None
 
 
-def _guess_enum(datagram):
-    body = unframe(datagram)
+def _guess_enum(datagram, hello, session):
     for enum in ("NucToHost", "HostToNuc"):
         try:
-            return enum, deserialize(enum, body)
-        except FrameError:
+            return enum, decode(enum, datagram, hello, session)
+        except FrameError as e:
+            if e.kind not in ("Malformed", "BadMac"):
+                raise
             continue
-    raise FrameError("Malformed", "neither a HostToNuc nor a NucToHost")
+    raise FrameError("Malformed", "neither a HostToNuc nor a NucToHost with this key")
+
+
+def _json_ready(msg):
+    return {k: (v.hex() if isinstance(v, bytes) else v) for k, v in msg.items()}
+
+
+def _from_json(msg):
+    return {k: (bytes.fromhex(v) if k.endswith("_nonce") else v) for k, v in msg.items()}
+
+
+def _cli_keys(key_hex, session):
+    psk = parse_key(key_hex)
+    if session == "-":
+        return hello_key(psk), None
+    host, nuc = session.split(":")
+    return hello_key(psk), session_key(psk, bytes.fromhex(host), bytes.fromhex(nuc))
 
 
 def main(argv):
@@ -421,20 +574,23 @@ def main(argv):
         err = self_test()
         print("self-test: " + ("FAILED: " + err if err else "ok"))
         return 1 if err else 0
-    if len(argv) >= 3 and argv[1] == "decode":
-        enum = argv[3] if len(argv) > 3 else None
-        wire = bytes.fromhex(argv[2])
+    if len(argv) >= 5 and argv[1] == "decode":
+        hello, session = _cli_keys(argv[2], argv[3])
+        enum = argv[5] if len(argv) > 5 else None
+        wire = bytes.fromhex(argv[4])
         try:
-            msg = decode(enum, wire) if enum else _guess_enum(wire)[1]
+            msg = decode(enum, wire, hello, session) if enum else _guess_enum(wire, hello, session)[1]
         except FrameError as e:
             print(json.dumps({"error": e.kind}))
             return 1
-        print(json.dumps(msg))
+        print(json.dumps(_json_ready(msg)))
         return 0
-    if len(argv) >= 3 and argv[1] == "encode":
-        msg = json.loads(argv[2])
+    if len(argv) >= 5 and argv[1] == "encode":
+        hello, session = _cli_keys(argv[2], argv[3])
+        msg = _from_json(json.loads(argv[4]))
         enum = "NucToHost" if msg["type"] == "State" or "bridge" in msg else "HostToNuc"
-        print(encode(enum, msg).hex())
+        key = hello if msg["type"] == "Hello" else session
+        print(encode(enum, msg, key).hex())
         return 0
     print(__doc__.strip(), file=sys.stderr)
     return 2

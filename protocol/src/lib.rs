@@ -8,9 +8,10 @@
 //! - [`framing`]: `[version] ‖ postcard(msg) ‖ CRC-32C` → COBS → `0x00`, generic over any
 //!   serde message; the streaming [`Decoder`] with resynchronisation and error counters.
 //! - [`edge_link`]: the edge (MCU) ↔ host messages.
-//! - [`seq`]: [`SeqTracker`], frame-loss accounting from sequence numbers.
-//!
-//! Host ↔ NUC messages will live in a sibling module (`nuc_link`) and reuse [`framing`].
+//! - [`seq`]: [`SeqTracker`], frame-loss accounting from sequence numbers; [`CommandSeq`],
+//!   strictly increasing command numbers.
+//! - [`nuc_link`]: the host ↔ NUC messages over UDP; with the `auth` feature,
+//!   `nuc_link::auth`, their authenticated datagrams (HMAC-SHA256).
 //!
 //! ```
 //! use avp_protocol::edge_link::{EdgeMsg, EdgeMsgDecoder, FeatureFrame, MAX_WIRE_FRAME};
@@ -41,10 +42,10 @@ mod fixed_bytes;
 pub use framing::{
     decode_frame, encode, encode_versioned, DecodeCounters, Decoder, EncodeError, FrameError,
 };
-pub use seq::{SeqCounters, SeqEvent, SeqTracker};
+pub use seq::{CommandSeq, SeqCounters, SeqEvent, SeqTracker};
 
-/// The protocol version: the first byte of every frame body and a field of
-/// [`edge_link::Hello`].
+/// The edge link's protocol version: the first byte of every edge-link frame body and a field
+/// of [`edge_link::Hello`]. The host ↔ NUC link has its own, [`nuc_link::NUC_LINK_VERSION`].
 ///
 /// Bump it on *any* change to the framing or to a message (field order, types, variants):
 /// postcard is not self-describing, so peers of different versions cannot parse each other.

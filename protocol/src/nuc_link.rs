@@ -1,24 +1,45 @@
 //! Messages between the host and the NUC (the real-time PC that drives the Franka Panda), over
 //! UDP.
 //!
-//! One datagram carries exactly one frame of [`crate::framing`] (version ‖ postcard ‖ CRC-32C,
-//! COBS, trailing `0x00`). UDP may lose, duplicate and reorder datagrams, so every stream
-//! carries a sequence number and each side keeps only what is newer than what it already
-//! applied (see [`crate::SeqTracker`]); nothing is acknowledged or retransmitted.
+//! One datagram carries exactly one authenticated frame (feature `auth`, [`auth`]):
+//! `COBS(version ‖ postcard ‖ HMAC-SHA256 tag (16 bytes) ‖ CRC-32C) ‖ 0x00`, version
+//! [`NUC_LINK_VERSION`]. Host and NUC share a pre-shared key; a [`HostToNuc::Hello`] /
+//! [`NucToHost::Hello`] handshake, authenticated with a key derived from it, agrees a nonce from
+//! each side, and every other datagram is authenticated with a session key derived from the key
+//! and both nonces, so datagrams of another session, of a sender without the key, or changed on
+//! the way are refused. UDP may lose, duplicate and reorder datagrams: command numbers are
+//! strictly increasing within a session ([`crate::CommandSeq`]: an old or repeated one is dropped
+//! and counted, never applied), states are kept only when newer; nothing is acknowledged or
+//! retransmitted.
 //!
 //! The host streams [`Setpoint`]s at the smoothing rate (1 kHz by default); the NUC streams
-//! [`RobotState`]s at [`STATE_RATE_HZ`] to whoever sent the last [`HostToNuc::Hello`]. Without a
-//! setpoint for [`NUC_WATCHDOG_MS`] the NUC holds its current commanded pose by itself.
+//! [`RobotState`]s at [`STATE_RATE_HZ`] to the host of the session. Without a setpoint for
+//! [`NUC_WATCHDOG_MS`] the NUC holds its current commanded pose by itself; a setpoint whose step
+//! exceeds the Panda's Cartesian limits ([`PANDA_MAX_LINEAR_VELOCITY`] …) or that leaves the
+//! NUC's workspace box is refused and held on ([`Refusal`]).
 //!
 //! Units are SI (m, rad, m/s, rad/s), poses are in the robot base frame, quaternions are
 //! `[x, y, z, w]`. Field and variant order is the wire format (`protocol/README.md` §11): append
-//! nothing and reorder nothing without bumping [`PROTOCOL_VERSION`].
+//! nothing and reorder nothing without bumping [`NUC_LINK_VERSION`].
 
 use heapless::String;
 use serde::{Deserialize, Serialize};
 
-use crate::framing::{decode_frame, max_wire_len, FrameError};
-use crate::PROTOCOL_VERSION;
+use crate::framing::{CRC_LEN, VERSION_LEN};
+
+#[cfg(feature = "auth")]
+pub mod auth;
+
+/// The version byte of every host ↔ NUC datagram, and the `protocol_version` of both hellos.
+/// 1 was the unauthenticated link; 2 added the MAC, the nonces, `Bye`'s command number and the
+/// refusal fields of [`RobotState`]. The edge link keeps [`crate::PROTOCOL_VERSION`].
+pub const NUC_LINK_VERSION: u8 = 2;
+/// Bytes of the authentication tag: HMAC-SHA256 truncated to its first 16 bytes.
+pub const TAG_LEN: usize = 16;
+/// Bytes of each side's session nonce.
+pub const NONCE_LEN: usize = 16;
+/// A session nonce.
+pub type Nonce = [u8; NONCE_LEN];
 
 /// The NUC bridge's default UDP port.
 pub const NUC_PORT: u16 = 47_800;
@@ -34,11 +55,32 @@ pub const RESUME_MAX_DISTANCE_M: f32 = 0.01;
 /// The rotational counterpart of [`RESUME_MAX_DISTANCE_M`] (rad).
 pub const RESUME_MAX_ANGLE_RAD: f32 = 0.05;
 
+/// The Panda's Cartesian translational velocity limit (m/s, Franka's "Robot and interface
+/// specifications"): a setpoint whose step from the last applied one is faster is refused.
+pub const PANDA_MAX_LINEAR_VELOCITY: f32 = 1.7;
+/// The Panda's Cartesian rotational velocity limit (rad/s).
+pub const PANDA_MAX_ANGULAR_VELOCITY: f32 = 2.5;
+/// The Panda's Cartesian translational acceleration limit (m/s²).
+pub const PANDA_MAX_LINEAR_ACCELERATION: f32 = 13.0;
+/// The Panda's Cartesian rotational acceleration limit (rad/s²).
+pub const PANDA_MAX_ANGULAR_ACCELERATION: f32 = 25.0;
+/// The shortest time step (s) the step check divides by: libfranka's 1 kHz period. Setpoints
+/// that arrive bunched (network jitter) are judged as if 1 ms apart.
+pub const STEP_MIN_DT_S: f32 = 0.001;
+/// The NUC's default workspace box (m, base frame): the Panda's reach (0.855 m) in x and y,
+/// from 0.2 m below the base plate to 1.19 m above it. The bridge (`--workspace-min/-max`)
+/// and the emulator ([`RobotState::refusal`] = [`Refusal::Workspace`]) take a tighter one.
+pub const DEFAULT_WORKSPACE_MIN: [f32; 3] = [-0.855, -0.855, -0.2];
+/// Upper corner of [`DEFAULT_WORKSPACE_MIN`]'s box.
+pub const DEFAULT_WORKSPACE_MAX: [f32; 3] = [0.855, 0.855, 1.19];
+
 /// Host → NUC messages. Variant indices on the wire: 0 … 4 in declaration order.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum HostToNuc {
-    /// 0: start (or restart) a session: the NUC answers with [`NucToHost::Hello`], resets its
-    /// setpoint sequence tracking and streams states to the sender's address. Every future
+    /// 0: offer a session: the NUC answers with [`NucToHost::Hello`] carrying its own nonce.
+    /// The session starts (the NUC holds the measured pose, forgets the last command number
+    /// and streams states to the sender's address) only when a command authenticated with the
+    /// session key of both nonces arrives: a replayed hello opens nothing. Every future
     /// protocol version keeps it as variant 0 with `protocol_version` first.
     Hello(HostHello),
     /// 1: the pose to track now.
@@ -47,8 +89,9 @@ pub enum HostToNuc {
     Hold(Hold),
     /// 3: clear a Franka reflex (`panda.recover()`) and hold the pose the arm is at.
     Recover(Hold),
-    /// 4: end the session: the NUC holds and stops streaming states.
-    Bye,
+    /// 4: end the session: the NUC holds and stops streaming states. Numbered like every
+    /// command, so a captured one cannot be replayed.
+    Bye(Hold),
 }
 
 /// NUC → host messages. Variant indices on the wire: 0 … 1 in declaration order.
@@ -67,6 +110,8 @@ pub struct HostHello {
     pub protocol_version: u8,
     /// Host time when sent, µs (echoed in [`NucHello`], a first round-trip estimate).
     pub t_host_us: u64,
+    /// The host's fresh random nonce for this session.
+    pub host_nonce: Nonce,
 }
 
 /// Who the NUC bridge is.
@@ -76,6 +121,10 @@ pub struct NucHello {
     pub protocol_version: u8,
     /// The [`HostHello::t_host_us`] this answers.
     pub t_host_us: u64,
+    /// The [`HostHello::host_nonce`] this answers, echoed.
+    pub host_nonce: Nonce,
+    /// The NUC's fresh random nonce for this session.
+    pub nuc_nonce: Nonce,
     /// What drives the arm, e.g. `"panda-py"` or `"hil-emulated"`.
     pub bridge: String<24>,
     /// Rate of [`RobotState`]s, Hz.
@@ -87,7 +136,7 @@ pub struct NucHello {
 impl NucHello {
     /// The host's check: refuse a bridge that speaks another protocol version.
     pub fn check_version(&self) -> Result<(), NucVersionMismatch> {
-        if self.protocol_version == PROTOCOL_VERSION {
+        if self.protocol_version == NUC_LINK_VERSION {
             Ok(())
         } else {
             Err(NucVersionMismatch {
@@ -100,8 +149,8 @@ impl NucHello {
 /// The NUC bridge speaks a protocol version this build does not.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 #[error(
-    "the NUC bridge speaks avp protocol v{nuc}, this build speaks v{}; copy the matching nuc/ bridge",
-    PROTOCOL_VERSION
+    "the NUC bridge speaks avp NUC link v{nuc}, this build speaks v{}; copy the matching nuc/ bridge",
+    NUC_LINK_VERSION
 )]
 pub struct NucVersionMismatch {
     /// The version the bridge announced.
@@ -111,8 +160,9 @@ pub struct NucVersionMismatch {
 /// One Cartesian setpoint for the end effector, in the robot base frame.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Setpoint {
-    /// Host command counter, shared with [`Hold`]: +1 per command, wrapping. The NUC ignores
-    /// a command that is not newer than the last one it applied.
+    /// Host command counter, shared with [`Hold`]: 1 for the session's first command, +1 per
+    /// command, never wrapping (a host opens a new session first). The NUC drops a command
+    /// that is not greater than the last one it applied.
     pub seq: u32,
     /// Host time the setpoint is for, µs.
     pub t_host_us: u64,
@@ -145,7 +195,8 @@ impl Setpoint {
     }
 }
 
-/// A sequenced command without content ([`HostToNuc::Hold`], [`HostToNuc::Recover`]).
+/// A sequenced command without content ([`HostToNuc::Hold`], [`HostToNuc::Recover`],
+/// [`HostToNuc::Bye`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Hold {
     /// Host command counter, shared with [`Setpoint::seq`].
@@ -165,6 +216,44 @@ pub enum ControllerMode {
     Holding,
     /// 3: the robot stopped on an error (a reflex); needs [`HostToNuc::Recover`].
     Error,
+}
+
+/// Why the NUC refused the last setpoint it refused ([`RobotState::refusal`]). Wire indices
+/// 0 … 6.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Refusal {
+    /// 0: none refused in this session.
+    #[default]
+    None,
+    /// 1: not finite, not a unit quaternion, or gripper outside 0 … 1.
+    Invalid,
+    /// 2: the NUC was not tracking or holding (idle, or in [`ControllerMode::Error`]).
+    NotReady,
+    /// 3: from a hold, farther than [`RESUME_MAX_DISTANCE_M`] / [`RESUME_MAX_ANGLE_RAD`].
+    ResumeTooFar,
+    /// 4: the step from the last applied setpoint exceeds [`PANDA_MAX_LINEAR_VELOCITY`] or
+    /// [`PANDA_MAX_ANGULAR_VELOCITY`] for its time step.
+    Velocity,
+    /// 5: the change of velocity exceeds [`PANDA_MAX_LINEAR_ACCELERATION`] or
+    /// [`PANDA_MAX_ANGULAR_ACCELERATION`] for its time step.
+    Acceleration,
+    /// 6: outside the NUC's workspace box.
+    Workspace,
+}
+
+impl Refusal {
+    /// A short name for reports.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::Invalid => "invalid setpoint",
+            Self::NotReady => "not tracking",
+            Self::ResumeTooFar => "too far to resume",
+            Self::Velocity => "step exceeds the velocity limit",
+            Self::Acceleration => "step exceeds the acceleration limit",
+            Self::Workspace => "outside the workspace",
+        }
+    }
 }
 
 /// Error bits of [`RobotState::errors`]: a `u32` on the wire (a varint).
@@ -187,7 +276,8 @@ impl ErrorFlags {
     pub const WATCHDOG: Self = Self(1 << 4);
     /// The gripper failed (or is not connected).
     pub const GRIPPER: Self = Self(1 << 5);
-    /// The last setpoint was refused: invalid, or too far from the held pose to resume.
+    /// The last setpoint was refused (invalid, too far to resume, too fast, outside the
+    /// workspace); why is [`RobotState::refusal`]. The NUC holds.
     pub const SETPOINT_REJECTED: Self = Self(1 << 6);
     /// The Cartesian controller is not running (failed to start, or stopped).
     pub const CONTROLLER: Self = Self(1 << 7);
@@ -296,14 +386,36 @@ pub struct RobotState {
     pub errors: ErrorFlags,
     /// What the controller is doing.
     pub mode: ControllerMode,
+    /// Why the last refused setpoint of this session was refused.
+    pub refusal: Refusal,
+    /// Setpoints refused in this session (any [`Refusal`]).
+    pub refused_setpoints: u32,
+    /// Datagrams the NUC dropped since it started: not a frame, wrong version, bad MAC, no
+    /// session, old or repeated command number, or from another address than the session's.
+    pub refused_datagrams: u32,
 }
 
 /// Largest postcard encoding of a [`HostToNuc`]: a [`Setpoint`]
 /// (tag 1 + seq 5 + t 10 + 3·4 + 4·4 + 3·4 + 3·4 + 4).
 pub const HOST_TO_NUC_MAX_SIZE: usize = 72;
 /// Largest postcard encoding of a [`NucToHost`]: a [`RobotState`]
-/// (tag 1 + seq 5 + t 10 + seq 5 + t 10 + 3·4 + 4·4 + 7·4 + 4 + errors 5 + mode 1).
-pub const NUC_TO_HOST_MAX_SIZE: usize = 97;
+/// (tag 1 + seq 5 + t 10 + seq 5 + t 10 + 3·4 + 4·4 + 7·4 + 4 + errors 5 + mode 1 + refusal 1
+/// + 5 + 5).
+pub const NUC_TO_HOST_MAX_SIZE: usize = 108;
+
+/// Body length (version ‖ postcard ‖ MAC tag ‖ CRC, before COBS) of a datagram whose postcard
+/// encoding is at most `max_message` bytes.
+pub const fn max_body_len(max_message: usize) -> usize {
+    VERSION_LEN + max_message + TAG_LEN + CRC_LEN
+}
+
+/// Worst-case datagram length, delimiter included.
+pub const fn max_wire_len(max_message: usize) -> usize {
+    cobs::max_encoding_length(max_body_len(max_message)) + 1
+}
+
+/// The shortest body a receiver accepts: version, a one-byte message, tag, CRC.
+pub const MIN_BODY: usize = max_body_len(1);
 
 /// Worst-case datagram of a [`HostToNuc`], delimiter included.
 pub const HOST_TO_NUC_MAX_WIRE: usize = max_wire_len(HOST_TO_NUC_MAX_SIZE);
@@ -313,32 +425,9 @@ pub const NUC_TO_HOST_MAX_WIRE: usize = max_wire_len(NUC_TO_HOST_MAX_SIZE);
 /// an oversize one.
 pub const MAX_DATAGRAM: usize = 256;
 
-/// Decodes one datagram: exactly one frame, its trailing `0x00` optional. In place.
-///
-/// A datagram that holds anything else (two frames, garbage after the delimiter) is rejected
-/// as [`FrameError::Cobs`]: a `0x00` inside a frame is never valid COBS.
-pub fn decode_datagram<M: serde::de::DeserializeOwned>(
-    datagram: &mut [u8],
-) -> Result<M, FrameError> {
-    let frame = match datagram.split_last_mut() {
-        Some((0, rest)) => rest,
-        Some(_) => datagram,
-        None => return Err(FrameError::Truncated),
-    };
-    if frame.len() > MAX_DATAGRAM {
-        return Err(FrameError::Oversize);
-    }
-    // The COBS decoder stops at a zero; a zero before the end means a second frame or garbage.
-    if frame.contains(&0) {
-        return Err(FrameError::Cobs);
-    }
-    decode_frame(frame, PROTOCOL_VERSION)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::encode;
 
     fn state() -> RobotState {
         RobotState {
@@ -352,6 +441,9 @@ mod tests {
             gripper: 0.25,
             errors: ErrorFlags(u32::MAX),
             mode: ControllerMode::Error,
+            refusal: Refusal::Workspace,
+            refused_setpoints: u32::MAX,
+            refused_datagrams: u32::MAX,
         }
     }
 
@@ -379,31 +471,6 @@ mod tests {
             .len();
         assert_eq!(n, NUC_TO_HOST_MAX_SIZE);
         const { assert!(NUC_TO_HOST_MAX_WIRE <= MAX_DATAGRAM) };
-    }
-
-    #[test]
-    fn datagram_round_trip_with_and_without_delimiter() {
-        let mut buf = [0u8; NUC_TO_HOST_MAX_WIRE];
-        let n = encode(&NucToHost::State(state()), &mut buf).unwrap();
-        assert_eq!(n, NUC_TO_HOST_MAX_WIRE);
-        let mut with = buf;
-        let got: NucToHost = decode_datagram(&mut with[..n]).unwrap();
-        assert_eq!(got, NucToHost::State(state()));
-        let mut without = buf;
-        let got: NucToHost = decode_datagram(&mut without[..n - 1]).unwrap();
-        assert_eq!(got, NucToHost::State(state()));
-    }
-
-    #[test]
-    fn two_frames_in_one_datagram_are_rejected() {
-        let mut buf = [0u8; 2 * HOST_TO_NUC_MAX_WIRE];
-        let n = encode(&HostToNuc::Bye, &mut buf).unwrap();
-        let m = encode(&HostToNuc::Bye, &mut buf[n..]).unwrap();
-        assert!(decode_datagram::<HostToNuc>(&mut buf[..n + m]).is_err());
-        assert_eq!(
-            decode_datagram::<HostToNuc>(&mut []),
-            Err(FrameError::Truncated)
-        );
     }
 
     #[test]

@@ -16,6 +16,11 @@
 //! A restart counts no loss (the frames before and after a reboot are not one sequence) and
 //! takes `seq` as the new `last`. Hosts do not reset the tracker on a Hello (they request one
 //! after every reconnect, and the frames lost meanwhile must still count).
+//!
+//! These rules are for *counting* a stream that may restart. Commands to the robot use
+//! [`CommandSeq`] instead, which has no restart class: within an authenticated session a
+//! command is applied only when its number is greater than every number applied before, so a
+//! delayed or captured-and-resent command can never move the arm back.
 
 /// How far behind `last` a frame may be and still count as late or duplicate, not a restart.
 pub const REORDER_WINDOW: u32 = 16;
@@ -108,6 +113,47 @@ impl SeqTracker {
     /// Totals so far.
     pub fn counters(&self) -> &SeqCounters {
         &self.counters
+    }
+}
+
+/// Command numbers within one session (host → NUC `Setpoint`, `Hold`, `Recover`, `Bye`):
+/// the first is at least 1, each one applied must be strictly greater than the last applied,
+/// and nothing wraps or restarts (a new session starts a new `CommandSeq`). An old or repeated
+/// number is refused and counted.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CommandSeq {
+    last: u32,
+    refused: u64,
+}
+
+impl CommandSeq {
+    /// Nothing applied yet.
+    pub const fn new() -> Self {
+        Self {
+            last: 0,
+            refused: 0,
+        }
+    }
+
+    /// Whether `seq` may be applied; records it if so, counts it if not.
+    pub fn accept(&mut self, seq: u32) -> bool {
+        if seq > self.last {
+            self.last = seq;
+            true
+        } else {
+            self.refused += 1;
+            false
+        }
+    }
+
+    /// The last number applied (0: none).
+    pub fn last(&self) -> u32 {
+        self.last
+    }
+
+    /// Numbers refused as old or repeated.
+    pub fn refused(&self) -> u64 {
+        self.refused
     }
 }
 
@@ -209,6 +255,20 @@ mod tests {
         let (t, ev) = run(&[100, 100 + 360_000]);
         assert_eq!(ev[1], SeqEvent::Gap { lost: 359_999 });
         assert_eq!(t.counters().restarts, 0);
+    }
+
+    #[test]
+    fn commands_only_move_forward_even_far_back_or_across_the_wrap() {
+        let mut c = CommandSeq::new();
+        assert!(!c.accept(0), "0 is never a command number");
+        assert!(c.accept(1) && c.accept(5) && c.accept(50_000));
+        // A captured command from long ago is not a "restart": it is refused.
+        assert!(!c.accept(3));
+        assert!(!c.accept(50_000));
+        assert!(!c.accept(49_999));
+        assert!(c.accept(u32::MAX));
+        assert!(!c.accept(0) && !c.accept(1), "no wrap");
+        assert_eq!((c.last(), c.refused()), (u32::MAX, 6));
     }
 
     #[test]
