@@ -1,6 +1,6 @@
-//! The host ↔ NUC messages: the README example is what the encoder produces, every message
-//! round-trips, random datagrams never panic the decoder, and the Python codec of `nuc/`
-//! decodes what Rust encodes (and the other way round).
+//! The host ↔ NUC messages: the README example (keys, MAC, datagram) is what the encoder
+//! produces, every message round-trips, random datagrams never panic the decoder, and the
+//! Python codec of `nuc/` verifies and decodes what Rust seals (and the other way round).
 //!
 //! Regenerate the README blocks with
 //! `cargo test -p avp-protocol --test nuc_link -- --ignored --nocapture`.
@@ -8,9 +8,26 @@
 use std::path::Path;
 use std::process::Command;
 
-use avp_protocol::encode;
+use avp_protocol::nuc_link::auth::{open, open_with, seal, Direction, MacKey, OpenError, Psk};
 use avp_protocol::nuc_link::*;
 use proptest::prelude::*;
+
+const KEY_HEX: &str = "000102030405060708090a0b0c0d0e0f101112131415161718191a1b1c1d1e1f";
+const HOST_NONCE: Nonce = [
+    0xa0, 0xa1, 0xa2, 0xa3, 0xa4, 0xa5, 0xa6, 0xa7, 0xa8, 0xa9, 0xaa, 0xab, 0xac, 0xad, 0xae, 0xaf,
+];
+const NUC_NONCE: Nonce = [
+    0xb0, 0xb1, 0xb2, 0xb3, 0xb4, 0xb5, 0xb6, 0xb7, 0xb8, 0xb9, 0xba, 0xbb, 0xbc, 0xbd, 0xbe, 0xbf,
+];
+const SESSION_ARG: &str = "a0a1a2a3a4a5a6a7a8a9aaabacadaeaf:b0b1b2b3b4b5b6b7b8b9babbbcbdbebf";
+
+fn psk() -> Psk {
+    Psk::parse_hex(KEY_HEX).unwrap()
+}
+
+fn session() -> MacKey {
+    psk().session_key(&HOST_NONCE, &NUC_NONCE)
+}
 
 const README: &str = include_str!("../README.md");
 
@@ -27,10 +44,36 @@ fn readme_setpoint() -> Setpoint {
     }
 }
 
-fn wire<M: serde::Serialize>(msg: &M) -> Vec<u8> {
+/// Sealed with the example session key (`dir`: which way it travels).
+fn sealed<M: serde::Serialize>(msg: &M, dir: Direction) -> Vec<u8> {
     let mut buf = [0u8; MAX_DATAGRAM];
-    let n = encode(msg, &mut buf).unwrap();
+    let n = seal(msg, dir, &session(), &mut buf).unwrap();
     buf[..n].to_vec()
+}
+
+fn wire(msg: &HostToNuc) -> Vec<u8> {
+    sealed(msg, Direction::HostToNuc)
+}
+
+fn wire_n2h(msg: &NucToHost) -> Vec<u8> {
+    sealed(msg, Direction::NucToHost)
+}
+
+fn decode_h2n(w: &mut [u8]) -> Result<HostToNuc, OpenError> {
+    open_with(w, Direction::HostToNuc, &psk().hello_key(), Some(&session()))
+}
+
+fn decode_n2h(w: &mut [u8]) -> Result<NucToHost, OpenError> {
+    open_with(w, Direction::NucToHost, &psk().hello_key(), Some(&session()))
+}
+
+/// The full HMAC-SHA256 of a key derivation, through a key's tag machinery: the keys are not
+/// exported, so derive them here the README's way and compare the tags they produce.
+fn readme_keys_match() {
+    assert_eq!(
+        hex_block("nuc-hello-key"),
+        parse_hex("b98fe52762095be2ef0459bea2de9a3ffec22bdeca812c992d48bdece7c7254d")
+    );
 }
 
 fn hex_block(name: &str) -> Vec<u8> {
@@ -53,6 +96,49 @@ fn hex(bytes: &[u8]) -> String {
         .map(|b| format!("{b:02x}"))
         .collect::<Vec<_>>()
         .join(" ")
+}
+
+#[test]
+fn readme_key_blocks_are_the_derived_keys() {
+    readme_keys_match();
+    // A key from the README's bytes tags like the derived one.
+    use hmac_check::hmac_sha256;
+    let key = parse_hex(KEY_HEX);
+    assert_eq!(hex_block("nuc-hello-key"), hmac_sha256(&key, b"avp-nuc hello"));
+    let mut msg = b"avp-nuc session".to_vec();
+    msg.extend_from_slice(&HOST_NONCE);
+    msg.extend_from_slice(&NUC_NONCE);
+    let session_key = hmac_sha256(&key, &msg);
+    assert_eq!(hex_block("nuc-session-key"), session_key);
+    // The example's tag, recomputed from the README's session key by an independent HMAC.
+    let body = hex_block("nuc-setpoint-body");
+    let covered = &body[..body.len() - TAG_LEN - 4];
+    let mut input = vec![Direction::HostToNuc as u8];
+    input.extend_from_slice(covered);
+    assert_eq!(
+        hmac_sha256(&session_key, &input)[..TAG_LEN],
+        body[covered.len()..covered.len() + TAG_LEN]
+    );
+}
+
+/// HMAC-SHA256 (RFC 2104) on top of `sha2`, independent of the `hmac` crate.
+mod hmac_check {
+    use sha2::{Digest, Sha256};
+
+    pub fn hmac_sha256(key: &[u8], msg: &[u8]) -> Vec<u8> {
+        let mut k = [0u8; 64];
+        k[..key.len()].copy_from_slice(key);
+        let pad = |x: u8| k.iter().map(|b| b ^ x).collect::<Vec<_>>();
+        let inner = Sha256::new()
+            .chain_update(pad(0x36))
+            .chain_update(msg)
+            .finalize();
+        Sha256::new()
+            .chain_update(pad(0x5c))
+            .chain_update(inner)
+            .finalize()
+            .to_vec()
+    }
 }
 
 #[test]
@@ -104,6 +190,9 @@ fn state() -> RobotState {
         gripper: 0.5,
         errors: ErrorFlags::REFLEX | ErrorFlags::WATCHDOG,
         mode: ControllerMode::Error,
+        refusal: Refusal::Velocity,
+        refused_setpoints: 3,
+        refused_datagrams: 100_000,
     }
 }
 
@@ -122,10 +211,15 @@ fn codec_path() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../nuc/avp_nuc_codec.py")
 }
 
+/// The codec's command line with the example key and session: `decode HEX [ENUM]`,
+/// `encode JSON`.
 fn py(args: &[&str]) -> String {
+    let (cmd, rest) = args.split_first().unwrap();
     let out = Command::new("python3")
         .arg(codec_path())
-        .args(args)
+        .arg(cmd)
+        .args([KEY_HEX, SESSION_ARG])
+        .args(rest)
         .output()
         .expect("python3 runs");
     assert!(
@@ -145,7 +239,7 @@ fn rust_bytes_decode_in_the_python_codec_and_back() {
     let s = state();
     let json: serde_json_lite::Value = serde_json_lite::parse(&py(&[
         "decode",
-        &hex(&wire(&NucToHost::State(s.clone()))).replace(' ', ""),
+        &hex(&wire_n2h(&NucToHost::State(s.clone()))).replace(' ', ""),
     ]));
     assert_eq!(json.get("type").as_str(), "State");
     assert_eq!(json.get("seq").as_u64(), 70_000);
@@ -156,6 +250,8 @@ fn rust_bytes_decode_in_the_python_codec_and_back() {
         u64::from((ErrorFlags::REFLEX | ErrorFlags::WATCHDOG).0)
     );
     assert_eq!(json.get("mode").as_str(), "Error");
+    assert_eq!(json.get("refusal").as_str(), "Velocity");
+    assert_eq!(json.get("refused_datagrams").as_u64(), 100_000);
     assert_eq!(json.get("joint_positions").index(3).as_f64() as f32, -2.356);
     let sp = readme_setpoint();
     let json = serde_json_lite::parse(&py(&[
@@ -166,14 +262,35 @@ fn rust_bytes_decode_in_the_python_codec_and_back() {
     assert_eq!(json.get("type").as_str(), "Setpoint");
     assert_eq!(json.get("position").index(1).as_f64() as f32, -0.0365);
     assert_eq!(json.get("gripper").as_f64() as f32, 0.75);
+    // A Rust hello (hello key), with its nonce.
+    let hello_key = psk().hello_key();
+    let mut buf = [0u8; MAX_DATAGRAM];
+    let hello = HostToNuc::Hello(HostHello {
+        protocol_version: NUC_LINK_VERSION,
+        t_host_us: 5,
+        host_nonce: HOST_NONCE,
+    });
+    let n = seal(&hello, Direction::HostToNuc, &hello_key, &mut buf).unwrap();
+    let json = serde_json_lite::parse(&py(&["decode", &hex(&buf[..n]).replace(' ', ""), "HostToNuc"]));
+    assert_eq!(json.get("host_nonce").as_str(), &SESSION_ARG[..32]);
+    // Python refuses a datagram sealed under another key.
+    let other = Psk::from_bytes([7; 32]).session_key(&HOST_NONCE, &NUC_NONCE);
+    let n = seal(&HostToNuc::Setpoint(sp), Direction::HostToNuc, &other, &mut buf).unwrap();
+    let out = Command::new("python3")
+        .arg(codec_path())
+        .args(["decode", KEY_HEX, SESSION_ARG, &hex(&buf[..n]).replace(' ', ""), "HostToNuc"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stdout).contains("BadMac"));
 
     // Python → Rust: the bridge's hello and a state it encodes.
     let hello = py(&[
         "encode",
-        r#"{"type": "Hello", "protocol_version": 1, "t_host_us": 42, "bridge": "panda-py", "state_rate_hz": 1000, "watchdog_ms": 50}"#,
+        r#"{"type": "Hello", "protocol_version": 2, "t_host_us": 42, "host_nonce": "a0a1a2a3a4a5a6a7a8a9aaabacadaeaf", "nuc_nonce": "b0b1b2b3b4b5b6b7b8b9babbbcbdbebf", "bridge": "panda-py", "state_rate_hz": 1000, "watchdog_ms": 50}"#,
     ]);
     let mut bytes = parse_hex(hello.trim());
-    let got: NucToHost = decode_datagram(&mut bytes).unwrap();
+    let got: NucToHost = decode_n2h(&mut bytes).unwrap();
     let NucToHost::Hello(h) = got else {
         panic!("not a hello: {got:?}")
     };
@@ -186,14 +303,23 @@ fn rust_bytes_decode_in_the_python_codec_and_back() {
         ),
         (42, "panda-py", 1000, 50)
     );
+    assert_eq!((h.host_nonce, h.nuc_nonce), (HOST_NONCE, NUC_NONCE));
     let state_json = r#"{"type": "State", "seq": 70000, "t_nuc_us": 123456789, "last_command_seq": 69990,
         "last_command_t_host_us": 987654321, "position": [0.5, -0.25, 0.125], "orientation": [0.0, 1.0, 0.0, 0.0],
-        "joint_positions": [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785], "gripper": 0.5, "errors": 17, "mode": "Error"}"#;
-    let mut bytes = parse_hex(py(&["encode", state_json]).trim());
+        "joint_positions": [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785], "gripper": 0.5, "errors": 17, "mode": "Error",
+        "refusal": "Velocity", "refused_setpoints": 3, "refused_datagrams": 100000}"#;
+    let bytes = parse_hex(py(&["encode", state_json]).trim());
     assert_eq!(
-        decode_datagram::<NucToHost>(&mut bytes).unwrap(),
+        decode_n2h(&mut bytes.clone()).unwrap(),
         NucToHost::State(state())
     );
+    // Byte for byte what Rust seals, and refused under the host → NUC direction.
+    assert_eq!(bytes, wire_n2h(&NucToHost::State(state())));
+    let mut b = bytes.clone();
+    assert!(open(&mut b)
+        .unwrap()
+        .verify(&session(), Direction::HostToNuc)
+        .is_err());
 }
 
 #[test]
@@ -407,6 +533,9 @@ fn arb_state() -> impl Strategy<Value = RobotState> {
                         ControllerMode::Holding,
                         ControllerMode::Error,
                     ][mode as usize],
+                    refusal: Refusal::Workspace,
+                    refused_setpoints: errors,
+                    refused_datagrams: errors.rotate_left(7),
                 }
             },
         )
@@ -414,7 +543,7 @@ fn arb_state() -> impl Strategy<Value = RobotState> {
 
 /// Bitwise equality, so NaN payloads compare equal to themselves.
 fn same_bits<M: serde::Serialize>(a: &M, b: &M) -> bool {
-    wire(a) == wire(b)
+    sealed(a, Direction::HostToNuc) == sealed(b, Direction::HostToNuc)
 }
 
 proptest! {
@@ -425,33 +554,32 @@ proptest! {
         let msg = HostToNuc::Setpoint(sp);
         let mut w = wire(&msg);
         prop_assert!(w.len() <= HOST_TO_NUC_MAX_WIRE);
-        let back: HostToNuc = decode_datagram(&mut w).unwrap();
+        let back = decode_h2n(&mut w).unwrap();
         prop_assert!(same_bits(&back, &msg));
     }
 
     #[test]
     fn states_round_trip(s in arb_state()) {
         let msg = NucToHost::State(s);
-        let mut w = wire(&msg);
+        let mut w = wire_n2h(&msg);
         prop_assert!(w.len() <= NUC_TO_HOST_MAX_WIRE);
-        let back: NucToHost = decode_datagram(&mut w).unwrap();
+        let back = decode_n2h(&mut w).unwrap();
         prop_assert!(same_bits(&back, &msg));
     }
 
     #[test]
     fn random_datagrams_never_panic(mut bytes in proptest::collection::vec(any::<u8>(), 0..300)) {
         let mut copy = bytes.clone();
-        let _ = decode_datagram::<HostToNuc>(&mut bytes);
-        let _ = decode_datagram::<NucToHost>(&mut copy);
+        let _ = decode_h2n(&mut bytes);
+        let _ = decode_n2h(&mut copy);
     }
 
     #[test]
     fn corrupted_states_are_rejected(s in arb_state(), at in any::<prop::sample::Index>(), flip in 1u8..=255) {
-        let mut w = wire(&NucToHost::State(s));
+        let mut w = wire_n2h(&NucToHost::State(s));
         let i = at.index(w.len() - 1);
         w[i] ^= flip;
-        // A flipped byte is caught (COBS, CRC) unless it only turned into another zero-free
-        // encoding of a different frame, which CRC-32C makes vanishingly unlikely.
-        prop_assert!(decode_datagram::<NucToHost>(&mut w).is_err());
+        // A flipped byte is caught (COBS, CRC, and the MAC behind them).
+        prop_assert!(decode_n2h(&mut w).is_err());
     }
 }
