@@ -387,6 +387,9 @@ struct Session {
     mic: LivePcm,
     bench: Option<Bench>,
     nuc: Option<EmulatedNuc<WorldArm>>,
+    /// The NUC link's key file for `avp run` (mode 0600, in a temporary folder of its own).
+    key_file: PathBuf,
+    _key_dir: tempfile::TempDir,
     clouds: Option<Sender<StreamCloud>>,
     cloud_addr: SocketAddr,
     crop: WorkspaceBox,
@@ -418,7 +421,14 @@ impl Session {
             world: world.clone(),
             received: received.clone(),
         };
-        let nuc = EmulatedNuc::spawn(NucConfig::default(), arm)
+        let key_dir = tempfile::Builder::new()
+            .prefix("avp-nuc-key")
+            .tempdir()
+            .map_err(|e| HilError::Runtime(format!("key folder: {e}")))?;
+        let key_file = key_dir.path().join("nuc.key");
+        let key = avp_host::robot_link::write_key_file(&key_file)
+            .map_err(|e| HilError::io(&key_file, e))?;
+        let nuc = EmulatedNuc::spawn(NucConfig::new(key), arm)
             .map_err(|e| HilError::Runtime(format!("emulated NUC: {e}")))?;
         let (tx, rx) = mpsc::channel();
         let (cloud_addr, _server) = spawn_server("127.0.0.1:0", rx)
@@ -429,6 +439,8 @@ impl Session {
             mic,
             bench: Some(bench),
             nuc: Some(nuc),
+            key_file,
+            _key_dir: key_dir,
             clouds: Some(tx),
             cloud_addr,
             crop,
@@ -466,7 +478,7 @@ impl Session {
              [audio]\nsource = \"serial\"\nport = {pty}\n\n\
              [point_cloud]\nsource = \"sim\"\ncrop_min = {crop_min}\ncrop_max = {crop_max}\n\n\
              [point_cloud.sim]\naddress = \"{cloud}\"\nframe = \"base\"\n\n\
-             [robot]\nnuc = \"{nuc}\"\nworkspace_min = {ws_min}\nworkspace_max = {ws_max}\n\n\
+             [robot]\nnuc = \"{nuc}\"\nkey_file = {key}\nworkspace_min = {ws_min}\nworkspace_max = {ws_max}\n\n\
              [robot.limits]\ntranslation = {lt}\nrotation = {lr}\ngripper = {lg}\n\n\
              [log]\nfile = {log}\nsetpoint_every = 10\nstatus = false\nframes = {frames}\n",
             task = spec.task,
@@ -480,6 +492,7 @@ impl Session {
             crop_max = triple(self.crop.max),
             cloud = self.cloud_addr,
             nuc = nuc.map_or(String::new(), |a| a.to_string()),
+            key = quoted(&self.key_file),
             ws_min = vec3(self.workspace.min()),
             ws_max = vec3(self.workspace.max()),
             lt = axis(self.limits.translation),

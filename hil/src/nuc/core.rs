@@ -1,21 +1,26 @@
 //! The NUC's protocol state machine without sockets or clocks: commands in, states out.
 //! The Python bridge (`nuc/avp_nuc_bridge.py`) implements the same rules; keep them in step.
 //!
-//! - Commands (setpoints, holds, recovers) share one sequence; one not newer than the last
-//!   applied is dropped (UDP reordering).
-//! - `Idle` until a hello, then `Holding` the pose the arm is at.
+//! - Commands arrive here authenticated and in order: the socket layer ([`super`]) checks the
+//!   MAC, the handshake and the strictly increasing command numbers.
+//! - `Idle` until a session opens ([`NucCore::open_session`]), then `Holding` the pose the arm
+//!   is at.
 //! - A valid setpoint close enough to the held pose ([`RESUME_MAX_DISTANCE_M`],
 //!   [`RESUME_MAX_ANGLE_RAD`]) starts `Tracking`; a far one is refused, so a host whose plan
 //!   drifted while the link was down cannot yank the arm.
 //! - While tracking, no setpoint for the watchdog period → `Holding` the last commanded pose
 //!   with zero velocity, flag [`ErrorFlags::WATCHDOG`].
+//! - Second line of defence: a setpoint outside the workspace box, or (while tracking) whose
+//!   step from the last applied one exceeds the Panda's Cartesian velocity or acceleration
+//!   limits for its time step, is refused and held on, with its [`Refusal`] in the state.
 //! - A fault from the arm → `Error` until `Recover`.
 
 use avp_protocol::nuc_link::{
-    ControllerMode, ErrorFlags, HostToNuc, RobotState, Setpoint, RESUME_MAX_ANGLE_RAD,
-    RESUME_MAX_DISTANCE_M,
+    ControllerMode, ErrorFlags, HostToNuc, Refusal, RobotState, Setpoint,
+    DEFAULT_WORKSPACE_MAX, DEFAULT_WORKSPACE_MIN, PANDA_MAX_ANGULAR_ACCELERATION,
+    PANDA_MAX_ANGULAR_VELOCITY, PANDA_MAX_LINEAR_ACCELERATION, PANDA_MAX_LINEAR_VELOCITY,
+    RESUME_MAX_ANGLE_RAD, RESUME_MAX_DISTANCE_M, STEP_MIN_DT_S,
 };
-use avp_protocol::{SeqEvent, SeqTracker};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 use super::model::{CommandedPose, ModelState, RobotModel};
@@ -31,14 +36,84 @@ pub struct NucStats {
     pub states_reordered: u64,
     /// Setpoints applied.
     pub setpoints_applied: u64,
-    /// Commands dropped as older than one already applied.
+    /// Commands dropped as not newer than one already applied in the session (old, repeated
+    /// or replayed numbers).
     pub commands_stale: u64,
-    /// Setpoints refused (invalid, too far to resume, or in error).
+    /// Setpoints refused (any [`Refusal`]).
     pub setpoints_rejected: u64,
+    /// Of those: outside the workspace box.
+    pub refused_workspace: u64,
+    /// Of those: a step beyond the velocity limits.
+    pub refused_velocity: u64,
+    /// Of those: a step beyond the acceleration limits.
+    pub refused_acceleration: u64,
     /// Times the watchdog switched to holding.
     pub watchdog_holds: u64,
-    /// Datagrams that did not decode.
+    /// Datagrams that did not decode (COBS, length, CRC, message).
     pub decode_errors: u64,
+    /// Datagrams of another link version (e.g. the unauthenticated v1).
+    pub wrong_version: u64,
+    /// Datagrams whose MAC did not verify (no key, another key, another session).
+    pub bad_mac: u64,
+    /// Commands with no session to verify them against.
+    pub no_session: u64,
+    /// Authenticated commands from another address than the session's.
+    pub wrong_peer: u64,
+    /// Hellos answered (offers; a replayed hello is answered too, and opens nothing).
+    pub hellos_answered: u64,
+    /// Sessions opened (a command under an offer's session key).
+    pub sessions_opened: u64,
+    /// Ticks that left datagrams in the socket because the per-tick bound was reached.
+    pub ticks_at_drain_limit: u64,
+    /// Datagrams read from the socket.
+    pub datagrams: u64,
+}
+
+impl NucStats {
+    /// Every datagram dropped before it reached the state machine.
+    pub fn refused_datagrams(&self) -> u64 {
+        self.decode_errors
+            + self.wrong_version
+            + self.bad_mac
+            + self.no_session
+            + self.commands_stale
+            + self.wrong_peer
+    }
+}
+
+/// The NUC's own workspace box (m, base frame).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NucWorkspace {
+    /// Lower corner.
+    pub min: Vector3<f64>,
+    /// Upper corner.
+    pub max: Vector3<f64>,
+}
+
+impl Default for NucWorkspace {
+    /// [`DEFAULT_WORKSPACE_MIN`] … [`DEFAULT_WORKSPACE_MAX`]: the Panda's reach.
+    fn default() -> Self {
+        let v = |a: [f32; 3]| Vector3::from(a.map(f64::from));
+        Self {
+            min: v(DEFAULT_WORKSPACE_MIN),
+            max: v(DEFAULT_WORKSPACE_MAX),
+        }
+    }
+}
+
+impl NucWorkspace {
+    fn contains(&self, p: &Vector3<f64>) -> bool {
+        (0..3).all(|i| self.min[i] <= p[i] && p[i] <= self.max[i])
+    }
+}
+
+/// The last applied setpoint while tracking, for the step check.
+#[derive(Debug, Clone, Copy)]
+struct Reference {
+    pose: CommandedPose,
+    t_host_us: u64,
+    /// Velocity of the step that led here (linear m/s, rotation rate rad/s), once known.
+    velocity: Option<(Vector3<f64>, f64)>,
 }
 
 /// What the socket layer must do after a command.
@@ -60,7 +135,10 @@ pub struct NucCore<M> {
     model: M,
     mode: ControllerMode,
     held: CommandedPose,
-    commands: SeqTracker,
+    reference: Option<Reference>,
+    workspace: NucWorkspace,
+    refusal: Refusal,
+    refused_setpoints: u32,
     last_command: (u32, u64),
     last_setpoint_at: f64,
     flags: ErrorFlags,
@@ -77,7 +155,10 @@ impl<M: RobotModel> NucCore<M> {
             model,
             mode: ControllerMode::Idle,
             held,
-            commands: SeqTracker::new(),
+            reference: None,
+            workspace: NucWorkspace::default(),
+            refusal: Refusal::None,
+            refused_setpoints: 0,
             last_command: (0, 0),
             last_setpoint_at: 0.0,
             flags: ErrorFlags::NONE,
@@ -87,37 +168,54 @@ impl<M: RobotModel> NucCore<M> {
         }
     }
 
-    /// Applies one command received at NUC time `now` (s).
+    /// With the NUC's own workspace box instead of the default.
+    pub fn with_workspace(mut self, workspace: NucWorkspace) -> Self {
+        self.workspace = workspace;
+        self
+    }
+
+    /// A session opened: forget the last one's commands and refusals, hold where the arm is.
+    pub fn open_session(&mut self) {
+        self.last_command = (0, 0);
+        self.refusal = Refusal::None;
+        self.refused_setpoints = 0;
+        if self.mode != ControllerMode::Error {
+            self.hold_at(measured_command(&self.model.state()));
+        }
+    }
+
+    /// Applies one authenticated, in-order command received at NUC time `now` (s). Hellos are
+    /// the socket layer's; here they do nothing.
     pub fn handle(&mut self, msg: &HostToNuc, now: f64) -> SessionEvent {
         match msg {
             HostToNuc::Hello(h) => {
-                self.commands.reset();
-                if self.mode != ControllerMode::Error {
-                    self.hold_at(measured_command(&self.model.state()));
-                }
                 return SessionEvent::Hello {
                     t_host_us: h.t_host_us,
                 };
             }
-            HostToNuc::Bye => {
+            HostToNuc::Bye(h) => {
+                self.last_command = (h.seq, h.t_host_us);
                 if self.mode != ControllerMode::Error {
                     self.hold_at(self.held.still());
                     self.mode = ControllerMode::Idle;
                 }
                 return SessionEvent::Bye;
             }
-            HostToNuc::Setpoint(sp) => self.on_setpoint(sp, now),
+            HostToNuc::Setpoint(sp) => {
+                self.last_command = (sp.seq, sp.t_host_us);
+                self.on_setpoint(sp, now);
+            }
             HostToNuc::Hold(h) => {
-                if self.fresh(h.seq, h.t_host_us) && self.mode == ControllerMode::Tracking {
+                self.last_command = (h.seq, h.t_host_us);
+                if self.mode == ControllerMode::Tracking {
                     self.hold_at(self.held.still());
                 }
             }
             HostToNuc::Recover(h) => {
-                if self.fresh(h.seq, h.t_host_us) {
-                    self.model.recover();
-                    self.flags = ErrorFlags::NONE;
-                    self.hold_at(measured_command(&self.model.state()));
-                }
+                self.last_command = (h.seq, h.t_host_us);
+                self.model.recover();
+                self.flags = ErrorFlags::NONE;
+                self.hold_at(measured_command(&self.model.state()));
             }
         }
         SessionEvent::None
@@ -138,14 +236,18 @@ impl<M: RobotModel> NucCore<M> {
         self.stats.states += 1;
         let seq = self.state_seq;
         self.state_seq = self.state_seq.wrapping_add(1);
-        robot_state(
+        let mut state = robot_state(
             seq,
             now,
             self.last_command,
             &s,
             s.errors | self.flags,
             self.mode,
-        )
+        );
+        state.refusal = self.refusal;
+        state.refused_setpoints = self.refused_setpoints;
+        state.refused_datagrams = self.stats.refused_datagrams().min(u64::from(u32::MAX)) as u32;
+        state
     }
 
     /// The controller mode.
@@ -169,24 +271,36 @@ impl<M: RobotModel> NucCore<M> {
     }
 
     fn on_setpoint(&mut self, sp: &Setpoint, now: f64) {
-        if !self.fresh(sp.seq, sp.t_host_us) {
-            return;
-        }
-        let usable = sp.is_valid()
-            && matches!(
-                self.mode,
-                ControllerMode::Tracking | ControllerMode::Holding
-            );
-        let Some(cmd) = usable.then(|| to_command(sp)).flatten() else {
-            return self.reject();
+        let Some(cmd) = sp.is_valid().then(|| to_command(sp)).flatten() else {
+            return self.reject(Refusal::Invalid);
         };
+        if !matches!(
+            self.mode,
+            ControllerMode::Tracking | ControllerMode::Holding
+        ) {
+            return self.reject(Refusal::NotReady);
+        }
+        if !self.workspace.contains(&cmd.position) {
+            return self.reject(Refusal::Workspace);
+        }
+        let mut velocity = None;
         if self.mode == ControllerMode::Holding {
             if !near(&cmd, &self.held) {
-                return self.reject();
+                return self.reject(Refusal::ResumeTooFar);
             }
             self.mode = ControllerMode::Tracking;
             self.flags = ErrorFlags::NONE;
+        } else if let Some(r) = &self.reference {
+            match step_check(r, &cmd, sp.t_host_us) {
+                Ok(v) => velocity = Some(v),
+                Err(why) => return self.reject(why),
+            }
         }
+        self.reference = Some(Reference {
+            pose: cmd,
+            t_host_us: sp.t_host_us,
+            velocity,
+        });
         self.held = cmd;
         self.model.observe_setpoint(sp);
         self.model.command(&cmd);
@@ -194,26 +308,53 @@ impl<M: RobotModel> NucCore<M> {
         self.stats.setpoints_applied += 1;
     }
 
-    /// Whether a command is newer than the last applied; records it if so.
-    fn fresh(&mut self, seq: u32, t_host_us: u64) -> bool {
-        if self.commands.observe(seq) == SeqEvent::Late {
-            self.stats.commands_stale += 1;
-            return false;
-        }
-        self.last_command = (seq, t_host_us);
-        true
-    }
-
-    fn reject(&mut self) {
+    /// Refuses a setpoint: flag, reason, counters, and hold the last applied pose.
+    fn reject(&mut self, why: Refusal) {
         self.stats.setpoints_rejected += 1;
+        match why {
+            Refusal::Workspace => self.stats.refused_workspace += 1,
+            Refusal::Velocity => self.stats.refused_velocity += 1,
+            Refusal::Acceleration => self.stats.refused_acceleration += 1,
+            _ => {}
+        }
+        self.refusal = why;
+        self.refused_setpoints = self.refused_setpoints.saturating_add(1);
         self.flags |= ErrorFlags::SETPOINT_REJECTED;
+        if self.mode == ControllerMode::Tracking {
+            self.hold_at(self.held.still());
+        }
     }
 
     fn hold_at(&mut self, pose: CommandedPose) {
         self.held = pose;
         self.model.command(&pose);
         self.mode = ControllerMode::Holding;
+        self.reference = None;
     }
+}
+
+/// The step from `r` to `cmd` against the Panda's Cartesian limits, with `dt` from the host
+/// timestamps (never under [`STEP_MIN_DT_S`]); the step's velocity if it passes.
+fn step_check(
+    r: &Reference,
+    cmd: &CommandedPose,
+    t_host_us: u64,
+) -> Result<(Vector3<f64>, f64), Refusal> {
+    let dt = (t_host_us.saturating_sub(r.t_host_us) as f64 * 1e-6).max(f64::from(STEP_MIN_DT_S));
+    let v = (cmd.position - r.pose.position) / dt;
+    let w = cmd.orientation.angle_to(&r.pose.orientation) / dt;
+    if v.norm() > f64::from(PANDA_MAX_LINEAR_VELOCITY) || w > f64::from(PANDA_MAX_ANGULAR_VELOCITY)
+    {
+        return Err(Refusal::Velocity);
+    }
+    if let Some((v0, w0)) = r.velocity {
+        if (v - v0).norm() / dt > f64::from(PANDA_MAX_LINEAR_ACCELERATION)
+            || (w - w0).abs() / dt > f64::from(PANDA_MAX_ANGULAR_ACCELERATION)
+        {
+            return Err(Refusal::Acceleration);
+        }
+    }
+    Ok((v, w))
 }
 
 fn near(a: &CommandedPose, b: &CommandedPose) -> bool {
@@ -265,6 +406,9 @@ fn robot_state(
         gripper: s.gripper as f32,
         errors,
         mode,
+        refusal: Refusal::None,
+        refused_setpoints: 0,
+        refused_datagrams: 0,
     }
 }
 
@@ -272,7 +416,7 @@ fn robot_state(
 mod tests {
     use super::*;
     use crate::nuc::model::FirstOrderRobot;
-    use avp_protocol::nuc_link::{Hold, HostHello};
+    use avp_protocol::nuc_link::Hold;
 
     fn core() -> NucCore<FirstOrderRobot> {
         let model =
@@ -283,7 +427,7 @@ mod tests {
     fn setpoint(seq: u32, x: f32) -> HostToNuc {
         HostToNuc::Setpoint(Setpoint {
             seq,
-            t_host_us: u64::from(seq),
+            t_host_us: u64::from(seq) * 1000,
             position: [x, 0.0, 0.3],
             orientation: [0.0, 0.0, 0.0, 1.0],
             linear_velocity: [0.0; 3],
@@ -292,21 +436,11 @@ mod tests {
         })
     }
 
-    fn hello() -> HostToNuc {
-        HostToNuc::Hello(HostHello {
-            protocol_version: 1,
-            t_host_us: 0,
-        })
-    }
-
     #[test]
-    fn hello_then_near_setpoint_tracks_and_watchdog_holds() {
+    fn open_then_near_setpoint_tracks_and_watchdog_holds() {
         let mut c = core();
         assert_eq!(c.mode(), ControllerMode::Idle);
-        assert!(matches!(
-            c.handle(&hello(), 0.0),
-            SessionEvent::Hello { .. }
-        ));
+        c.open_session();
         assert_eq!(c.mode(), ControllerMode::Holding);
         c.handle(&setpoint(1, 0.505), 0.001);
         assert_eq!(c.mode(), ControllerMode::Tracking);
@@ -319,19 +453,16 @@ mod tests {
     }
 
     #[test]
-    fn far_setpoint_after_hold_is_refused_and_stale_commands_dropped() {
+    fn far_setpoint_after_hold_is_refused() {
         let mut c = core();
-        c.handle(&hello(), 0.0);
+        c.open_session();
         c.handle(&setpoint(5, 0.6), 0.0);
         assert_eq!(c.mode(), ControllerMode::Holding);
-        assert!(c
-            .tick(0.001, 0.001)
-            .errors
-            .contains(ErrorFlags::SETPOINT_REJECTED));
+        let s = c.tick(0.001, 0.001);
+        assert!(s.errors.contains(ErrorFlags::SETPOINT_REJECTED));
+        assert_eq!((s.refusal, s.refused_setpoints), (Refusal::ResumeTooFar, 1));
         c.handle(&setpoint(6, 0.5), 0.002);
         assert_eq!(c.mode(), ControllerMode::Tracking);
-        c.handle(&setpoint(4, 0.5), 0.003);
-        assert_eq!(c.stats().commands_stale, 1);
         c.handle(
             &HostToNuc::Hold(Hold {
                 seq: 7,
@@ -343,9 +474,44 @@ mod tests {
     }
 
     #[test]
+    fn steps_beyond_the_panda_limits_and_the_workspace_are_refused_and_held() {
+        let mut c = core();
+        c.open_session();
+        c.handle(&setpoint(1, 0.5), 0.0);
+        c.handle(&setpoint(2, 0.5005), 0.001); // 0.5 m/s
+        assert_eq!(c.mode(), ControllerMode::Tracking);
+        c.handle(&setpoint(3, 0.5035), 0.002); // 3 m/s
+        let s = c.tick(0.002, 0.001);
+        assert_eq!((s.mode, s.refusal), (ControllerMode::Holding, Refusal::Velocity));
+        // 0 → 1.5 m/s within 1 ms: 1500 m/s².
+        c.handle(&setpoint(4, 0.5005), 0.003);
+        c.handle(&setpoint(5, 0.5005), 0.004);
+        c.handle(&setpoint(6, 0.502), 0.005);
+        let s = c.tick(0.005, 0.001);
+        assert_eq!(
+            (s.mode, s.refusal),
+            (ControllerMode::Holding, Refusal::Acceleration)
+        );
+        let mut c = core().with_workspace(NucWorkspace {
+            min: Vector3::new(0.0, -0.5, 0.0),
+            max: Vector3::new(0.5005, 0.5, 1.0),
+        });
+        c.open_session();
+        c.handle(&setpoint(1, 0.5004), 0.0);
+        c.handle(&setpoint(2, 0.5006), 0.001);
+        let s = c.tick(0.001, 0.001);
+        assert_eq!(
+            (s.mode, s.refusal, s.refused_setpoints),
+            (ControllerMode::Holding, Refusal::Workspace, 1)
+        );
+        let st = c.stats();
+        assert_eq!((st.refused_workspace, st.setpoints_rejected), (1, 1));
+    }
+
+    #[test]
     fn fault_goes_to_error_until_recover() {
         let mut c = core();
-        c.handle(&hello(), 0.0);
+        c.open_session();
         c.model_mut().inject_fault(ErrorFlags::REFLEX);
         let s = c.tick(0.001, 0.001);
         assert_eq!(s.mode, ControllerMode::Error);

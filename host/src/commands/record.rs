@@ -65,7 +65,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .map_err(BadInput::from_error)?
         .clone();
     let n_points = config.point_cloud.n_points;
-    let robot = RobotLink::connect(config.robot.nuc.as_str())?;
+    let key = config.robot_key().map_err(BadInput::from_error)?;
+    let robot = RobotLink::connect(config.robot.nuc.as_str(), &key)?;
     let (tx, samples) = mpsc::channel();
     let sources = Sources::start(&config, n_points, tx).map_err(|e| {
         if e.is_bad_input() {

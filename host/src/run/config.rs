@@ -154,6 +154,8 @@ pub struct CloudSection {
 pub struct RobotSection {
     /// `host:port` of the NUC bridge.
     pub nuc: String,
+    /// The NUC link's pre-shared key file (64 hex digits, mode 0600); required to connect.
+    pub key_file: Option<PathBuf>,
     /// Watchdog: maximum age of the newest robot state.
     pub max_age: Seconds,
     /// The box the end effector stays in.
@@ -274,6 +276,19 @@ impl RunConfig {
             return Err(self.error("point_cloud.source", super::realsense::NOT_BUILT));
         }
         Ok(())
+    }
+
+    /// The NUC link's pre-shared key from `[robot] key_file`, or a one-line error naming it.
+    pub fn robot_key(&self) -> Result<crate::robot_link::Psk, ConfigError> {
+        let path = self.robot.key_file.as_ref().ok_or_else(|| {
+            self.error(
+                "robot.key_file",
+                "missing (required): the NUC link is authenticated with a pre-shared key \
+                 (`openssl rand -hex 32 > nuc.key; chmod 600 nuc.key`, the same file as the \
+                 bridge's --key-file; see nuc/README.md)",
+            )
+        })?;
+        crate::robot_link::load_key(path).map_err(|e| self.error("robot.key_file", e.to_string()))
     }
 
     /// An error about `key` of this file.
@@ -668,6 +683,7 @@ fn robot(s: &Section) -> Result<RobotSection, ConfigError> {
     let workspace = Workspace::new(min, max).map_err(|e| s.err("workspace_max", e.to_string()))?;
     let out = RobotSection {
         nuc: s.str_or("nuc", "172.16.0.2:47800")?,
+        key_file: s.opt_path("key_file")?,
         max_age: Seconds(s.positive("max_age_s", WatchdogConfig::default().robot_state.0)?),
         workspace,
         limits: limits(&s.table_or_empty("limits")?)?,

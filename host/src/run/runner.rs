@@ -14,7 +14,6 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use avp_models::policy::Policy;
-use avp_protocol::nuc_link::{HostHello, HostToNuc};
 use serde_json::json;
 
 use super::config::{ConfigError, RunConfig};
@@ -274,7 +273,8 @@ pub fn start(
             .error("audio.source", "is \"none\" but the policy uses audio")
             .into());
     }
-    let robot = RobotLink::connect(config.robot.nuc.as_str())?;
+    let key = config.robot_key()?;
+    let robot = RobotLink::connect(config.robot.nuc.as_str(), &key)?;
     let start_state = robot
         .wait_for_state(None, Duration::from_secs(2))
         .and_then(|s| robot_sample(&s))
@@ -479,11 +479,8 @@ impl Loop {
             return;
         }
         *last_hello = Instant::now();
-        let hello = HostToNuc::Hello(HostHello {
-            protocol_version: avp_protocol::PROTOCOL_VERSION,
-            t_host_us: crate::host_time::now_us(),
-        });
-        let _ = self.robot.send(&hello);
+        // A new session offer: the bridge may have restarted and lost ours.
+        let _ = self.robot.rehello();
     }
 
     fn infer(&mut self, now: Seconds) -> Result<(), RunError> {
