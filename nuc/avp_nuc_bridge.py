@@ -341,19 +341,25 @@ class BridgeCore:
             self._hold_at(self.held)
 
     def _step_refusal(self, position, orientation, t_host_us):
-        """Why a setpoint's step from the reference exceeds the Panda's limits (None: it does not)."""
+        """(why the step from the reference exceeds the Panda's limits or None, the step's
+        (velocity, rotation rate, duration) or None when it was shorter than STEP_MIN_DT_S:
+        then only the velocity is checked, as if 1 ms, and the reference stays)."""
         p0, q0, t0 = self.reference
-        dt = max((t_host_us - t0) * 1e-6, codec.STEP_MIN_DT_S)
+        true_dt = (t_host_us - t0) * 1e-6
+        dt = max(true_dt, codec.STEP_MIN_DT_S)
         v = [d / dt for d in _sub(position, p0)]
         w = quat_angle(orientation, q0) / dt
         if _norm(v) > codec.PANDA_MAX_LINEAR_VELOCITY or w > codec.PANDA_MAX_ANGULAR_VELOCITY:
             return "Velocity", None
+        if true_dt < codec.STEP_MIN_DT_S:
+            return None, None
         if self.reference_velocity is not None:
-            v0, w0 = self.reference_velocity
-            if (_norm(_sub(v, v0)) / dt > codec.PANDA_MAX_LINEAR_ACCELERATION
-                    or abs(w - w0) / dt > codec.PANDA_MAX_ANGULAR_ACCELERATION):
+            v0, w0, dt0 = self.reference_velocity
+            between = 0.5 * (dt0 + dt)
+            if (_norm(_sub(v, v0)) / between > codec.PANDA_MAX_LINEAR_ACCELERATION
+                    or abs(w - w0) / between > codec.PANDA_MAX_ANGULAR_ACCELERATION):
                 return "Acceleration", None
-        return None, (v, w)
+        return None, (v, w, dt)
 
     def _on_setpoint(self, sp, now):
         if not setpoint_valid(sp):
@@ -365,7 +371,8 @@ class BridgeCore:
         if not all(a <= x <= b for x, a, b in zip(pose[0], lo, hi)):
             return self._refuse("Workspace")
         velocity = None
-        if self.mode == "Holding":
+        resumed = self.mode == "Holding"
+        if resumed:
             dist = math.dist(pose[0], self.held[0])
             if dist > RESUME_MAX_DISTANCE_M or quat_angle(pose[1], self.held[1]) > RESUME_MAX_ANGLE_RAD:
                 return self._refuse("ResumeTooFar")
@@ -375,8 +382,11 @@ class BridgeCore:
             reason, velocity = self._step_refusal(pose[0], pose[1], sp["t_host_us"])
             if reason:
                 return self._refuse(reason)
-        self.reference = (pose[0], pose[1], sp["t_host_us"])
-        self.reference_velocity = velocity
+        # The reference moves on after at least STEP_MIN_DT_S (or on a resume): velocities and
+        # accelerations are judged over steps of at least 1 ms, not f32 noise over shorter ones.
+        if resumed or velocity is not None or self.reference is None:
+            self.reference = (pose[0], pose[1], sp["t_host_us"])
+            self.reference_velocity = velocity
         self.held = pose
         self.robot.command(*pose)
         self.last_setpoint_at = now

@@ -314,19 +314,11 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_session() {
     let mut v1 = [0u8; MAX_DATAGRAM];
     let n = avp_protocol::encode(&far_setpoint(genuine_seq + 100), &mut v1).unwrap();
     rogue.send(&v1[..n]);
-    let mut zero_tag = sealed(&far_setpoint(genuine_seq + 100), &wrong.hello_key());
-    {
-        let mut body = zero_tag.clone();
-        let len = cobs::decode_in_place(&mut body[..zero_tag.len() - 1]).unwrap();
-        body[len - 20..len - 4].fill(0);
-        let crc = avp_protocol::framing::CRC32C.checksum(&body[..len - 4]);
-        body[len - 4..len].copy_from_slice(&crc.to_le_bytes());
-        let mut out = vec![0u8; MAX_DATAGRAM];
-        let m = cobs::encode(&body[..len], &mut out);
-        out.truncate(m);
-        out.push(0);
-        zero_tag = out;
-    }
+    // A v2 datagram whose tag is garbage (what a sender without the key can make).
+    let zero_tag = sealed(
+        &far_setpoint(genuine_seq + 100),
+        &Psk::from_bytes([1; 32]).session_key(&[0; 16], &[0; 16]),
+    );
     rogue.send(&zero_tag);
     // 2. Wrong key: a hello and a setpoint.
     let forged_hello = HostToNuc::Hello(HostHello {

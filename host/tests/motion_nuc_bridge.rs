@@ -24,12 +24,24 @@ impl Drop for Bridge {
     }
 }
 
-fn start_bridge() -> Option<(Bridge, u16)> {
+/// The key both sides use (written to a 0600 file for the bridge).
+fn key() -> avp_host::robot_link::Psk {
+    avp_host::robot_link::Psk::from_bytes([0x42; 32])
+}
+
+fn start_bridge(dir: &Path) -> Option<(Bridge, u16)> {
     if Command::new("python3").arg("--version").output().is_err() {
         println!("SKIPPED: python3 not on PATH; the Python bridge test did not run");
         return None;
     }
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../nuc/avp_nuc_bridge.py");
+    let key_file = {
+        use std::os::unix::fs::PermissionsExt;
+        let path = dir.join("nuc.key");
+        std::fs::write(&path, "42".repeat(32)).unwrap();
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600)).unwrap();
+        path
+    };
     let mut child = Command::new("python3")
         .arg(&script)
         .args([
@@ -41,6 +53,8 @@ fn start_bridge() -> Option<(Bridge, u16)> {
             "--max-runtime",
             "30",
         ])
+        .arg("--key-file")
+        .arg(&key_file)
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
         .spawn()
@@ -77,10 +91,11 @@ fn setpoint(t: f64, x: f64) -> Setpoint {
 
 #[test]
 fn robot_link_talks_to_the_python_bridge() {
-    let Some((_bridge, port)) = start_bridge() else {
+    let dir = tempfile::tempdir().unwrap();
+    let Some((_bridge, port)) = start_bridge(dir.path()) else {
         return;
     };
-    let mut link = RobotLink::connect(("127.0.0.1", port)).unwrap();
+    let mut link = RobotLink::connect(("127.0.0.1", port), &key()).unwrap();
     assert_eq!(link.nuc_hello().bridge.as_str(), "panda-py-fake");
     assert_eq!(
         link.wait_for_state(None, Duration::from_secs(2))
@@ -129,4 +144,37 @@ fn robot_link_talks_to_the_python_bridge() {
     let c = link.counters();
     println!("python bridge: hold after {held:?}; link counters {c:?}");
     assert!(c.states_received > 100 && c.decode_errors == 0, "{c:?}");
+    assert_eq!(c.bad_mac, 0, "{c:?}");
+}
+
+#[test]
+fn the_python_bridge_refuses_a_group_readable_key_file_with_exit_2() {
+    use std::os::unix::fs::PermissionsExt;
+    if Command::new("python3").arg("--version").output().is_err() {
+        println!("SKIPPED: python3 not on PATH");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("nuc.key");
+    std::fs::write(&path, "42".repeat(32)).unwrap();
+    std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o640)).unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../nuc/avp_nuc_bridge.py");
+    let out = Command::new("python3")
+        .arg(&script)
+        .args(["--fake", "--bind", "127.0.0.1", "--port", "0", "--key-file"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(err.contains("chmod 600"), "{err}");
+    // No --bind: argparse refuses, also with 2.
+    let out = Command::new("python3")
+        .arg(&script)
+        .args(["--fake", "--key-file"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
 }

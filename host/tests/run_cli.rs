@@ -88,7 +88,32 @@ fn bad_configurations_exit_2_with_one_line_naming_the_key() {
             "record",
             "record: missing",
         ),
+        (
+            "[record]\nstore = \"s.zarr\"\n",
+            "record",
+            "robot.key_file: missing (required)",
+        ),
+        (
+            "[record]\nstore = \"s.zarr\"\n[robot]\nkey_file = \"loose.key\"\n",
+            "record",
+            "is accessible by group or others (mode 0644); chmod 600",
+        ),
+        (
+            "[record]\nstore = \"s.zarr\"\n[robot]\nkey_file = \"short.key\"\n",
+            "record",
+            "the key must be 64 hexadecimal digits",
+        ),
     ];
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let write = |name: &str, text: &str, mode: u32| {
+            let p = dir.path().join(name);
+            std::fs::write(&p, text).unwrap();
+            std::fs::set_permissions(&p, std::fs::Permissions::from_mode(mode)).unwrap();
+        };
+        write("loose.key", run_common::TEST_KEY_HEX, 0o644);
+        write("short.key", "abcd", 0o600);
+    }
     for (i, (text, command, needle)) in cases.iter().enumerate() {
         let path = dir.path().join(format!("bad{i}.toml"));
         std::fs::write(&path, text).unwrap();

@@ -112,8 +112,9 @@ impl NucWorkspace {
 struct Reference {
     pose: CommandedPose,
     t_host_us: u64,
-    /// Velocity of the step that led here (linear m/s, rotation rate rad/s), once known.
-    velocity: Option<(Vector3<f64>, f64)>,
+    /// Velocity of the step that led here (linear m/s, rotation rate rad/s) and that step's
+    /// duration (s), once known.
+    velocity: Option<(Vector3<f64>, f64, f64)>,
 }
 
 /// What the socket layer must do after a command.
@@ -284,7 +285,8 @@ impl<M: RobotModel> NucCore<M> {
             return self.reject(Refusal::Workspace);
         }
         let mut velocity = None;
-        if self.mode == ControllerMode::Holding {
+        let resumed = self.mode == ControllerMode::Holding;
+        if resumed {
             if !near(&cmd, &self.held) {
                 return self.reject(Refusal::ResumeTooFar);
             }
@@ -292,15 +294,20 @@ impl<M: RobotModel> NucCore<M> {
             self.flags = ErrorFlags::NONE;
         } else if let Some(r) = &self.reference {
             match step_check(r, &cmd, sp.t_host_us) {
-                Ok(v) => velocity = Some(v),
+                Ok(v) => velocity = v,
                 Err(why) => return self.reject(why),
             }
         }
-        self.reference = Some(Reference {
-            pose: cmd,
-            t_host_us: sp.t_host_us,
-            velocity,
-        });
+        // The reference moves on once at least STEP_MIN_DT_S has passed (or on a resume), so
+        // velocities and accelerations are judged over steps of at least 1 ms: finite
+        // differences of f32 poses over shorter ones would be noise.
+        if resumed || velocity.is_some() || self.reference.is_none() {
+            self.reference = Some(Reference {
+                pose: cmd,
+                t_host_us: sp.t_host_us,
+                velocity,
+            });
+        }
         self.held = cmd;
         self.model.observe_setpoint(sp);
         self.model.command(&cmd);
@@ -333,28 +340,38 @@ impl<M: RobotModel> NucCore<M> {
     }
 }
 
-/// The step from `r` to `cmd` against the Panda's Cartesian limits, with `dt` from the host
-/// timestamps (never under [`STEP_MIN_DT_S`]); the step's velocity if it passes.
+/// The step from the reference `r` to `cmd` against the Panda's Cartesian limits, with `dt`
+/// from the host timestamps. Under [`STEP_MIN_DT_S`] only the velocity is checked, as if
+/// `dt` were [`STEP_MIN_DT_S`], and `None` is returned (the reference stays); otherwise the
+/// step's velocity and duration, for the next acceleration check. The acceleration is the
+/// change of velocity between two consecutive steps over the time between their middles.
+#[allow(clippy::type_complexity)]
 fn step_check(
     r: &Reference,
     cmd: &CommandedPose,
     t_host_us: u64,
-) -> Result<(Vector3<f64>, f64), Refusal> {
-    let dt = (t_host_us.saturating_sub(r.t_host_us) as f64 * 1e-6).max(f64::from(STEP_MIN_DT_S));
+) -> Result<Option<(Vector3<f64>, f64, f64)>, Refusal> {
+    let true_dt = t_host_us.saturating_sub(r.t_host_us) as f64 * 1e-6;
+    let min_dt = f64::from(STEP_MIN_DT_S);
+    let dt = true_dt.max(min_dt);
     let v = (cmd.position - r.pose.position) / dt;
     let w = cmd.orientation.angle_to(&r.pose.orientation) / dt;
     if v.norm() > f64::from(PANDA_MAX_LINEAR_VELOCITY) || w > f64::from(PANDA_MAX_ANGULAR_VELOCITY)
     {
         return Err(Refusal::Velocity);
     }
-    if let Some((v0, w0)) = r.velocity {
-        if (v - v0).norm() / dt > f64::from(PANDA_MAX_LINEAR_ACCELERATION)
-            || (w - w0).abs() / dt > f64::from(PANDA_MAX_ANGULAR_ACCELERATION)
+    if true_dt < min_dt {
+        return Ok(None);
+    }
+    if let Some((v0, w0, dt0)) = r.velocity {
+        let between = 0.5 * (dt0 + dt);
+        if (v - v0).norm() / between > f64::from(PANDA_MAX_LINEAR_ACCELERATION)
+            || (w - w0).abs() / between > f64::from(PANDA_MAX_ANGULAR_ACCELERATION)
         {
             return Err(Refusal::Acceleration);
         }
     }
-    Ok((v, w))
+    Ok(Some((v, w, dt)))
 }
 
 fn near(a: &CommandedPose, b: &CommandedPose) -> bool {

@@ -60,10 +60,23 @@ pub fn bench() -> Bench {
     .expect("bench starts")
 }
 
-/// The emulated NUC with a first-order arm at [`START`].
+/// The NUC link key of these tests (what [`config`] writes to `dir/nuc.key`).
+pub const TEST_KEY_HEX: &str = "5a5a5a5a5a5a5a5a5a5a5a5a5a5a5a5a5a5a5a5a5a5a5a5a5a5a5a5a5a5a5a5a";
+
+/// The emulated NUC with a first-order arm at [`START`], keyed with [`TEST_KEY_HEX`].
 pub fn nuc() -> EmulatedNuc<FirstOrderRobot> {
     let robot = FirstOrderRobot::new(Vector3::from(START), UnitQuaternion::identity(), 0.0);
-    EmulatedNuc::spawn(NucConfig::default(), robot).expect("NUC binds")
+    let key = avp_host::robot_link::Psk::parse_hex(TEST_KEY_HEX).unwrap();
+    EmulatedNuc::spawn(NucConfig::new(key), robot).expect("NUC binds")
+}
+
+/// Writes [`TEST_KEY_HEX`] to `dir/nuc.key` with mode 0600; returns the path.
+pub fn key_file(dir: &Path) -> PathBuf {
+    use std::os::unix::fs::PermissionsExt;
+    let path = dir.join("nuc.key");
+    std::fs::write(&path, TEST_KEY_HEX).unwrap();
+    std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600)).unwrap();
+    path
 }
 
 /// A simulator stand-in: serves `n` points on the table in front of the robot at 30 Hz on
@@ -162,9 +175,11 @@ pub fn config(
             p.display().to_string()
         )
     });
+    let key = key_file(dir);
     let text = format!(
-        "{policy}\n[audio]\nsource = \"serial\"\nport = {:?}\n\n[point_cloud]\n{cloud}\n\n[robot]\nnuc = \"{nuc}\"\n\n{extra}\n",
-        pty.display().to_string()
+        "{policy}\n[audio]\nsource = \"serial\"\nport = {:?}\n\n[point_cloud]\n{cloud}\n\n[robot]\nnuc = \"{nuc}\"\nkey_file = {:?}\n\n{extra}\n",
+        pty.display().to_string(),
+        key.display().to_string()
     );
     let path = dir.join("robot.toml");
     std::fs::write(&path, text).unwrap();
