@@ -316,7 +316,11 @@ fn on_hello<M: RobotModel>(
     from: SocketAddr,
 ) {
     // The running session's hello again (late or replayed): its answer again, nothing else.
-    let answer = if let Some(s) = stream.active.as_ref().filter(|s| s.host_nonce == host_nonce) {
+    let answer = if let Some(s) = stream
+        .active
+        .as_ref()
+        .filter(|s| s.host_nonce == host_nonce)
+    {
         (s.host_nonce, s.nuc_nonce)
     } else if let Some(s) = stream
         .pending

@@ -222,7 +222,8 @@ fn paused_states_make_the_link_stale() {
     });
     let age = || link.state_age(avp_host::host_time::now_us()).unwrap();
     assert!(
-        wait_until(Duration::from_secs(2), || age() > Duration::from_millis(100)),
+        wait_until(Duration::from_secs(2), || age()
+            > Duration::from_millis(100)),
         "{:?}",
         age()
     );
@@ -288,7 +289,8 @@ fn far_setpoint(seq: u32) -> HostToNuc {
 /// Waits until the NUC has counted `n` more datagrams than `before` (they are all read).
 fn wait_read(nuc: &EmulatedNuc<FirstOrderRobot>, before: &NucStats, n: u64) {
     assert!(
-        wait_until(Duration::from_secs(5), || nuc.stats().datagrams >= before.datagrams + n),
+        wait_until(Duration::from_secs(5), || nuc.stats().datagrams
+            >= before.datagrams + n),
         "the NUC read {} of {n} datagrams",
         nuc.stats().datagrams - before.datagrams
     );
@@ -357,10 +359,16 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_session() {
         .socket
         .set_read_timeout(Some(Duration::from_secs(2)))
         .unwrap();
-    let (len, _) = rogue.socket.recv_from(&mut answer).expect("the hello is answered");
+    let (len, _) = rogue
+        .socket
+        .recv_from(&mut answer)
+        .expect("the hello is answered");
     assert!(open(&mut answer[..len]).unwrap().is_hello());
     for seq in 1..=3 {
-        rogue.send(&sealed(&far_setpoint(seq), &key().session_key(&[7; 16], &[0; 16])));
+        rogue.send(&sealed(
+            &far_setpoint(seq),
+            &key().session_key(&[7; 16], &[0; 16]),
+        ));
     }
     wait_read(&nuc, &before, 4);
     let st = nuc.stats();
@@ -435,7 +443,10 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_session() {
     let flood_kinds = [
         kept[kept.len() - 1].clone(),
         zero_tag.clone(),
-        sealed(&far_setpoint(u32::MAX), &wrong.session_key(&[1; 16], &[2; 16])),
+        sealed(
+            &far_setpoint(u32::MAX),
+            &wrong.session_key(&[1; 16], &[2; 16]),
+        ),
         v1[..n].to_vec(),
     ];
     let flood = std::thread::spawn(move || {

@@ -235,7 +235,10 @@ pub struct RobotLink {
 impl RobotLink {
     /// Connects to the bridge at `addr` (e.g. `"172.16.0.2:47800"`) with the pre-shared
     /// key, waiting up to [`HELLO_TIMEOUT`] for its hello and first state.
-    pub fn connect(addr: impl ToSocketAddrs + std::fmt::Debug, key: &Psk) -> Result<Self, LinkError> {
+    pub fn connect(
+        addr: impl ToSocketAddrs + std::fmt::Debug,
+        key: &Psk,
+    ) -> Result<Self, LinkError> {
         Self::connect_timeout(addr, key, HELLO_TIMEOUT)
     }
 
@@ -316,7 +319,12 @@ impl RobotLink {
         let nonce: Nonce = random_bytes()?;
         lock(&self.shared.session).rehello = Some(nonce);
         let mut out = [0u8; HOST_TO_NUC_MAX_WIRE];
-        let n = seal(&host_hello(nonce), Direction::HostToNuc, &self.hello_key, &mut out)?;
+        let n = seal(
+            &host_hello(nonce),
+            Direction::HostToNuc,
+            &self.hello_key,
+            &mut out,
+        )?;
         let _ = self.socket.send(&out[..n]);
         Ok(())
     }
@@ -411,7 +419,6 @@ impl RobotLink {
             std::thread::sleep(Duration::from_micros(200));
         }
     }
-
 }
 
 fn send_counted(socket: &UdpSocket, shared: &Shared, datagram: &[u8]) -> Result<(), LinkError> {
@@ -543,7 +550,11 @@ fn verified_hello(datagram: &mut [u8], hello_key: &MacKey) -> Option<NucHello> {
     if !opened.is_hello() {
         return None;
     }
-    match opened.verify(hello_key, Direction::NucToHost).ok()?.decode() {
+    match opened
+        .verify(hello_key, Direction::NucToHost)
+        .ok()?
+        .decode()
+    {
         Ok(NucToHost::Hello(h)) => Some(h),
         _ => None,
     }

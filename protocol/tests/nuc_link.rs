@@ -60,11 +60,21 @@ fn wire_n2h(msg: &NucToHost) -> Vec<u8> {
 }
 
 fn decode_h2n(w: &mut [u8]) -> Result<HostToNuc, OpenError> {
-    open_with(w, Direction::HostToNuc, &psk().hello_key(), Some(&session()))
+    open_with(
+        w,
+        Direction::HostToNuc,
+        &psk().hello_key(),
+        Some(&session()),
+    )
 }
 
 fn decode_n2h(w: &mut [u8]) -> Result<NucToHost, OpenError> {
-    open_with(w, Direction::NucToHost, &psk().hello_key(), Some(&session()))
+    open_with(
+        w,
+        Direction::NucToHost,
+        &psk().hello_key(),
+        Some(&session()),
+    )
 }
 
 /// The full HMAC-SHA256 of a key derivation, through a key's tag machinery: the keys are not
@@ -104,7 +114,10 @@ fn readme_key_blocks_are_the_derived_keys() {
     // A key from the README's bytes tags like the derived one.
     use hmac_check::hmac_sha256;
     let key = parse_hex(KEY_HEX);
-    assert_eq!(hex_block("nuc-hello-key"), hmac_sha256(&key, b"avp-nuc hello"));
+    assert_eq!(
+        hex_block("nuc-hello-key"),
+        hmac_sha256(&key, b"avp-nuc hello")
+    );
     let mut msg = b"avp-nuc session".to_vec();
     msg.extend_from_slice(&HOST_NONCE);
     msg.extend_from_slice(&NUC_NONCE);
@@ -271,14 +284,30 @@ fn rust_bytes_decode_in_the_python_codec_and_back() {
         host_nonce: HOST_NONCE,
     });
     let n = seal(&hello, Direction::HostToNuc, &hello_key, &mut buf).unwrap();
-    let json = serde_json_lite::parse(&py(&["decode", &hex(&buf[..n]).replace(' ', ""), "HostToNuc"]));
+    let json = serde_json_lite::parse(&py(&[
+        "decode",
+        &hex(&buf[..n]).replace(' ', ""),
+        "HostToNuc",
+    ]));
     assert_eq!(json.get("host_nonce").as_str(), &SESSION_ARG[..32]);
     // Python refuses a datagram sealed under another key.
     let other = Psk::from_bytes([7; 32]).session_key(&HOST_NONCE, &NUC_NONCE);
-    let n = seal(&HostToNuc::Setpoint(sp), Direction::HostToNuc, &other, &mut buf).unwrap();
+    let n = seal(
+        &HostToNuc::Setpoint(sp),
+        Direction::HostToNuc,
+        &other,
+        &mut buf,
+    )
+    .unwrap();
     let out = Command::new("python3")
         .arg(codec_path())
-        .args(["decode", KEY_HEX, SESSION_ARG, &hex(&buf[..n]).replace(' ', ""), "HostToNuc"])
+        .args([
+            "decode",
+            KEY_HEX,
+            SESSION_ARG,
+            &hex(&buf[..n]).replace(' ', ""),
+            "HostToNuc",
+        ])
         .output()
         .unwrap();
     assert!(!out.status.success());

@@ -16,10 +16,10 @@
 //! - A fault from the arm → `Error` until `Recover`.
 
 use avp_protocol::nuc_link::{
-    ControllerMode, ErrorFlags, HostToNuc, Refusal, RobotState, Setpoint,
-    DEFAULT_WORKSPACE_MAX, DEFAULT_WORKSPACE_MIN, PANDA_MAX_ANGULAR_ACCELERATION,
-    PANDA_MAX_ANGULAR_VELOCITY, PANDA_MAX_LINEAR_ACCELERATION, PANDA_MAX_LINEAR_VELOCITY,
-    RESUME_MAX_ANGLE_RAD, RESUME_MAX_DISTANCE_M, STEP_MIN_DT_S,
+    ControllerMode, ErrorFlags, HostToNuc, Refusal, RobotState, Setpoint, DEFAULT_WORKSPACE_MAX,
+    DEFAULT_WORKSPACE_MIN, PANDA_MAX_ANGULAR_ACCELERATION, PANDA_MAX_ANGULAR_VELOCITY,
+    PANDA_MAX_LINEAR_ACCELERATION, PANDA_MAX_LINEAR_VELOCITY, RESUME_MAX_ANGLE_RAD,
+    RESUME_MAX_DISTANCE_M, STEP_MIN_DT_S,
 };
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
@@ -499,7 +499,10 @@ mod tests {
         assert_eq!(c.mode(), ControllerMode::Tracking);
         c.handle(&setpoint(3, 0.5035), 0.002); // 3 m/s
         let s = c.tick(0.002, 0.001);
-        assert_eq!((s.mode, s.refusal), (ControllerMode::Holding, Refusal::Velocity));
+        assert_eq!(
+            (s.mode, s.refusal),
+            (ControllerMode::Holding, Refusal::Velocity)
+        );
         // 0 → 1.5 m/s within 1 ms: 1500 m/s².
         c.handle(&setpoint(4, 0.5005), 0.003);
         c.handle(&setpoint(5, 0.5005), 0.004);

@@ -317,15 +317,23 @@ mod tests {
         let mut buf = [0u8; HOST_TO_NUC_MAX_WIRE];
         let n = seal(&hold(5), Direction::HostToNuc, &key, &mut buf).unwrap();
         let mut w = buf;
-        let got: HostToNuc =
-            open_with(&mut w[..n], Direction::HostToNuc, &psk().hello_key(), Some(&key)).unwrap();
+        let got: HostToNuc = open_with(
+            &mut w[..n],
+            Direction::HostToNuc,
+            &psk().hello_key(),
+            Some(&key),
+        )
+        .unwrap();
         assert_eq!(got, hold(5));
         // Another session, another direction, the hello key, another PSK, no session: refused.
         let other = psk().session_key(&a, &[3u8; 16]);
         let wrong_psk = Psk::from_bytes([9; 32]).session_key(&a, &b);
         for k in [&other, &wrong_psk] {
             let mut w = buf;
-            assert!(open(&mut w[..n]).unwrap().verify(k, Direction::HostToNuc).is_err());
+            assert!(open(&mut w[..n])
+                .unwrap()
+                .verify(k, Direction::HostToNuc)
+                .is_err());
         }
         let mut w = buf;
         assert!(open(&mut w[..n])
@@ -343,7 +351,10 @@ mod tests {
         w[len - CRC_LEN..len].copy_from_slice(&crc);
         let mut re = [0u8; HOST_TO_NUC_MAX_WIRE];
         let m = cobs::encode(&w[..len], &mut re);
-        assert!(open(&mut re[..m]).unwrap().verify(&key, Direction::HostToNuc).is_err());
+        assert!(open(&mut re[..m])
+            .unwrap()
+            .verify(&key, Direction::HostToNuc)
+            .is_err());
     }
 
     #[test]
@@ -363,7 +374,14 @@ mod tests {
         assert_eq!(got, hello);
         // A version 1 datagram (the unauthenticated link) is refused before any MAC.
         let mut old = [0u8; 64];
-        let n = crate::encode(&HostToNuc::Bye(Hold { seq: 1, t_host_us: 0 }), &mut old).unwrap();
+        let n = crate::encode(
+            &HostToNuc::Bye(Hold {
+                seq: 1,
+                t_host_us: 0,
+            }),
+            &mut old,
+        )
+        .unwrap();
         assert!(matches!(
             open(&mut old[..n]),
             Err(FrameError::UnknownVersion(1)) | Err(FrameError::Truncated)
