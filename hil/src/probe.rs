@@ -189,7 +189,8 @@ pub fn run(args: &ProbeArgs) -> Result<ProbeReport, HilError> {
         }
         subsets.push((POURING_STEPS, pouring(&train), pouring(&heldout)));
     }
-    let features: [(&'static str, fn(&Sample) -> &[f64]); 2] = [
+    type Feature = fn(&Sample) -> &[f64];
+    let features: [(&'static str, Feature); 2] = [
         (EMBEDDING, |s| &s.embedding),
         ("newest step's mean log-Mel (input)", |s| &s.spectrum),
     ];
@@ -339,7 +340,7 @@ fn ridge(
 fn design(samples: &[&Sample], features: &dyn Fn(&Sample) -> &[f64]) -> DMatrix<f64> {
     let d = samples.first().map_or(0, |s| features(s).len());
     DMatrix::from_fn(samples.len(), d + 1, |r, c| {
-        features(&samples[r]).get(c).copied().unwrap_or(1.0)
+        features(samples[r]).get(c).copied().unwrap_or(1.0)
     })
 }
 
@@ -392,7 +393,9 @@ mod tests {
         fn f(s: &Sample) -> &[f64] {
             &s.embedding
         }
-        let refs = |v: &[Sample]| v.iter().collect::<Vec<_>>();
+        fn refs(v: &[Sample]) -> Vec<&Sample> {
+            v.iter().collect()
+        }
         let (train, test) = (make(&mut r, true), make(&mut r, true));
         let (train, test) = (refs(&train), refs(&test));
         let w = ridge(&train, &f).unwrap();
