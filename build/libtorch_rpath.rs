@@ -1,6 +1,7 @@
 //! Shared build script for every crate whose binaries or tests link libtorch: it bakes the
 //! libtorch folder into the rpath so `avp` runs without LD_LIBRARY_PATH, and keeps libtorch's
-//! CUDA libraries linked when that libtorch has them.
+//! CUDA libraries linked when that libtorch has them. (`main` is `pub` so a crate with a build
+//! script of its own, models/build.rs, can call it.)
 use std::path::Path;
 
 /// libtorch's CUDA half. No code calls into these, so with rustc's default `--as-needed` the
@@ -8,7 +9,7 @@ use std::path::Path;
 /// libtorch reports 0 devices on any machine (tch-rs issues #177, #980).
 const CUDA_LIBRARIES: &[&str] = &["torch_cuda", "c10_cuda"];
 
-fn main() {
+pub fn main() {
     // torch-sys (links = "tch") exports its lib folder to direct dependents.
     let Ok(lib) = std::env::var("DEP_TCH_LIBTORCH_LIB") else {
         return;

@@ -189,7 +189,6 @@ pub fn run(args: &ProbeArgs) -> Result<ProbeReport, HilError> {
         }
         subsets.push((POURING_STEPS, pouring(&train), pouring(&heldout)));
     }
-    type Feature = fn(&Sample) -> &[f64];
     let features: [(&'static str, Feature); 2] = [
         (EMBEDDING, |s| &s.embedding),
         ("newest step's mean log-Mel (input)", |s| &s.spectrum),
@@ -335,6 +334,9 @@ fn ridge(
             HilError::Runtime("probe: the read-out's normal equations are singular".into())
         })
 }
+
+/// Which features of a sample a read-out uses.
+type Feature = fn(&Sample) -> &[f64];
 
 /// The features with a column of ones appended.
 fn design(samples: &[&Sample], features: &dyn Fn(&Sample) -> &[f64]) -> DMatrix<f64> {
