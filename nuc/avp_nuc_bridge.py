@@ -433,7 +433,9 @@ class Session:
         self.last_seq = 0
 
 
-REFUSAL_COUNTERS = ("malformed", "wrong_version", "bad_mac", "no_session", "stale", "wrong_peer")
+# One counter per reason a datagram is dropped (the emulator's NucStats has the same ones).
+REFUSAL_COUNTERS = ("malformed", "wrong_version", "bad_mac", "no_session", "stale", "wrong_peer",
+                    "hello_replay")
 
 
 class Gate:
@@ -501,10 +503,12 @@ class Gate:
             msg = codec.deserialize("HostToNuc", covered[1:])
         except codec.FrameError:
             return self._refuse("malformed")
-        if msg["type"] == "Hello" or not codec.seq_newer(msg["seq"], session.last_seq):
-            return self._refuse("stale")
+        # From another address: a capture replayed (or relayed) by someone else. From the
+        # session's address, an old number: a late duplicate or a replay with a forged source.
         if sender != session.peer:
             return self._refuse("wrong_peer")
+        if msg["type"] == "Hello" or not codec.seq_newer(msg["seq"], session.last_seq):
+            return self._refuse("stale")
         session.last_seq = msg["seq"]
         if opened:
             self.active, self.pending = session, []
@@ -518,8 +522,11 @@ class Gate:
             return self._refuse("wrong_version")
         nonce = msg["host_nonce"]
         if self.active and self.active.host_nonce == nonce:
-            # A repeat of the hello that opened the session (late, or replayed): answer it
-            # again, change nothing.
+            # The hello that opened the session again: from its host (late, or repeated)
+            # answer it again and change nothing; from anyone else it is a replayed capture,
+            # refused unanswered (no reflection).
+            if sender != self.active.peer:
+                return self._refuse("hello_replay")
             return None, None, (self._nuc_hello(self.active, msg["t_host_us"]), sender)
         session = next((p for p in self.pending if p.host_nonce == nonce and p.peer == sender), None)
         if session is None:

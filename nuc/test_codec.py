@@ -204,7 +204,8 @@ class Authentication(unittest.TestCase):
         self.assertIsNone(self.deliver(v1))
         wrong = codec.session_key(bytes(range(1, 33)), b"\x11" * 16, self.gate.active.nuc_nonce)
         self.assertIsNone(self.deliver(codec.encode_host_to_nuc(setpoint(99), wrong)))
-        # A replay of a captured datagram, from anywhere; an old number.
+        # A replay of a captured datagram from another address; old numbers from the
+        # session's address (a replay with a forged source, a late duplicate).
         self.assertIsNone(self.deliver(sp, rogue))
         self.assertIsNone(self.deliver(sp, self.host.addr))
         self.assertIsNone(self.deliver(self.host.seal(setpoint(1)), self.host.addr))
@@ -215,7 +216,8 @@ class Authentication(unittest.TestCase):
         c = self.gate.counters
         self.assertEqual(
             {k: c[k] for k in bridge.REFUSAL_COUNTERS},
-            {"malformed": 0, "wrong_version": 1, "bad_mac": 2, "no_session": 0, "stale": 3, "wrong_peer": 1},
+            {"malformed": 0, "wrong_version": 1, "bad_mac": 2, "no_session": 0, "stale": 2, "wrong_peer": 2,
+             "hello_replay": 0},
         )
         self.assertEqual(self.gate.refused(), 7)
         # The genuine session goes on.
@@ -223,16 +225,20 @@ class Authentication(unittest.TestCase):
 
     def test_hello_hijack_opens_nothing(self):
         active = self.gate.active
-        # A forged hello (wrong key) is refused; a replayed genuine one is answered again but
-        # changes nothing; an old captured hello is answered, and never confirmed.
+        # A forged hello (wrong key) is refused; the session's hello replayed from another
+        # address is refused unanswered, from the session's host answered again; an old
+        # captured hello is answered, and never confirmed.
         forged = codec.encode_host_to_nuc(
             {"type": "Hello", "protocol_version": 2, "t_host_us": 0, "host_nonce": b"\x22" * 16},
             codec.hello_key(bytes(range(1, 33))))
         self.assertIsNone(self.deliver(forged))
-        self.assertIsNone(self.deliver(host_hello(b"\x11" * 16)))
+        self.assertEqual(self.gate.on_datagram(host_hello(b"\x11" * 16), ("127.0.0.1", 6666)), (None, None, None))
+        reply = self.gate.on_datagram(host_hello(b"\x11" * 16), self.host.addr)[2]
+        self.assertEqual(reply[1], self.host.addr)
         self.assertIsNone(self.deliver(host_hello(b"\x33" * 16)))
         self.assertIs(self.gate.active, active)
         self.assertEqual(self.gate.counters["bad_mac"], 1)
+        self.assertEqual(self.gate.counters["hello_replay"], 1)
         self.assertEqual(self.gate.counters["sessions_opened"], 1)
         self.assertEqual(self.deliver(self.host.next(setpoint(0)), self.host.addr), "command")
 

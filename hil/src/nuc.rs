@@ -287,12 +287,14 @@ fn on_datagram<M: RobotModel>(
         HostToNuc::Hold(h) | HostToNuc::Recover(h) | HostToNuc::Bye(h) => h.seq,
         HostToNuc::Hello(_) => 0,
     };
-    // Old, repeated or replayed numbers, from anyone: counted, never applied.
-    if seq <= session.commands.last() {
-        return core.stats_mut().commands_stale += 1;
-    }
+    // A session's datagram from another address is a capture replayed (or relayed) by someone
+    // else; from the session's address, an old or repeated number is a late duplicate or a
+    // replay with a forged source. Each is counted under its own name, never applied.
     if from != session.peer {
         return core.stats_mut().wrong_peer += 1;
+    }
+    if seq <= session.commands.last() {
+        return core.stats_mut().commands_stale += 1;
     }
     session.commands.accept(seq);
     if let Some(i) = offer {
@@ -315,12 +317,17 @@ fn on_hello<M: RobotModel>(
     t_host_us: u64,
     from: SocketAddr,
 ) {
-    // The running session's hello again (late or replayed): its answer again, nothing else.
+    // The running session's hello again: from its host (late, or repeated) its answer again,
+    // nothing else; from anyone else a replayed capture, refused unanswered (no reflection).
     let answer = if let Some(s) = stream
         .active
         .as_ref()
         .filter(|s| s.host_nonce == host_nonce)
     {
+        if s.peer != from {
+            lock(&shared.core).stats_mut().hello_replays += 1;
+            return;
+        }
         (s.host_nonce, s.nuc_nonce)
     } else if let Some(s) = stream
         .pending

@@ -1,7 +1,8 @@
 //! The host's `robot_link` against the real Python NUC bridge (`nuc/avp_nuc_bridge.py --fake`:
 //! the same program as on the NUC, with a simulated arm instead of panda-py): hello, states,
-//! setpoint tracking and the bridge's 50 ms watchdog, over UDP on loopback.
-//! Prints SKIPPED when `python3` is not on PATH.
+//! setpoint tracking and the bridge's 50 ms watchdog, over UDP on loopback, also while a rogue
+//! floods it with 100 000 datagrams. Every check waits for the state it expects under a
+//! deadline. Prints SKIPPED when `python3` is not on PATH.
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
@@ -89,6 +90,40 @@ fn setpoint(t: f64, x: f64) -> Setpoint {
     }
 }
 
+/// Waits up to `timeout` for `f` to hold; whether it did.
+fn wait_until(timeout: Duration, mut f: impl FnMut() -> bool) -> bool {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if f() {
+            return true;
+        }
+        if Instant::now() >= deadline {
+            return false;
+        }
+        sleep(Duration::from_micros(200));
+    }
+}
+
+/// Setpoints every 2 ms for `secs`, creeping from x = 0.45 + 0.005·t0/0.3 at 5 mm per 0.3 s;
+/// when the last was sent, and whether a state acknowledging one of them said `Tracking`.
+fn creep(link: &mut RobotLink, t0: f64, secs: f64) -> (Instant, bool) {
+    let start = Instant::now();
+    let (mut last, mut first, mut tracked) = (start, None, false);
+    while start.elapsed().as_secs_f64() < secs {
+        let t = t0 + start.elapsed().as_secs_f64();
+        let seq = link
+            .send_setpoint(&setpoint(t, 0.45 + 0.005 * (t / 0.3)))
+            .unwrap();
+        let first = *first.get_or_insert(seq);
+        last = Instant::now();
+        tracked |= link.latest().is_some_and(|s| {
+            s.state.last_command_seq >= first && s.state.mode == ControllerMode::Tracking
+        });
+        sleep(Duration::from_millis(2));
+    }
+    (last, tracked)
+}
+
 #[test]
 fn robot_link_talks_to_the_python_bridge() {
     let dir = tempfile::tempdir().unwrap();
@@ -106,40 +141,31 @@ fn robot_link_talks_to_the_python_bridge() {
     );
 
     // 0.3 s of setpoints creeping 5 mm in x (Python may not keep a strict 1 kHz; 2 ms here).
-    let start = Instant::now();
-    let mut last = start;
-    while start.elapsed() < Duration::from_millis(300) {
-        let t = start.elapsed().as_secs_f64();
-        link.send_setpoint(&setpoint(t, 0.45 + 0.005 * (t / 0.3)))
-            .unwrap();
-        last = Instant::now();
-        sleep(Duration::from_millis(2));
-    }
-    let s = link
-        .wait_for_state(None, Duration::from_millis(50))
-        .unwrap();
-    assert_eq!(s.state.mode, ControllerMode::Tracking);
-    let (pose, _) = s.pose().unwrap();
+    let (last, tracked) = creep(&mut link, 0.0, 0.3);
+    assert!(tracked, "no state said Tracking while streaming");
     assert!(
-        (pose.position.x - 0.455).abs() < 2e-3,
+        wait_until(Duration::from_secs(2), || link.latest().is_some_and(|s| s
+            .pose()
+            .is_some_and(|(p, _)| (p.position.x - 0.455).abs() < 2e-3))),
         "fake arm at {:?}",
-        pose.position
+        link.latest().and_then(|s| s.pose())
     );
-    assert!(s.state.last_command_seq > 50);
+    assert!(link.latest().unwrap().state.last_command_seq > 50);
 
     // Silence: the bridge's own watchdog holds after 50 ms.
-    let held = loop {
-        let s = link.latest().unwrap();
-        if s.state.mode == ControllerMode::Holding {
-            assert!(s.state.errors.contains(ErrorFlags::WATCHDOG));
-            break last.elapsed();
-        }
-        assert!(
-            last.elapsed() < Duration::from_secs(1),
-            "the bridge never held"
-        );
-        sleep(Duration::from_micros(500));
-    };
+    assert!(
+        wait_until(Duration::from_secs(2), || link
+            .latest()
+            .is_some_and(|s| s.state.mode == ControllerMode::Holding)),
+        "the bridge never held"
+    );
+    let held = last.elapsed();
+    assert!(link
+        .latest()
+        .unwrap()
+        .state
+        .errors
+        .contains(ErrorFlags::WATCHDOG));
     assert!(held >= Duration::from_millis(50), "held after {held:?}");
     let c = link.counters();
     println!("python bridge: hold after {held:?}; link counters {c:?}");
@@ -177,4 +203,92 @@ fn the_python_bridge_refuses_a_group_readable_key_file_with_exit_2() {
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
+}
+
+#[test]
+fn the_python_bridge_holds_on_its_watchdog_under_a_flood() {
+    use avp_protocol::nuc_link::auth::{seal, Direction};
+    use avp_protocol::nuc_link::{HostHello, HostToNuc, MAX_DATAGRAM, NUC_LINK_VERSION};
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    const FLOOD: usize = 100_000;
+    let dir = tempfile::tempdir().unwrap();
+    let Some((_bridge, port)) = start_bridge(dir.path()) else {
+        return;
+    };
+    let mut link = RobotLink::connect(("127.0.0.1", port), &key()).unwrap();
+    let (last, tracked) = creep(&mut link, 0.0, 0.2);
+    assert!(tracked, "no state said Tracking while streaming");
+    let refused_before = link.latest().unwrap().state.refused_datagrams;
+
+    // What a rogue without the key can send: garbage, the old unauthenticated format, and
+    // hellos and commands under a wrong key.
+    let wrong = avp_host::robot_link::Psk::from_bytes([0x33; 32]);
+    let sealed = |msg: &HostToNuc, key: &avp_protocol::nuc_link::auth::MacKey| {
+        let mut out = [0u8; MAX_DATAGRAM];
+        let n = seal(msg, Direction::HostToNuc, key, &mut out).unwrap();
+        out[..n].to_vec()
+    };
+    let hold = HostToNuc::Hold(avp_protocol::nuc_link::Hold {
+        seq: 1_000_000,
+        t_host_us: 0,
+    });
+    let mut v1 = [0u8; MAX_DATAGRAM];
+    let n = avp_protocol::encode(&hold, &mut v1).unwrap();
+    let kinds = [
+        b"not a frame".to_vec(),
+        v1[..n].to_vec(),
+        sealed(
+            &HostToNuc::Hello(HostHello {
+                protocol_version: NUC_LINK_VERSION,
+                t_host_us: 0,
+                host_nonce: [9; 16],
+            }),
+            &wrong.hello_key(),
+        ),
+        sealed(&hold, &wrong.session_key(&[9; 16], &[9; 16])),
+    ];
+    let rogue = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let bridge_addr = std::net::SocketAddr::from(([127, 0, 0, 1], port));
+    let sent = AtomicUsize::new(0);
+    // The genuine host fell silent at `last`; the flood starts now: the watchdog must hold
+    // meanwhile.
+    let (held, sent_at_hold, flood_took) = std::thread::scope(|scope| {
+        let flood = scope.spawn(|| {
+            let start = Instant::now();
+            for i in 0..FLOOD {
+                let _ = rogue.send_to(&kinds[i % kinds.len()], bridge_addr);
+                sent.store(i + 1, Ordering::SeqCst);
+            }
+            start.elapsed()
+        });
+        let holding = wait_until(Duration::from_secs(5), || {
+            link.latest().is_some_and(|s| {
+                s.state.mode == ControllerMode::Holding
+                    && s.state.errors.contains(ErrorFlags::WATCHDOG)
+            })
+        });
+        let (held, at) = (last.elapsed(), sent.load(Ordering::SeqCst));
+        assert!(holding, "the bridge never held during the flood");
+        (held, at, flood.join().unwrap())
+    });
+    // The refusals reach the host in the states (their sum, `refused_datagrams`).
+    assert!(wait_until(Duration::from_secs(5), || link
+        .latest()
+        .is_some_and(|s| s.state.refused_datagrams > refused_before)));
+    let refused = link.latest().unwrap().state.refused_datagrams - refused_before;
+    let c = link.counters();
+    println!(
+        "python bridge flood: {FLOOD} datagrams in {flood_took:?}; watchdog held {held:?} after \
+         the last setpoint, {sent_at_hold} flood datagrams sent by then; {refused} refused by \
+         the bridge so far (the kernel drops what its 16 per tick leave); link counters {c:?}"
+    );
+    assert!(sent_at_hold < FLOOD, "the flood was over before the hold");
+    assert!(held >= Duration::from_millis(50), "held after {held:?}");
+    // Generous: Python on a loaded 2-core machine.
+    assert!(held < Duration::from_millis(300), "held after {held:?}");
+    // The session goes on: a setpoint at the held pose resumes tracking.
+    let (_, tracked) = creep(&mut link, 0.2, 0.1);
+    assert!(tracked, "the session did not resume after the flood");
+    assert_eq!((c.sessions_reopened, c.bad_mac), (0, 0), "{c:?}");
 }

@@ -49,6 +49,9 @@ pub struct NucStats {
     pub refused_acceleration: u64,
     /// Times the watchdog switched to holding.
     pub watchdog_holds: u64,
+    /// NUC time from the last applied setpoint to the latest watchdog hold, µs: the watchdog
+    /// period plus the tick's lateness.
+    pub watchdog_hold_after_us: u64,
     /// Datagrams that did not decode (COBS, length, CRC, message).
     pub decode_errors: u64,
     /// Datagrams of another link version (e.g. the unauthenticated v1).
@@ -57,8 +60,12 @@ pub struct NucStats {
     pub bad_mac: u64,
     /// Commands with no session to verify them against.
     pub no_session: u64,
-    /// Authenticated commands from another address than the session's.
+    /// Authenticated commands from another address than the session's (a captured datagram
+    /// replayed by someone else).
     pub wrong_peer: u64,
+    /// The running session's hello from another address than the session's (a captured hello
+    /// replayed to hijack the session): refused unanswered.
+    pub hello_replays: u64,
     /// Hellos answered (offers; a replayed hello is answered too, and opens nothing).
     pub hellos_answered: u64,
     /// Sessions opened (a command under an offer's session key).
@@ -78,6 +85,7 @@ impl NucStats {
             + self.no_session
             + self.commands_stale
             + self.wrong_peer
+            + self.hello_replays
     }
 }
 
@@ -226,6 +234,7 @@ impl<M: RobotModel> NucCore<M> {
     pub fn tick(&mut self, now: f64, dt: f64) -> RobotState {
         if self.mode == ControllerMode::Tracking && now - self.last_setpoint_at > self.watchdog_s {
             self.stats.watchdog_holds += 1;
+            self.stats.watchdog_hold_after_us = ((now - self.last_setpoint_at) * 1e6) as u64;
             self.hold_at(self.held.still());
             self.flags |= ErrorFlags::WATCHDOG;
         }
