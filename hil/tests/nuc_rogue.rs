@@ -341,6 +341,14 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_genuine_session() {
             g.reopened = link.counters().sessions_reopened;
             g.same_session = link.current_hello().nuc_nonce == hello_nonce;
         });
+        // A failed assertion below must still stop the streamer, or the scope never ends.
+        struct Done<'a>(&'a AtomicBool);
+        impl Drop for Done<'_> {
+            fn drop(&mut self) {
+                self.0.store(true, Ordering::SeqCst);
+            }
+        }
+        let _done = Done(&done);
         let tracking = || nuc.mode() == ControllerMode::Tracking;
         assert!(
             wait_until(Duration::from_secs(5), tracking),
@@ -394,7 +402,8 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_genuine_session() {
                 send(&[wrong_hello.clone(), wrong_setpoint.clone()], &rogue);
             }
         });
-        // 3. Captured datagrams replayed from the rogue's address.
+        // 3. Captured datagrams replayed from the rogue's address (once there are enough).
+        assert!(wait_until(Duration::from_secs(5), || relay.captured().len() > 200));
         let captured = relay.captured();
         let commands: Vec<Vec<u8>> = captured.iter().filter(|d| !is_hello(d)).cloned().collect();
         let recent = commands[commands.len() - 50..].to_vec();
@@ -474,7 +483,8 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_genuine_session() {
         drop(genuine.lock().unwrap());
         let before = nuc.stats();
         let drops_before = kernel_drops(nuc_addr);
-        let flood = scope.spawn(|| {
+        let (rogue, flood_sent) = (&rogue, &flood_sent);
+        let flood = scope.spawn(move || {
             let start = Instant::now();
             for i in 0..FLOOD {
                 let _ = rogue.send_to(&kinds[i % kinds.len()], nuc_addr);

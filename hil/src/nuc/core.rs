@@ -360,16 +360,18 @@ fn step_check(
     cmd: &CommandedPose,
     t_host_us: u64,
 ) -> Result<Option<(Vector3<f64>, f64, f64)>, Refusal> {
-    let true_dt = t_host_us.saturating_sub(r.t_host_us) as f64 * 1e-6;
-    let min_dt = f64::from(STEP_MIN_DT_S);
-    let dt = true_dt.max(min_dt);
+    // In whole µs: f32 0.001 widened to f64 is a hair above 1 ms, and a step of exactly 1 ms
+    // must count as one.
+    let dt_us = t_host_us.saturating_sub(r.t_host_us);
+    let min_us = (f64::from(STEP_MIN_DT_S) * 1e6).round() as u64;
+    let dt = dt_us.max(min_us) as f64 * 1e-6;
     let v = (cmd.position - r.pose.position) / dt;
     let w = cmd.orientation.angle_to(&r.pose.orientation) / dt;
     if v.norm() > f64::from(PANDA_MAX_LINEAR_VELOCITY) || w > f64::from(PANDA_MAX_ANGULAR_VELOCITY)
     {
         return Err(Refusal::Velocity);
     }
-    if true_dt < min_dt {
+    if dt_us < min_us {
         return Ok(None);
     }
     if let Some((v0, w0, dt0)) = r.velocity {
