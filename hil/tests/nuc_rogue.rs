@@ -21,8 +21,8 @@ use avp_host::motion::{MotionMode, Pose, Seconds, Setpoint, Twist};
 use avp_host::robot_link::{Psk, RobotLink};
 use avp_protocol::nuc_link::auth::{open, seal, Direction, MacKey};
 use avp_protocol::nuc_link::{
-    ControllerMode, ErrorFlags, Hold, HostHello, HostToNuc, Setpoint as WireSetpoint,
-    MAX_DATAGRAM, NUC_LINK_VERSION,
+    ControllerMode, ErrorFlags, Hold, HostHello, HostToNuc, Setpoint as WireSetpoint, MAX_DATAGRAM,
+    NUC_LINK_VERSION,
 };
 use nalgebra::{UnitQuaternion, Vector3};
 
@@ -118,7 +118,8 @@ impl Relay {
         let captured = Arc::new(Mutex::new(Vec::new()));
         let stop = Arc::new(AtomicBool::new(false));
         let thread = {
-            let (socket, captured, stop) = (socket.try_clone().unwrap(), captured.clone(), stop.clone());
+            let (socket, captured, stop) =
+                (socket.try_clone().unwrap(), captured.clone(), stop.clone());
             std::thread::spawn(move || {
                 let mut host = None;
                 let mut buf = [0u8; MAX_DATAGRAM + 1];
@@ -268,7 +269,10 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_genuine_session() {
     // A genuine Recover, captured for the rogue: the last datagram on the path once it is.
     let n = relay.captured().len();
     link.send_recover().unwrap();
-    assert!(wait_until(Duration::from_secs(2), || relay.captured().len() > n));
+    assert!(wait_until(Duration::from_secs(2), || relay
+        .captured()
+        .len()
+        > n));
     let genuine_recover = relay.captured()[n].clone();
 
     let paused = AtomicBool::new(false);
@@ -293,7 +297,9 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_genuine_session() {
                 let mut g = genuine.lock().unwrap();
                 if !is_paused {
                     u += t - last_t;
-                    let seq = link.send_setpoint(&setpoint(t, genuine_position(u))).unwrap();
+                    let seq = link
+                        .send_setpoint(&setpoint(t, genuine_position(u)))
+                        .unwrap();
                     if was_paused || g.sent == 0 {
                         g.resumed_at = seq;
                     }
@@ -313,7 +319,8 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_genuine_session() {
                         && st.last_command_seq >= g.resumed_at
                         && (st.mode != ControllerMode::Tracking || !st.errors.is_empty())
                     {
-                        g.not_tracking.push((st.last_command_seq, st.mode, st.errors));
+                        g.not_tracking
+                            .push((st.last_command_seq, st.mode, st.errors));
                     }
                     if is_paused
                         && g.held_at.is_none()
@@ -382,7 +389,11 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_genuine_session() {
         let (v1, garbage, made_up) = keyless();
         phase(
             "no key",
-            &[("decode_errors", 50), ("wrong_version", 10), ("bad_mac", 10)],
+            &[
+                ("decode_errors", 50),
+                ("wrong_version", 10),
+                ("bad_mac", 10),
+            ],
             &|| {
                 for _ in 0..10 {
                     send(&garbage, &rogue);
@@ -403,7 +414,10 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_genuine_session() {
             }
         });
         // 3. Captured datagrams replayed from the rogue's address (once there are enough).
-        assert!(wait_until(Duration::from_secs(5), || relay.captured().len() > 200));
+        assert!(wait_until(Duration::from_secs(5), || relay
+            .captured()
+            .len()
+            > 200));
         let captured = relay.captured();
         let commands: Vec<Vec<u8>> = captured.iter().filter(|d| !is_hello(d)).cloned().collect();
         let recent = commands[commands.len() - 50..].to_vec();
@@ -523,9 +537,7 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_genuine_session() {
         assert!(settled, "the flood never drained");
         let after = nuc.stats();
         let read = drained(&after);
-        let dropped = kernel_drops(nuc_addr)
-            .zip(drops_before)
-            .map(|(a, b)| a - b);
+        let dropped = kernel_drops(nuc_addr).zip(drops_before).map(|(a, b)| a - b);
         let counted = rose(&before, &after);
         println!(
             "flood: {FLOOD} datagrams in {flood_took:?} ({:.0}/s); the NUC read {read}, the \
@@ -534,7 +546,11 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_genuine_session() {
             after.ticks_at_drain_limit - before.ticks_at_drain_limit,
         );
         // Every datagram read was refused, under its reason; nothing reached the arm.
-        assert_eq!(counted.iter().map(|c| c.1).sum::<u64>(), read, "{counted:?}");
+        assert_eq!(
+            counted.iter().map(|c| c.1).sum::<u64>(),
+            read,
+            "{counted:?}"
+        );
         for reason in [
             "decode_errors",
             "wrong_version",
@@ -568,8 +584,14 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_genuine_session() {
             "the flood was over before the hold"
         );
         // Generous upper bounds: a loaded 2-core machine; the rule itself is core.rs's test.
-        assert!((50.0..150.0).contains(&nuc_ms), "NUC held after {nuc_ms} ms");
-        assert!((50.0..250.0).contains(&host_ms), "host saw the hold after {host_ms} ms");
+        assert!(
+            (50.0..150.0).contains(&nuc_ms),
+            "NUC held after {nuc_ms} ms"
+        );
+        assert!(
+            (50.0..250.0).contains(&host_ms),
+            "host saw the hold after {host_ms} ms"
+        );
 
         // The session goes on: the genuine host resumes where it paused and tracks again.
         paused.store(false, Ordering::SeqCst);
@@ -601,9 +623,21 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_genuine_session() {
         st.sessions_opened,
         st.setpoints_rejected
     );
-    assert!(g.off_path.is_empty(), "the arm left the genuine path: {:?}", &g.off_path[..g.off_path.len().min(5)]);
-    assert!(g.foreign_seq.is_empty(), "foreign commands applied: {:?}", g.foreign_seq);
-    assert!(g.not_tracking.is_empty(), "the genuine session was disturbed: {:?}", g.not_tracking);
+    assert!(
+        g.off_path.is_empty(),
+        "the arm left the genuine path: {:?}",
+        &g.off_path[..g.off_path.len().min(5)]
+    );
+    assert!(
+        g.foreign_seq.is_empty(),
+        "foreign commands applied: {:?}",
+        g.foreign_seq
+    );
+    assert!(
+        g.not_tracking.is_empty(),
+        "the genuine session was disturbed: {:?}",
+        g.not_tracking
+    );
     assert_eq!(st.sessions_opened, 1, "{st:?}");
     assert_eq!(st.setpoints_rejected, 0, "{st:?}");
     assert!(st.setpoints_applied <= g.sent, "{st:?}");
@@ -611,5 +645,8 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_genuine_session() {
     // The genuine link never needed a new session; the rogue never got an answer.
     assert_eq!((g.reopened, g.same_session), (0, true));
     let mut buf = [0u8; MAX_DATAGRAM];
-    assert!(rogue.recv_from(&mut buf).is_err(), "the NUC answered the rogue");
+    assert!(
+        rogue.recv_from(&mut buf).is_err(),
+        "the NUC answered the rogue"
+    );
 }

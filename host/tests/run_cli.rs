@@ -89,17 +89,17 @@ fn bad_configurations_exit_2_with_one_line_naming_the_key() {
             "record: missing",
         ),
         (
-            "[record]\nstore = \"s.zarr\"\n",
+            "[point_cloud]\nsource = \"sim\"\n[record]\nstore = \"s.zarr\"\n",
             "record",
             "robot.key_file: missing (required)",
         ),
         (
-            "[record]\nstore = \"s.zarr\"\n[robot]\nkey_file = \"loose.key\"\n",
+            "[point_cloud]\nsource = \"sim\"\n[record]\nstore = \"s.zarr\"\n[robot]\nkey_file = \"loose.key\"\n",
             "record",
             "is accessible by group or others (mode 0644); chmod 600",
         ),
         (
-            "[record]\nstore = \"s.zarr\"\n[robot]\nkey_file = \"short.key\"\n",
+            "[point_cloud]\nsource = \"sim\"\n[record]\nstore = \"s.zarr\"\n[robot]\nkey_file = \"short.key\"\n",
             "record",
             "the key must be 64 hexadecimal digits",
         ),
