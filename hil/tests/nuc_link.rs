@@ -1,14 +1,33 @@
 //! UDP round trip: the host's `robot_link` against the emulated NUC, with the smoother in the
-//! loop; loss and reordering counters; the NUC's 50 ms watchdog; the resume rule.
+//! loop; loss and reordering counters; the NUC's 50 ms watchdog; the resume rule. Every check
+//! waits for the state it expects under a deadline. The rogue sender is `nuc_rogue.rs`.
 
 use std::thread::sleep;
 use std::time::{Duration, Instant};
 
 use avp_hil::nuc::{EmulatedNuc, FirstOrderRobot, LinkFaults, NucConfig};
 use avp_host::motion::{to_action, Pose, Seconds, Smoother, SmootherConfig, TimedActions};
-use avp_host::robot_link::RobotLink;
-use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
+use avp_host::robot_link::{Psk, RobotLink};
+use avp_protocol::nuc_link::{ControllerMode, ErrorFlags, Refusal};
 use nalgebra::{UnitQuaternion, Vector3};
+
+fn key() -> Psk {
+    Psk::from_bytes([0x5a; 32])
+}
+
+/// Waits up to `timeout` for `f` to hold; whether it did.
+fn wait_until(timeout: Duration, mut f: impl FnMut() -> bool) -> bool {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if f() {
+            return true;
+        }
+        if Instant::now() >= deadline {
+            return false;
+        }
+        sleep(Duration::from_micros(200));
+    }
+}
 
 fn home() -> Pose {
     Pose::new(
@@ -23,16 +42,24 @@ fn nuc(faults: LinkFaults) -> EmulatedNuc<FirstOrderRobot> {
     EmulatedNuc::spawn(
         NucConfig {
             faults,
-            ..NucConfig::default()
+            ..NucConfig::new(key())
         },
         model,
     )
     .unwrap()
 }
 
-/// Streams smoother setpoints at ~1 kHz for `secs`, towards `goal`; returns the smoother and
-/// when the last setpoint was sent.
-fn stream(link: &mut RobotLink, goal: Vector3<f64>, secs: f64) -> (Smoother, Instant) {
+/// What [`stream`] did.
+struct Streamed {
+    smoother: Smoother,
+    /// When the last setpoint was sent.
+    last_sent: Instant,
+    /// Whether a state acknowledging one of these setpoints said `Tracking`.
+    tracked: bool,
+}
+
+/// Streams smoother setpoints at ~1 kHz for `secs`, towards `goal`.
+fn stream(link: &mut RobotLink, goal: Vector3<f64>, secs: f64) -> Streamed {
     let start = Instant::now();
     let t0 = Seconds(0.0);
     let mut s = Smoother::new(SmootherConfig::default(), t0, home(), 0.0).unwrap();
@@ -41,20 +68,29 @@ fn stream(link: &mut RobotLink, goal: Vector3<f64>, secs: f64) -> (Smoother, Ins
         .unwrap();
     let mut next = start;
     let mut sent = start;
+    let (mut first, mut tracked) = (None, false);
     while start.elapsed().as_secs_f64() < secs {
         let sp = s.step(Seconds(start.elapsed().as_secs_f64()));
-        link.send_setpoint(&sp).unwrap();
+        let seq = link.send_setpoint(&sp).unwrap();
+        let first = *first.get_or_insert(seq);
         sent = Instant::now();
+        tracked |= link.latest().is_some_and(|r| {
+            r.state.last_command_seq >= first && r.state.mode == ControllerMode::Tracking
+        });
         next += Duration::from_millis(1);
         sleep(next.saturating_duration_since(Instant::now()));
     }
-    (s, sent)
+    Streamed {
+        smoother: s,
+        last_sent: sent,
+        tracked,
+    }
 }
 
 #[test]
 fn setpoints_move_the_emulated_robot_and_states_come_back() {
     let nuc = nuc(LinkFaults::default());
-    let mut link = RobotLink::connect(nuc.local_addr()).unwrap();
+    let mut link = RobotLink::connect(nuc.local_addr(), &key()).unwrap();
     assert_eq!(link.nuc_hello().bridge.as_str(), "hil-emulated");
     assert_eq!(link.nuc_hello().state_rate_hz, 1000);
     let first = link
@@ -62,18 +98,22 @@ fn setpoints_move_the_emulated_robot_and_states_come_back() {
         .expect("states stream");
     assert_eq!(first.state.mode, ControllerMode::Holding);
     let goal = Vector3::new(0.52, 0.01, 0.3);
-    stream(&mut link, goal, 0.6);
-    let last = link
-        .wait_for_state(None, Duration::from_millis(100))
-        .unwrap();
-    let (pose, closure) = last.pose().unwrap();
+    let streamed = stream(&mut link, goal, 0.6);
+    assert!(streamed.tracked, "no state said Tracking while streaming");
+    // The arm reaches the goal (it holds there once the watchdog fires).
+    let near_goal = |r: &avp_host::robot_link::ReceivedState| {
+        r.pose().is_some_and(|(pose, closure)| {
+            (pose.position - goal).norm() < 2e-3 && (closure - 0.5).abs() < 0.05
+        })
+    };
     assert!(
-        (pose.position - goal).norm() < 2e-3,
+        wait_until(Duration::from_secs(2), || link
+            .latest()
+            .is_some_and(|r| near_goal(&r))),
         "robot at {:?}",
-        pose.position
+        link.latest().and_then(|r| r.pose())
     );
-    assert!((closure - 0.5).abs() < 0.05, "closure {closure}");
-    assert_eq!(last.state.mode, ControllerMode::Tracking);
+    let last = link.latest().unwrap();
     assert!(last.state.last_command_seq > 300);
     let c = link.counters();
     println!("link counters: {c:?}; nuc: {:?}", nuc.stats());
@@ -92,7 +132,7 @@ fn lost_and_reordered_states_are_counted_and_never_go_backwards() {
         swap_every: 7,
         pause: false,
     });
-    let link = RobotLink::connect(nuc.local_addr()).unwrap();
+    let link = RobotLink::connect(nuc.local_addr(), &key()).unwrap();
     let mut last_seq = 0;
     let start = Instant::now();
     while start.elapsed() < Duration::from_millis(400) {
@@ -108,7 +148,11 @@ fn lost_and_reordered_states_are_counted_and_never_go_backwards() {
     }
     // Stop the faults and let the last held-back state drain.
     nuc.set_faults(LinkFaults::default());
-    sleep(Duration::from_millis(20));
+    let seen = link.counters().states_received;
+    assert!(wait_until(Duration::from_secs(2), || link
+        .counters()
+        .states_received
+        > seen + 10));
     let (c, n) = (link.counters(), nuc.stats());
     println!("link counters: {c:?}; nuc: {n:?}");
     assert!(n.states_dropped > 20 && n.states_reordered > 20, "{n:?}");
@@ -124,32 +168,23 @@ fn lost_and_reordered_states_are_counted_and_never_go_backwards() {
 #[test]
 fn nuc_watchdog_holds_50_ms_after_the_last_setpoint_and_refuses_far_resumes() {
     let nuc = nuc(LinkFaults::default());
-    let mut link = RobotLink::connect(nuc.local_addr()).unwrap();
-    let (s, stopped) = stream(&mut link, Vector3::new(0.51, 0.0, 0.3), 0.15);
-    assert_eq!(
-        link.wait_for_state(None, Duration::from_millis(10))
-            .unwrap()
-            .state
-            .mode,
-        ControllerMode::Tracking
+    let mut link = RobotLink::connect(nuc.local_addr(), &key()).unwrap();
+    let streamed = stream(&mut link, Vector3::new(0.51, 0.0, 0.3), 0.15);
+    let (s, stopped) = (streamed.smoother, streamed.last_sent);
+    assert!(streamed.tracked, "no state said Tracking while streaming");
+    assert!(
+        wait_until(Duration::from_secs(2), || link
+            .latest()
+            .is_some_and(|r| r.state.mode == ControllerMode::Holding)),
+        "the NUC never held"
     );
-    let held = loop {
-        let s = link.latest().unwrap();
-        if s.state.mode == ControllerMode::Holding {
-            break stopped.elapsed();
-        }
-        assert!(
-            stopped.elapsed() < Duration::from_millis(500),
-            "the NUC never held"
-        );
-        sleep(Duration::from_micros(200));
-    };
+    let held = stopped.elapsed();
     assert!(
         held >= Duration::from_millis(50),
         "held after {held:?}: too early"
     );
     // Scheduling on a loaded machine adds latency; the rule itself is tested in core.rs.
-    assert!(held < Duration::from_millis(200), "held after {held:?}");
+    assert!(held < Duration::from_millis(250), "held after {held:?}");
     assert!(link
         .latest()
         .unwrap()
@@ -161,31 +196,49 @@ fn nuc_watchdog_holds_50_ms_after_the_last_setpoint_and_refuses_far_resumes() {
     // A setpoint 5 cm away is refused; one at the held pose resumes.
     let mut far = *s.last_setpoint();
     far.pose.position.x += 0.05;
-    link.send_setpoint(&far).unwrap();
-    sleep(Duration::from_millis(20));
+    let seq = link.send_setpoint(&far).unwrap();
+    // Wait for the state that reports the refusal (the NUC echoes the command's number).
+    assert!(
+        wait_until(Duration::from_secs(2), || link
+            .latest()
+            .is_some_and(|s| s.state.last_command_seq >= seq)),
+        "no state after the far setpoint"
+    );
     let st = link.latest().unwrap().state;
     assert_eq!(st.mode, ControllerMode::Holding);
     assert!(st.errors.contains(ErrorFlags::SETPOINT_REJECTED));
+    assert_eq!(st.refusal, Refusal::ResumeTooFar);
     link.send_setpoint(s.last_setpoint()).unwrap();
-    sleep(Duration::from_millis(10));
-    assert_eq!(link.latest().unwrap().state.mode, ControllerMode::Tracking);
+    assert!(
+        wait_until(Duration::from_secs(2), || link
+            .latest()
+            .is_some_and(|s| s.state.mode == ControllerMode::Tracking)),
+        "the near setpoint did not resume tracking"
+    );
 }
 
 #[test]
 fn paused_states_make_the_link_stale() {
     let nuc = nuc(LinkFaults::default());
-    let link = RobotLink::connect(nuc.local_addr()).unwrap();
+    let link = RobotLink::connect(nuc.local_addr(), &key()).unwrap();
     link.wait_for_state(None, Duration::from_secs(1)).unwrap();
     nuc.set_faults(LinkFaults {
         pause: true,
         ..LinkFaults::default()
     });
-    sleep(Duration::from_millis(120));
-    let age = link.state_age(avp_host::host_time::now_us()).unwrap();
-    assert!(age > Duration::from_millis(100), "{age:?}");
+    let age = || link.state_age(avp_host::host_time::now_us()).unwrap();
+    assert!(
+        wait_until(Duration::from_secs(2), || age()
+            > Duration::from_millis(100)),
+        "{:?}",
+        age()
+    );
     nuc.set_faults(LinkFaults::default());
-    sleep(Duration::from_millis(20));
-    assert!(link.state_age(avp_host::host_time::now_us()).unwrap() < Duration::from_millis(20));
+    assert!(
+        wait_until(Duration::from_secs(2), || age() < Duration::from_millis(20)),
+        "{:?}",
+        age()
+    );
 }
 
 #[test]
@@ -193,7 +246,7 @@ fn connect_fails_clearly_without_a_nuc() {
     let socket = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let addr = socket.local_addr().unwrap();
     drop(socket);
-    let err = RobotLink::connect_timeout(addr, Duration::from_millis(300))
+    let err = RobotLink::connect_timeout(addr, &key(), Duration::from_millis(300))
         .err()
         .expect("no NUC");
     assert!(
