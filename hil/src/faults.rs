@@ -9,7 +9,10 @@
 //! `ber=1e-4` bit error rate; `drop=1e-3` byte drop probability; `garbage=2s:64` a burst of
 //! 64 random bytes every 2 s; `truncate=0.01` probability that a frame loses its tail;
 //! `stall=5s:200ms` the link stops for 200 ms every 5 s; `unplug=10s:300ms` the device node
-//! disappears for 300 ms every 10 s; `drift=50` edge clock error in ppm; `seed=7`.
+//! disappears for 300 ms every 10 s; `rename=true` each replug comes back under the next name
+//! (`ttyACM0` → `ttyACM1`, as a re-enumerated USB device does); `reboot=20s` the MCU reboots
+//! every 20 s (clock and numbering restart; in-process MCU only); `drift=50` edge clock error
+//! in ppm; `seed=7`.
 
 use avp_protocol::edge_link::{EdgeMsg, EdgeMsgDecoder};
 use std::collections::BTreeSet;
@@ -39,6 +42,10 @@ pub struct FaultSpec {
     pub stall: Option<Periodic>,
     /// Unplug/replug cycles.
     pub unplug: Option<Periodic>,
+    /// Each replug comes back under the next device name.
+    pub rename: bool,
+    /// MCU reboots: their period.
+    pub reboot: Option<Duration>,
     /// Edge clock error, ppm.
     pub drift_ppm: i32,
     /// Random seed.
@@ -91,11 +98,13 @@ impl FaultSpec {
             }
             "stall" => self.stall = Some(periodic(value)?),
             "unplug" => self.unplug = Some(periodic(value)?),
+            "rename" => self.rename = value.parse().map_err(|_| "rename is true or false")?,
+            "reboot" => self.reboot = Some(duration(value)?),
             "drift" => self.drift_ppm = value.parse().map_err(|_| "drift is whole ppm")?,
             "seed" => self.seed = value.parse().map_err(|_| "seed is a whole number")?,
             _ => {
                 return Err(
-                    "unknown fault (ber, drop, garbage, truncate, stall, unplug, drift, seed)"
+                    "unknown fault (ber, drop, garbage, truncate, stall, unplug, rename, reboot, drift, seed)"
                         .into(),
                 )
             }
@@ -159,6 +168,12 @@ pub struct FaultReport {
     pub unplugs: u64,
     /// Host time ([`avp_host::host_time`], µs) at which each replug completed.
     pub replug_times_us: Vec<u64>,
+    /// The device name each renamed replug came back under.
+    pub renames: Vec<std::path::PathBuf>,
+    /// MCU reboots performed.
+    pub reboots: u64,
+    /// Host time ([`avp_host::host_time`], µs) of each reboot.
+    pub reboot_times_us: Vec<u64>,
 }
 
 /// A small deterministic generator (SplitMix64): fault patterns repeat for a seed.

@@ -129,6 +129,7 @@ fn robot_state(t: Seconds, measured: &Pose) -> TimedState {
 fn audio_sample(f: &Features, t_us: u64) -> Sample {
     Sample::Audio(TimedFrame {
         t_host_us: t_us,
+        t_rx_us: t_us,
         frame: FrameRecord {
             seq: f.index,
             t_edge_us: f.t_us,
@@ -136,6 +137,7 @@ fn audio_sample(f: &Features, t_us: u64) -> Sample {
             mel_db: f.mel_q.map(avp_edge::quant::dequantise),
             onset_strength: avp_edge::quant::onset_strength_from_u16(f.onset_strength_q),
             onset_us: f.onset_time_us(),
+            dsp_epoch: 0,
         },
     })
 }

@@ -43,6 +43,7 @@ fn simulate(policy: &mut Policy, latency: Seconds, seconds: f64) -> Controller {
         if ms % 10 == 0 {
             ctrl.observe(Sample::Audio(TimedFrame {
                 t_host_us: ms * 1000,
+                t_rx_us: ms * 1000,
                 frame: FrameRecord {
                     seq: (ms / 10) as u32,
                     t_edge_us: ms * 1000,
@@ -50,6 +51,7 @@ fn simulate(policy: &mut Policy, latency: Seconds, seconds: f64) -> Controller {
                     mel_db: [-60.0; 64],
                     onset_strength: 0.0,
                     onset_us: None,
+                    dsp_epoch: 0,
                 },
             }));
         }

@@ -1,4 +1,5 @@
-//! The bench loop: MCU → fault injector → pty, host commands back, unplug and replug.
+//! The bench loop: MCU → fault injector → pty, host commands back, unplug and replug (under
+//! the same name or the next one), MCU reboots, and messages a test forges into the stream.
 
 use super::inprocess::InProcessMcu;
 use super::live::LivePcm;
@@ -7,7 +8,7 @@ use super::qemu::{QemuMcu, QemuOptions};
 use super::Mcu;
 use crate::faults::{Chunk, FaultInjector, FaultReport, FaultSpec, LinkPhase};
 use std::collections::VecDeque;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -62,6 +63,9 @@ pub enum BenchError {
     /// QEMU.
     #[error(transparent)]
     Qemu(#[from] super::qemu::QemuError),
+    /// A fault this MCU cannot perform.
+    #[error("{0}")]
+    Unsupported(&'static str),
 }
 
 /// Chunks waiting for the host above which the bench stops taking MCU output (the MCU's own
@@ -78,6 +82,7 @@ const TICK: Duration = Duration::from_micros(500);
 pub struct Bench {
     path: PathBuf,
     report: Arc<Mutex<BenchReport>>,
+    forged: Arc<Mutex<Vec<Vec<u8>>>>,
     stop: Arc<AtomicBool>,
     thread: Option<std::thread::JoinHandle<Result<(), BenchError>>>,
 }
@@ -85,6 +90,14 @@ pub struct Bench {
 impl Bench {
     /// Starts the MCU and exposes it on a pty.
     pub fn start(options: BenchOptions) -> Result<Self, BenchError> {
+        if options.qemu && options.faults.reboot.is_some() {
+            return Err(BenchError::Unsupported(
+                "reboot faults need the in-process MCU (not --qemu)",
+            ));
+        }
+        if options.faults.rename && options.link.is_none() {
+            return Err(BenchError::Unsupported("rename faults need a --link path"));
+        }
         let mcu: Box<dyn Mcu> = if options.qemu {
             Box::new(QemuMcu::start(
                 options.pcm.clone(),
@@ -124,8 +137,14 @@ impl Bench {
             None => pty.path().to_path_buf(),
         };
         let report = Arc::new(Mutex::new(BenchReport::default()));
+        let forged = Arc::new(Mutex::new(Vec::new()));
         let stop = Arc::new(AtomicBool::new(false));
         let mut runner = Runner {
+            forged: forged.clone(),
+            next_reboot_us: options
+                .faults
+                .reboot
+                .map_or(u64::MAX, |p| p.as_micros() as u64),
             mcu,
             pty: Some(pty),
             link: options.link.clone(),
@@ -144,6 +163,7 @@ impl Bench {
         Ok(Self {
             path,
             report,
+            forged,
             stop,
             thread: Some(thread),
         })
@@ -152,6 +172,18 @@ impl Bench {
     /// The device node for the host (the `--link` path if given).
     pub fn path(&self) -> &std::path::Path {
         &self.path
+    }
+
+    /// Sends `msg` to the host as if the MCU had, after what the MCU has queued so far: a
+    /// forged or hostile message (a frame stamped in the future, a changed hello, a stray
+    /// pong). It passes no fault injection and counts as no MCU frame.
+    pub fn forge(&self, msg: &avp_protocol::edge_link::EdgeMsg) {
+        let mut buf = [0u8; avp_protocol::edge_link::MAX_WIRE_FRAME];
+        if let Ok(n) = avp_protocol::encode(msg, &mut buf) {
+            if let Ok(mut q) = self.forged.lock() {
+                q.push(buf[..n].to_vec());
+            }
+        }
     }
 
     /// What the bench has done so far.
@@ -205,6 +237,10 @@ fn qemu_options(options: &BenchOptions) -> QemuOptions {
 
 struct Runner {
     mcu: Box<dyn Mcu>,
+    /// Messages to send as if from the MCU ([`Bench::forge`]).
+    forged: Arc<Mutex<Vec<Vec<u8>>>>,
+    /// Bench time of the next reboot fault.
+    next_reboot_us: u64,
     pty: Option<Pty>,
     link: Option<PathBuf>,
     injector: FaultInjector,
@@ -229,6 +265,7 @@ impl Runner {
                 self.transition(phase, now)?;
                 phase = now;
             }
+            self.maybe_reboot(t_us);
             self.mcu.advance(t_us);
             // Whether the MCU's transmit queue was emptied this round: the run may only end
             // after it was, or a frame queued while the backlog was full would be left behind.
@@ -238,6 +275,7 @@ impl Runner {
                     raw.clear();
                     self.mcu.take_tx(&mut raw);
                     self.injector.pass(&raw, t_us, &mut self.backlog);
+                    self.take_forged();
                 }
                 LinkPhase::Unplugged => {
                     raw.clear();
@@ -260,6 +298,35 @@ impl Runner {
             std::thread::sleep(TICK);
         }
         Ok(())
+    }
+
+    fn maybe_reboot(&mut self, t_us: u64) {
+        if t_us < self.next_reboot_us {
+            return;
+        }
+        let period = self
+            .injector
+            .spec()
+            .reboot
+            .map_or(u64::MAX, |p| p.as_micros() as u64);
+        self.next_reboot_us = self.next_reboot_us.saturating_add(period);
+        if self.mcu.reboot(t_us) {
+            let report = self.injector.report_mut();
+            report.reboots += 1;
+            report.reboot_times_us.push(avp_host::host_time::now_us());
+        }
+    }
+
+    fn take_forged(&mut self) {
+        let forged = self
+            .forged
+            .lock()
+            .map(|mut q| std::mem::take(&mut *q))
+            .unwrap_or_default();
+        self.backlog.extend(forged.into_iter().map(|bytes| Chunk {
+            bytes,
+            intact_seq: None,
+        }));
     }
 
     /// Moves bytes both ways between the MCU and the host's pty.
@@ -300,6 +367,12 @@ impl Runner {
             }
             (LinkPhase::Unplugged, _) => {
                 let pty = Pty::open()?;
+                if self.injector.spec().rename {
+                    if let Some(link) = self.link.as_mut() {
+                        *link = next_name(link);
+                        self.injector.report_mut().renames.push(link.clone());
+                    }
+                }
                 if let Some(link) = &self.link {
                     point_link(link, pty.path())?;
                 }
@@ -341,5 +414,29 @@ impl Runner {
             report.bytes_to_host = self.counts.bytes_to_host;
             report.bytes_from_host = self.counts.bytes_from_host;
         }
+    }
+}
+
+/// The name a re-enumerated device gets: its trailing number plus one (`ttyACM0` →
+/// `ttyACM1`; `edge` → `edge1`).
+pub fn next_name(path: &Path) -> PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let stem = name.trim_end_matches(|c: char| c.is_ascii_digit());
+    let n: u64 = name[stem.len()..].parse().map_or(1, |n: u64| n + 1);
+    path.with_file_name(format!("{stem}{n}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_count_up_like_ttys() {
+        assert_eq!(next_name(Path::new("/d/ttyACM0")), Path::new("/d/ttyACM1"));
+        assert_eq!(next_name(Path::new("/d/ttyACM9")), Path::new("/d/ttyACM10"));
+        assert_eq!(next_name(Path::new("/d/edge")), Path::new("/d/edge1"));
     }
 }

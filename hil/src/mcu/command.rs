@@ -56,6 +56,12 @@ impl McuArgs {
                 "unplug faults need --link PATH: the pty changes on every replug",
             ));
         }
+        if faults.rename && self.link.is_none() {
+            return Err(BadInput::msg("rename faults need --link PATH: it is the name that changes"));
+        }
+        if faults.reboot.is_some() && self.qemu {
+            return Err(BadInput::msg("reboot faults need the in-process MCU (not --qemu)"));
+        }
         let pcm = load_pcm16k(&self.wav).map_err(BadInput::from_error)?;
         Ok(BenchOptions {
             pcm,

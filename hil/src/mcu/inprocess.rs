@@ -12,11 +12,14 @@ use avp_protocol::edge_link::CostUnit;
 /// Edge clock at bench time zero: an arbitrary, clearly non-zero offset, so a host that
 /// forgets the clock mapping is caught.
 const EDGE_EPOCH_US: u64 = 42_000_000;
+/// Edge clock at a reboot: zero, as a real MCU's counter restarts.
+const REBOOT_EPOCH_US: u64 = 0;
 /// In fast mode, hops fed per bench tick at most.
 const FAST_HOPS_PER_TICK: usize = 20;
 
 /// The in-process MCU.
 pub struct InProcessMcu {
+    info: BoardInfo,
     core: Firmware,
     pcm: Vec<i16>,
     /// When set, the microphone hears this stream instead of `pcm`.
@@ -26,6 +29,10 @@ pub struct InProcessMcu {
     drift_ppm: i32,
     hops_fed: u64,
     booted: bool,
+    /// The current boot: bench time it happened, edge clock then, hops fed before it.
+    boot_t_us: u64,
+    boot_edge_us: u64,
+    boot_hop: u64,
 }
 
 /// A live microphone and its sample clock: hop j starts at `start_us + j × 10 ms` of edge
@@ -43,6 +50,7 @@ impl InProcessMcu {
             cost_unit: CostUnit::Cycles,
         };
         Self {
+            info,
             core: Firmware::new(info),
             pcm,
             live: None,
@@ -51,6 +59,9 @@ impl InProcessMcu {
             drift_ppm,
             hops_fed: 0,
             booted: false,
+            boot_t_us: 0,
+            boot_edge_us: EDGE_EPOCH_US,
+            boot_hop: 0,
         }
     }
 
@@ -73,15 +84,16 @@ impl InProcessMcu {
         while let Some(hop) = live.pcm.take_hop() {
             // The first hop ended just now: it started one hop earlier.
             let start = *live.start_us.get_or_insert(now.saturating_sub(HOP_US));
-            self.core.audio_hop(&hop, start + self.hops_fed * HOP_US);
+            let since_boot = self.hops_fed - self.boot_hop;
+            self.core.audio_hop(&hop, start + since_boot * HOP_US);
             self.hops_fed += 1;
         }
     }
 
     /// Edge clock at bench time `t_us`.
     fn edge_us(&self, t_us: u64) -> u64 {
-        EDGE_EPOCH_US
-            + (t_us as i128 + t_us as i128 * i128::from(self.drift_ppm) / 1_000_000) as u64
+        let t = t_us.saturating_sub(self.boot_t_us) as i128;
+        self.boot_edge_us + (t + t * i128::from(self.drift_ppm) / 1_000_000) as u64
     }
 
     fn hops_total(&self) -> u64 {
@@ -99,7 +111,7 @@ impl InProcessMcu {
 
     /// Hops whose last sample the microphone has delivered by edge time `edge_us`.
     fn hops_due(&self, edge_us: u64) -> u64 {
-        edge_us.saturating_sub(EDGE_EPOCH_US) / HOP_US
+        self.boot_hop + edge_us.saturating_sub(self.boot_edge_us) / HOP_US
     }
 }
 
@@ -123,8 +135,8 @@ impl Mcu for InProcessMcu {
             let Some(hop) = self.hop(self.hops_fed).copied() else {
                 break;
             };
-            // The sample clock is the edge clock: hop j starts at j × 10 ms.
-            let t_first = EDGE_EPOCH_US + self.hops_fed * HOP_US;
+            // The sample clock is the edge clock: hop j of this boot starts at j × 10 ms.
+            let t_first = self.boot_edge_us + (self.hops_fed - self.boot_hop) * HOP_US;
             self.core.audio_hop(&hop, t_first);
             self.hops_fed += 1;
         }
@@ -140,6 +152,20 @@ impl Mcu for InProcessMcu {
     fn deliver_rx(&mut self, bytes: &[u8], t_us: u64) {
         let now = self.edge_us(t_us);
         self.core.receive(bytes, now);
+    }
+
+    fn reboot(&mut self, t_us: u64) -> bool {
+        // A new core: numbering from 0, a new hello, nothing queued; the microphone goes on
+        // hearing the world, stamped on the restarted clock.
+        self.core = Firmware::new(self.info);
+        self.booted = false;
+        self.boot_t_us = t_us;
+        self.boot_edge_us = REBOOT_EPOCH_US;
+        self.boot_hop = self.hops_fed;
+        if let Some(live) = self.live.as_mut() {
+            live.start_us = None;
+        }
+        true
     }
 
     fn finished(&mut self) -> bool {

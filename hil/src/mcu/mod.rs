@@ -27,4 +27,9 @@ pub trait Mcu: Send {
     fn deliver_rx(&mut self, bytes: &[u8], t_us: u64);
     /// True once the audio is over and the MCU has sent everything.
     fn finished(&mut self) -> bool;
+    /// Reboots the MCU at bench time `t_us` (its clock and frame numbering restart); false
+    /// where this MCU cannot.
+    fn reboot(&mut self, _t_us: u64) -> bool {
+        false
+    }
 }

@@ -2,7 +2,7 @@
 //! microphone run through the same firmware core in process.
 
 use crate::edge_link::{
-    find_board, ClockEstimate, EdgeEvent, EdgeLink, EdgeSession, LinkError, LinkOptions,
+    ClockEstimate, Discovery, EdgeEvent, EdgeLink, EdgeSession, LinkError, LinkOptions,
     SessionCounters,
 };
 use crate::host_time;
@@ -67,6 +67,12 @@ pub struct ListenSummary {
     pub clock_residual_ms: Option<f64>,
     /// Frames the edge dropped from a full output queue (from its heartbeat).
     pub edge_frames_dropped: Option<u32>,
+    /// Frames whose edge time mapped after their arrival (stamped at arrival instead).
+    pub future_frames: u64,
+    /// Pongs that answered no ping in flight, or out of the round-trip bound (ignored).
+    pub pongs_ignored: u64,
+    /// Mid-run changes of the edge's DSP description.
+    pub dsp_changes: u64,
 }
 
 impl ListenSummary {
@@ -94,6 +100,9 @@ impl ListenSummary {
             clock_drift_ppm: None,
             clock_residual_ms: None,
             edge_frames_dropped: None,
+            future_frames: 0,
+            pongs_ignored: 0,
+            dsp_changes: counters.dsp_changes,
         }
     }
 
@@ -153,14 +162,14 @@ pub fn run(args: &ListenArgs, out: &mut impl Write) -> anyhow::Result<()> {
 }
 
 fn listen_serial(port: &str, deadline: Option<Instant>) -> anyhow::Result<ListenSummary> {
-    let port = if port == "auto" {
-        let found = find_board().map_err(BadInput::from_error)?;
-        eprintln!("avp: using the edge board at {found}");
-        found
+    let options = if port == "auto" {
+        let options = LinkOptions::auto(Discovery::Usb).map_err(BadInput::from_error)?;
+        eprintln!("avp: using the edge board at {}", options.port);
+        options
     } else {
-        port.to_owned()
+        LinkOptions::new(port)
     };
-    let link = EdgeLink::open(LinkOptions::new(&port)).map_err(|e| match e {
+    let link = EdgeLink::open(options).map_err(|e| match e {
         LinkError::Open { .. } => BadInput::from_error(e),
         other => anyhow::Error::new(other),
     })?;
@@ -175,7 +184,7 @@ fn listen_serial(port: &str, deadline: Option<Instant>) -> anyhow::Result<Listen
                 host: avp_protocol::PROTOCOL_VERSION
             });
         }
-        let summary = serial_summary(&port, start.elapsed(), &state);
+        let summary = serial_summary(start.elapsed(), &state);
         if last.0.elapsed() >= Duration::from_secs(1) {
             let rate = (state.stats.frames - last.1) as f64 / last.0.elapsed().as_secs_f64();
             eprint!("\r{}", summary.status_line(rate, state.connected));
@@ -187,19 +196,18 @@ fn listen_serial(port: &str, deadline: Option<Instant>) -> anyhow::Result<Listen
     }
 }
 
-fn serial_summary(
-    port: &str,
-    elapsed: Duration,
-    state: &crate::edge_link::LinkState,
-) -> ListenSummary {
+fn serial_summary(elapsed: Duration, state: &crate::edge_link::LinkState) -> ListenSummary {
+    // The device in use: `--port auto` may have found the board under another name.
     let mut summary = ListenSummary::new(
-        port.to_owned(),
+        state.port.clone(),
         elapsed,
         &state.counters,
         state.stats.frames,
     )
     .with_clock(state.clock_estimate());
     summary.reconnects = state.stats.reconnects;
+    summary.future_frames = state.stats.future_frames;
+    summary.pongs_ignored = state.stats.pongs_unmatched + state.stats.pongs_out_of_bounds;
     summary.edge_frames_dropped = state.heartbeat.as_ref().map(|h| h.frames_dropped);
     summary
 }

@@ -38,6 +38,14 @@ pub struct ClockEstimate {
 }
 
 impl ClockEstimate {
+    /// Edge time at host time `t_host_us` (the inverse of [`Self::to_host_us`]).
+    pub fn to_edge_us(&self, t_host_us: u64) -> u64 {
+        let t_host = t_host_us as f64;
+        let t_ref = self.t_ref_host_us as f64;
+        let t_edge = t_host + self.offset_us + self.drift_ppm * 1e-6 * (t_host - t_ref);
+        t_edge.max(0.0) as u64
+    }
+
     /// Host time of an edge timestamp.
     pub fn to_host_us(&self, t_edge_us: u64) -> u64 {
         // t_edge = t_host + offset + drift·(t_host − t_ref), solved for t_host.
@@ -97,6 +105,84 @@ impl ClockMap {
     /// The current mapping, once there is at least one sample.
     pub fn estimate(&self) -> Option<ClockEstimate> {
         self.estimate
+    }
+}
+
+/// Longest round trip a pong may have and still enter the map, µs: half of it bounds the
+/// sample's error, and a ping unanswered for this long is forgotten.
+pub const MAX_RTT_US: u64 = 250_000;
+/// Pings remembered while in flight (at the default 50 ms interval, [`MAX_RTT_US`] spans 5).
+const MAX_IN_FLIGHT: usize = 32;
+
+/// Why a pong was not used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum PongRejected {
+    /// No ping in flight has its id and send time (a stray, a repeat, or a forgery).
+    #[error("pong {0} answers no ping in flight")]
+    Unmatched(u32),
+    /// Its round trip exceeds [`MAX_RTT_US`], or the edge claims to have sent it before it
+    /// received the ping.
+    #[error("pong {id}: round trip {rtt_us} µs out of bounds")]
+    RoundTrip {
+        /// The ping id.
+        id: u32,
+        /// The round trip, µs.
+        rtt_us: u64,
+    },
+}
+
+/// The pings in flight, to pair each pong with the ping it answers.
+#[derive(Debug, Default)]
+pub struct PingTracker {
+    /// (id, host send time), oldest first.
+    in_flight: VecDeque<(u32, u64)>,
+}
+
+impl PingTracker {
+    /// No pings in flight.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// A ping with `id` left at host time `t_host_us`.
+    pub fn sent(&mut self, id: u32, t_host_us: u64) {
+        self.expire(t_host_us);
+        if self.in_flight.len() == MAX_IN_FLIGHT {
+            self.in_flight.pop_front();
+        }
+        self.in_flight.push_back((id, t_host_us));
+    }
+
+    /// Pairs `pong`, received at `t_rx_us`, with its ping (which it then retires) and returns
+    /// its offset and round trip from the host's own record of the send time.
+    pub fn answer(&mut self, pong: &Pong, t_rx_us: u64) -> Result<(i64, u64), PongRejected> {
+        self.expire(t_rx_us);
+        let at = self
+            .in_flight
+            .iter()
+            .position(|&(id, t)| id == pong.id && t == pong.t_host_us)
+            .ok_or(PongRejected::Unmatched(pong.id))?;
+        self.in_flight.remove(at);
+        let (offset, rtt_us) = pong.offset_and_rtt(t_rx_us);
+        if pong.t_edge_tx_us < pong.t_edge_rx_us || rtt_us > MAX_RTT_US {
+            return Err(PongRejected::RoundTrip { id: pong.id, rtt_us });
+        }
+        Ok((offset, rtt_us))
+    }
+
+    /// Pings in flight.
+    pub fn in_flight(&self) -> usize {
+        self.in_flight.len()
+    }
+
+    fn expire(&mut self, now_us: u64) {
+        while self
+            .in_flight
+            .front()
+            .is_some_and(|&(_, t)| now_us.saturating_sub(t) > MAX_RTT_US)
+        {
+            self.in_flight.pop_front();
+        }
     }
 }
 
@@ -192,5 +278,67 @@ mod tests {
         assert_eq!(est.to_host_us(10_000_000), 10_002_000);
         map.reset();
         assert!(map.estimate().is_none());
+    }
+
+    #[test]
+    fn to_edge_inverts_to_host() {
+        let mut map = ClockMap::new();
+        simulate(&mut map, -5_000_000.0, 120.0, 10);
+        let est = map.estimate().unwrap();
+        for t in [1_000_000u64, 7_000_000, 30_000_000] {
+            assert!(est.to_host_us(est.to_edge_us(t)).abs_diff(t) <= 1);
+        }
+    }
+
+    fn pong(id: u32, t_host_us: u64, t_edge_us: u64) -> Pong {
+        Pong {
+            id,
+            t_host_us,
+            t_edge_rx_us: t_edge_us,
+            t_edge_tx_us: t_edge_us + 50,
+        }
+    }
+
+    #[test]
+    fn only_answers_to_pings_in_flight_count_once() {
+        let mut pings = PingTracker::new();
+        pings.sent(1, 1_000_000);
+        pings.sent(2, 1_050_000);
+        // Right id, forged send time; unknown id; then the real answer, then its repeat.
+        assert_eq!(
+            pings.answer(&pong(1, 999_000, 9_000_000), 1_001_000),
+            Err(PongRejected::Unmatched(1))
+        );
+        assert_eq!(
+            pings.answer(&pong(7, 1_000_000, 9_000_000), 1_001_000),
+            Err(PongRejected::Unmatched(7))
+        );
+        let (offset, rtt) = pings
+            .answer(&pong(1, 1_000_000, 9_000_500), 1_001_000)
+            .unwrap();
+        assert_eq!((offset, rtt), (8_000_025, 950));
+        assert_eq!(
+            pings.answer(&pong(1, 1_000_000, 9_000_500), 1_001_000),
+            Err(PongRejected::Unmatched(1))
+        );
+        // Ping 2 is answered just within the bound; ping 3 just after it, when it has been
+        // forgotten; ping 4's edge claims to have answered before it heard it.
+        assert!(matches!(
+            pings.answer(&pong(2, 1_050_000, 9_100_000), 1_050_000 + MAX_RTT_US),
+            Ok(_)
+        ));
+        pings.sent(3, 2_000_000);
+        assert_eq!(
+            pings.answer(&pong(3, 2_000_000, 9_100_000), 2_000_000 + MAX_RTT_US + 1),
+            Err(PongRejected::Unmatched(3))
+        );
+        pings.sent(4, 3_000_000);
+        let mut backwards = pong(4, 3_000_000, 9_100_000);
+        backwards.t_edge_tx_us = backwards.t_edge_rx_us - 1;
+        assert!(matches!(
+            pings.answer(&backwards, 3_000_100),
+            Err(PongRejected::RoundTrip { id: 4, .. })
+        ));
+        assert_eq!(pings.in_flight(), 0);
     }
 }

@@ -9,8 +9,11 @@ pub const WINDOW_FRAMES: usize = 100;
 /// A frame with its host time.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TimedFrame {
-    /// Host time of the frame's first sample, µs (from the clock mapping).
+    /// Host time of the frame's first sample, µs: the clock mapping of its edge time, never
+    /// later than `t_rx_us` (an edge clock that runs ahead cannot stamp the future).
     pub t_host_us: u64,
+    /// Host time the frame was read, µs: what the audio watchdog goes by.
+    pub t_rx_us: u64,
     /// The frame.
     pub frame: FrameRecord,
 }
@@ -75,6 +78,7 @@ mod tests {
     fn frame(seq: u32) -> TimedFrame {
         TimedFrame {
             t_host_us: u64::from(seq) * 10_000,
+            t_rx_us: u64::from(seq) * 10_000,
             frame: FrameRecord {
                 seq,
                 t_edge_us: 0,
@@ -82,6 +86,7 @@ mod tests {
                 mel_db: [0.0; 64],
                 onset_strength: 0.0,
                 onset_us: None,
+                dsp_epoch: 0,
             },
         }
     }

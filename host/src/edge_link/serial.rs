@@ -1,13 +1,26 @@
 //! The edge link over a serial device (the XIAO's USB CDC-ACM port, or the bench's pty):
 //! handshake, background reading, clock pings, and reconnection after an unplug.
+//!
+//! Rules the reader keeps:
+//! - A frame's host time is its clock-mapped edge time, capped at the time it was read (an
+//!   edge clock ahead of the map is counted in [`LinkStats::future_frames`]).
+//! - Only pongs that answer a ping in flight, within [`MAX_RTT_US`], enter the clock map.
+//! - An edge reboot (its numbering restarts, or its clock falls more than
+//!   [`REBOOT_BACKSTEP_US`] behind the map) restarts the clock map.
+//! - With [`LinkOptions::discovery`] (`--port auto`), a device that does not come back at
+//!   its old path is looked for among the candidates and taken only once its hello shows the
+//!   same board.
+//!
+//! [`MAX_RTT_US`]: super::clock::MAX_RTT_US
 
-use super::clock::{ClockEstimate, ClockMap};
+use super::clock::{ClockEstimate, ClockMap, PingTracker, PongRejected};
 use super::ring::{FrameRing, TimedFrame};
 use super::session::{EdgeEvent, EdgeSession, SessionCounters};
 use crate::host_time;
 use avp_protocol::edge_link::{Heartbeat, Hello, HostMsg, Ping, MAX_WIRE_FRAME};
 use avp_protocol::PROTOCOL_VERSION;
 use std::io::{Read, Write};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
@@ -38,6 +51,98 @@ pub enum LinkError {
     /// Writing to the device failed.
     #[error("write to the edge failed: {0}")]
     Write(std::io::Error),
+    /// A candidate device answered as another board.
+    #[error("{port} is a {board:?} board, not the {want:?} this link was talking to")]
+    Identity {
+        port: String,
+        board: String,
+        want: String,
+    },
+}
+
+/// How far behind the clock map's prediction an edge timestamp may fall before it means the
+/// edge rebooted, µs: far beyond what its transmit queue or a stalled link can delay a frame.
+pub const REBOOT_BACKSTEP_US: u64 = 5_000_000;
+
+/// How `--port auto` finds the board, at start and again when it re-enumerates.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Discovery {
+    /// USB serial ports with the avp vendor and product id ([`USB_VID`]:[`USB_PID`]).
+    Usb,
+    /// Device nodes in `dir` whose names start with `prefix` (a `/dev/serial/by-id`-style
+    /// folder, or the bench's links).
+    Dir {
+        /// The folder.
+        dir: PathBuf,
+        /// The name prefix.
+        prefix: String,
+    },
+}
+
+/// One device `--port auto` could mean.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Candidate {
+    /// Its path.
+    pub path: String,
+    /// Its USB serial number, where the system reports one.
+    pub serial: Option<String>,
+}
+
+impl Discovery {
+    /// The devices that could be the board, sorted by path.
+    pub fn candidates(&self) -> Result<Vec<Candidate>, LinkError> {
+        let mut out = match self {
+            Discovery::Usb => serialport::available_ports()
+                .map_err(|e| LinkError::Discovery(format!("cannot list serial ports: {e}")))?
+                .into_iter()
+                .filter_map(|p| match p.port_type {
+                    serialport::SerialPortType::UsbPort(usb)
+                        if usb.vid == USB_VID && usb.pid == USB_PID =>
+                    {
+                        Some(Candidate {
+                            path: p.port_name,
+                            serial: usb.serial_number,
+                        })
+                    }
+                    _ => None,
+                })
+                .collect::<Vec<_>>(),
+            Discovery::Dir { dir, prefix } => std::fs::read_dir(dir)
+                .map_err(|e| LinkError::Discovery(format!("cannot list {}: {e}", dir.display())))?
+                .filter_map(Result::ok)
+                .filter(|e| e.file_name().to_string_lossy().starts_with(prefix.as_str()))
+                .map(|e| Candidate {
+                    path: e.path().to_string_lossy().into_owned(),
+                    serial: None,
+                })
+                .collect(),
+        };
+        out.sort_by(|a, b| a.path.cmp(&b.path));
+        Ok(out)
+    }
+
+    /// The one device there is now (none or several is an error that names them).
+    pub fn find_one(&self) -> Result<Candidate, LinkError> {
+        let found = self.candidates()?;
+        match found.as_slice() {
+            [one] => Ok(one.clone()),
+            [] => Err(LinkError::Discovery(match self {
+                Discovery::Usb => format!(
+                    "no avp edge board found (USB {USB_VID:04x}:{USB_PID:04x}); pass --port DEV"
+                ),
+                Discovery::Dir { dir, prefix } => {
+                    format!("no device {prefix}* in {}", dir.display())
+                }
+            })),
+            many => Err(LinkError::Discovery(format!(
+                "several avp edge boards found, pick one with --port: {}",
+                many.iter()
+                    .map(|c| c.path.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ))),
+        }
+    }
 }
 
 /// How often the link repeats its hello request and start command while it waits.
@@ -57,6 +162,12 @@ pub struct LinkOptions {
     /// Frames [`LinkState::ring`] keeps (the policy needs its audio window; a recorder or a
     /// test that reads less often than frames arrive needs more).
     pub ring_frames: usize,
+    /// Where to look for the board when it does not come back at `port` (`--port auto`);
+    /// `None` waits for `port` only.
+    pub discovery: Option<Discovery>,
+    /// The board's USB serial number, when discovery reported one: a re-enumerated device
+    /// with another serial number is another board.
+    pub serial: Option<String>,
 }
 
 impl LinkOptions {
@@ -69,7 +180,18 @@ impl LinkOptions {
             hello_timeout: Duration::from_secs(2),
             max_backoff: Duration::from_millis(500),
             ring_frames: super::WINDOW_FRAMES,
+            discovery: None,
+            serial: None,
         }
+    }
+
+    /// `--port auto`: the one board `discovery` finds now, found again by it after a loss.
+    pub fn auto(discovery: Discovery) -> Result<Self, LinkError> {
+        let found = discovery.find_one()?;
+        let mut options = Self::new(found.path);
+        options.serial = found.serial;
+        options.discovery = Some(discovery);
+        Ok(options)
     }
 }
 
@@ -86,6 +208,16 @@ pub struct LinkStats {
     pub reconnect_times_us: Vec<u64>,
     /// Host time of the newest frame, µs.
     pub last_frame_host_us: Option<u64>,
+    /// Frames whose mapped edge time was later than their arrival (stamped at arrival).
+    pub future_frames: u64,
+    /// Pongs that answered no ping in flight (ignored).
+    pub pongs_unmatched: u64,
+    /// Pongs whose round trip was out of bounds (ignored).
+    pub pongs_out_of_bounds: u64,
+    /// Edge reboots seen (each restarted the clock map).
+    pub reboots: u64,
+    /// Reconnections at another path than the one lost (`--port auto`).
+    pub rediscoveries: u64,
 }
 
 /// Everything the link knows, behind one lock.
@@ -107,10 +239,15 @@ pub struct LinkState {
     pub connected: bool,
     /// The protocol version of an edge we refuse to talk to; the link stopped.
     pub version_mismatch: Option<u8>,
+    /// The device path in use (it changes when `--port auto` finds the board elsewhere).
+    pub port: String,
+    /// A reboot was detected from the edge's clock: the sequence restart that follows is the
+    /// same reboot.
+    reboot_seen_by_clock: bool,
 }
 
 impl LinkState {
-    fn new(ring_frames: usize) -> Self {
+    fn new(ring_frames: usize, port: String) -> Self {
         Self {
             ring: FrameRing::new(ring_frames),
             clock: ClockMap::new(),
@@ -120,6 +257,8 @@ impl LinkState {
             stats: LinkStats::default(),
             connected: false,
             version_mismatch: None,
+            port,
+            reboot_seen_by_clock: false,
         }
     }
 
@@ -142,7 +281,10 @@ impl EdgeLink {
     /// Opens the device, waits for its hello and starts the reader thread. Later unplugs are
     /// handled by reconnecting; only this first connection must succeed.
     pub fn open(options: LinkOptions) -> Result<Self, LinkError> {
-        let state = Arc::new(Mutex::new(LinkState::new(options.ring_frames)));
+        let state = Arc::new(Mutex::new(LinkState::new(
+            options.ring_frames,
+            options.port.clone(),
+        )));
         let mut reader = Reader::new(options, state.clone());
         reader.connect()?;
         let stop = Arc::new(AtomicBool::new(false));
@@ -193,6 +335,9 @@ struct Reader {
     state: Arc<Mutex<LinkState>>,
     session: EdgeSession,
     port: Option<Port>,
+    /// The path `port` is (or was last) open at.
+    path: String,
+    pings: PingTracker,
     next_ping_id: u32,
     next_ping: Instant,
 }
@@ -200,10 +345,12 @@ struct Reader {
 impl Reader {
     fn new(options: LinkOptions, state: Arc<Mutex<LinkState>>) -> Self {
         Self {
+            path: options.port.clone(),
             options,
             state,
             session: EdgeSession::new(),
             port: None,
+            pings: PingTracker::new(),
             next_ping_id: 0,
             next_ping: Instant::now(),
         }
@@ -215,15 +362,121 @@ impl Reader {
             .unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
-    /// Opens the port, asks for a hello and streaming, and waits for the hello.
-    fn connect(&mut self) -> Result<(), LinkError> {
-        let port = serialport::new(&self.options.port, 115_200)
+    fn open_port(path: &str) -> Result<Port, LinkError> {
+        serialport::new(path, 115_200)
             .timeout(Duration::from_millis(5))
             .open()
             .map_err(|e| LinkError::Open {
-                port: self.options.port.clone(),
+                port: path.to_owned(),
                 reason: e.to_string(),
-            })?;
+            })
+    }
+
+    /// Connects at the current path, or, with discovery and once the board is known, at a
+    /// candidate that answers as the same board.
+    fn connect(&mut self) -> Result<(), LinkError> {
+        let err = match self.connect_at_path() {
+            Ok(()) => return Ok(()),
+            Err(e @ LinkError::Version { .. }) => return Err(e),
+            Err(e) => e,
+        };
+        let Some(discovery) = self.options.discovery.clone() else {
+            return Err(err);
+        };
+        let Some(board) = self.lock().hello.as_ref().map(|h| h.board.to_string()) else {
+            return Err(err);
+        };
+        let Ok(candidates) = discovery.candidates() else {
+            return Err(err);
+        };
+        for candidate in candidates {
+            let other_board = matches!((&candidate.serial, &self.options.serial),
+                (Some(a), Some(b)) if a != b);
+            if candidate.path == self.path || other_board {
+                continue;
+            }
+            match self.probe(&candidate.path, &board) {
+                Ok((port, bytes)) => {
+                    tracing::info!(old = %self.path, new = %candidate.path, "edge found again under another name");
+                    self.path = candidate.path;
+                    self.port = Some(port);
+                    self.session.resync();
+                    self.absorb(&bytes);
+                    let mut state = self.lock();
+                    state.port = self.path.clone();
+                    state.stats.rediscoveries += 1;
+                    state.connected = true;
+                    return Ok(());
+                }
+                Err(e @ LinkError::Version { .. }) => return Err(e),
+                Err(e) => tracing::debug!("not the edge: {e}"),
+            }
+        }
+        Err(err)
+    }
+
+    /// Opens `path` and reads it with a session of its own until a hello says which board it
+    /// is: ours (its port and every byte read are returned) or not (an error; nothing of it
+    /// reached the link's state).
+    fn probe(&mut self, path: &str, board: &str) -> Result<(Port, Vec<u8>), LinkError> {
+        let mut port = Self::open_port(path)?;
+        let mut probe = EdgeSession::new();
+        let mut bytes = Vec::new();
+        let deadline = Instant::now() + self.options.hello_timeout;
+        let mut next_request = Instant::now();
+        let mut buf = [0u8; 4096];
+        while Instant::now() < deadline {
+            if Instant::now() >= next_request {
+                for msg in [HostMsg::RequestHello, HostMsg::StartStreaming] {
+                    write_msg(&mut port, &msg)?;
+                }
+                next_request = Instant::now() + HELLO_REPEAT;
+            }
+            let n = match port.read(&mut buf) {
+                Ok(n) => n,
+                Err(e) if e.kind() == std::io::ErrorKind::TimedOut => 0,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => 0,
+                Err(e) => {
+                    return Err(LinkError::Open {
+                        port: path.to_owned(),
+                        reason: e.to_string(),
+                    })
+                }
+            };
+            bytes.extend_from_slice(&buf[..n]);
+            let mut hello = None;
+            probe.feed(&buf[..n], |e| {
+                if let EdgeEvent::Hello(h) = e {
+                    hello = Some(h);
+                }
+            });
+            match hello {
+                Some(h) if h.protocol_version != PROTOCOL_VERSION => {
+                    return Err(LinkError::Version {
+                        edge: h.protocol_version,
+                        host: PROTOCOL_VERSION,
+                    })
+                }
+                Some(h) if h.board.as_str() == board => return Ok((port, bytes)),
+                Some(h) => {
+                    return Err(LinkError::Identity {
+                        port: path.to_owned(),
+                        board: h.board.to_string(),
+                        want: board.to_owned(),
+                    })
+                }
+                None => {}
+            }
+        }
+        Err(LinkError::NoHello {
+            port: path.to_owned(),
+            seconds: self.options.hello_timeout.as_secs_f64(),
+        })
+    }
+
+    /// Opens the current path, asks for a hello and streaming, and waits for the hello.
+    fn connect_at_path(&mut self) -> Result<(), LinkError> {
+        let port = Self::open_port(&self.path)?;
         self.port = Some(port);
         self.session.resync();
         let deadline = Instant::now() + self.options.hello_timeout;
@@ -254,7 +507,7 @@ impl Reader {
         }
         self.port = None;
         Err(LinkError::NoHello {
-            port: self.options.port.clone(),
+            port: self.path.clone(),
             seconds: self.options.hello_timeout.as_secs_f64(),
         })
     }
@@ -298,16 +551,33 @@ impl Reader {
                 return 0;
             }
         };
+        self.absorb(&buf[..n])
+    }
+
+    /// Decodes bytes just read into the state; returns frames received.
+    fn absorb(&mut self, bytes: &[u8]) -> usize {
         let t_rx = host_time::now_us();
         let mut events = Vec::new();
-        self.session.feed(&buf[..n], |e| events.push(e));
+        self.session.feed(bytes, |e| events.push(e));
         let counters = self.session.counters();
-        let mut state = self.lock();
         let mut frames = 0;
-        for event in events {
-            frames += usize::from(apply(&mut state, event, t_rx));
+        let mut restart_streaming = false;
+        {
+            let state = &mut *self
+                .state
+                .lock()
+                .unwrap_or_else(|poisoned| poisoned.into_inner());
+            for event in events {
+                let applied = apply(state, &mut self.pings, event, t_rx);
+                frames += usize::from(applied.frame);
+                restart_streaming |= applied.rebooted;
+            }
+            state.counters = counters;
         }
-        state.counters = counters;
+        // The edge streams from boot, but a firmware may not: ask again (it is idempotent).
+        if restart_streaming && self.send(&HostMsg::StartStreaming).is_err() {
+            self.disconnected();
+        }
         frames
     }
 
@@ -321,24 +591,17 @@ impl Reader {
             t_host_us: host_time::now_us(),
         };
         self.next_ping_id = self.next_ping_id.wrapping_add(1);
+        self.pings.sent(ping.id, ping.t_host_us);
         if self.send(&HostMsg::Ping(ping)).is_err() {
             self.disconnected();
         }
     }
 
     fn send(&mut self, msg: &HostMsg) -> Result<(), LinkError> {
-        // A leading delimiter (an empty frame, which the edge ignores) ends whatever a line
-        // glitch left in the edge's receive buffer, so this command is never merged with it.
-        let mut buf = [0u8; MAX_WIRE_FRAME + 1];
-        let len = 1 + avp_protocol::encode(msg, &mut buf[1..]).map_err(|e| {
-            LinkError::Write(std::io::Error::new(std::io::ErrorKind::InvalidData, e))
-        })?;
         let port = self.port.as_mut().ok_or_else(|| {
             LinkError::Write(std::io::Error::from(std::io::ErrorKind::NotConnected))
         })?;
-        port.write_all(&buf[..len])
-            .and_then(|()| port.flush())
-            .map_err(LinkError::Write)
+        write_msg(port, msg)
     }
 
     fn disconnected(&mut self) {
@@ -363,8 +626,44 @@ impl Reader {
     }
 }
 
-/// Applies one event to the state; true for a frame.
-fn apply(state: &mut LinkState, event: EdgeEvent, t_rx_us: u64) -> bool {
+fn write_msg(port: &mut Port, msg: &HostMsg) -> Result<(), LinkError> {
+    // A leading delimiter (an empty frame, which the edge ignores) ends whatever a line
+    // glitch left in the edge's receive buffer, so this command is never merged with it.
+    let mut buf = [0u8; MAX_WIRE_FRAME + 1];
+    let len = 1 + avp_protocol::encode(msg, &mut buf[1..])
+        .map_err(|e| LinkError::Write(std::io::Error::new(std::io::ErrorKind::InvalidData, e)))?;
+    port.write_all(&buf[..len])
+        .and_then(|()| port.flush())
+        .map_err(LinkError::Write)
+}
+
+/// What one event did.
+#[derive(Default)]
+struct Applied {
+    /// It was a frame.
+    frame: bool,
+    /// It showed that the edge rebooted.
+    rebooted: bool,
+}
+
+/// Whether an edge timestamp read at host time `t_rx_us` lies so far behind the clock map
+/// that the edge must have rebooted since the map was made.
+fn clock_fell_back(state: &LinkState, t_edge_us: u64, t_rx_us: u64) -> bool {
+    state
+        .clock
+        .estimate()
+        .is_some_and(|c| t_edge_us.saturating_add(REBOOT_BACKSTEP_US) < c.to_edge_us(t_rx_us))
+}
+
+/// The edge rebooted: its clock restarted, so the map of the old one is forgotten.
+fn rebooted(state: &mut LinkState, how: &str) {
+    state.clock.reset();
+    state.stats.reboots += 1;
+    tracing::warn!(reboots = state.stats.reboots, "edge rebooted ({how}): clock map restarted");
+}
+
+/// Applies one event to the state.
+fn apply(state: &mut LinkState, pings: &mut PingTracker, event: EdgeEvent, t_rx_us: u64) -> Applied {
     match event {
         EdgeEvent::Hello(hello) => {
             if hello.protocol_version != PROTOCOL_VERSION {
@@ -372,52 +671,93 @@ fn apply(state: &mut LinkState, event: EdgeEvent, t_rx_us: u64) -> bool {
             }
             state.hello = Some(hello);
         }
+        EdgeEvent::Rebooted => {
+            // Seen already if its clock told first (a heartbeat before the first frame).
+            if !std::mem::take(&mut state.reboot_seen_by_clock) {
+                rebooted(state, "its frame numbering restarted");
+            }
+            return Applied {
+                rebooted: true,
+                ..Applied::default()
+            };
+        }
         EdgeEvent::Frame(frame) => {
-            let t_host_us = state
+            let mut applied = Applied {
+                frame: true,
+                rebooted: false,
+            };
+            if clock_fell_back(state, frame.t_edge_us, t_rx_us) {
+                rebooted(state, "a frame's clock fell back");
+                applied.rebooted = true;
+            }
+            state.reboot_seen_by_clock = false;
+            let mapped = state
                 .clock
                 .estimate()
-                .map(|c| c.to_host_us(frame.t_edge_us))
-                .unwrap_or(t_rx_us);
-            state.ring.push(TimedFrame { t_host_us, frame });
+                .map_or(t_rx_us, |c| c.to_host_us(frame.t_edge_us));
+            if mapped > t_rx_us {
+                state.stats.future_frames += 1;
+                if state.stats.future_frames.is_power_of_two() {
+                    tracing::warn!(
+                        seq = frame.seq,
+                        ahead_us = mapped - t_rx_us,
+                        count = state.stats.future_frames,
+                        "edge frame stamped after its arrival: stamped at arrival"
+                    );
+                }
+            }
+            state.ring.push(TimedFrame {
+                t_host_us: mapped.min(t_rx_us),
+                t_rx_us,
+                frame,
+            });
             state.stats.frames += 1;
             state.stats.last_frame_host_us = Some(t_rx_us);
-            return true;
+            return applied;
         }
-        EdgeEvent::Heartbeat(hb) => state.heartbeat = Some(hb),
-        EdgeEvent::Pong(pong) => {
-            let (offset, rtt) = pong.offset_and_rtt(t_rx_us);
-            tracing::debug!(id = pong.id, offset, rtt, "pong");
-            state.clock.add(t_rx_us, offset, rtt);
+        EdgeEvent::Heartbeat(hb) => {
+            if clock_fell_back(state, hb.t_edge_us, t_rx_us) {
+                rebooted(state, "a heartbeat's clock fell back");
+                state.reboot_seen_by_clock = true;
+                state.heartbeat = Some(hb);
+                return Applied {
+                    rebooted: true,
+                    ..Applied::default()
+                };
+            }
+            state.heartbeat = Some(hb);
         }
+        EdgeEvent::Pong(pong) => match pings.answer(&pong, t_rx_us) {
+            Ok((offset, rtt)) => {
+                let mut applied = Applied::default();
+                if clock_fell_back(state, pong.t_edge_tx_us, t_rx_us) {
+                    rebooted(state, "a pong's clock fell back");
+                    state.reboot_seen_by_clock = true;
+                    applied.rebooted = true;
+                }
+                tracing::debug!(id = pong.id, offset, rtt, "pong");
+                state.clock.add(t_rx_us, offset, rtt);
+                return applied;
+            }
+            Err(e @ PongRejected::Unmatched(_)) => {
+                state.stats.pongs_unmatched += 1;
+                tracing::debug!("{e}: ignored");
+            }
+            Err(e @ PongRejected::RoundTrip { .. }) => {
+                state.stats.pongs_out_of_bounds += 1;
+                tracing::debug!("{e}: ignored");
+            }
+        },
         EdgeEvent::ConfigAck(_) => {}
         EdgeEvent::Rejected(avp_protocol::FrameError::UnknownVersion(v)) => {
             state.version_mismatch = Some(v);
         }
         EdgeEvent::Rejected(_) => {}
     }
-    false
+    Applied::default()
 }
 
 /// `--port auto`: the one attached avp board, by USB vendor and product id.
 pub fn find_board() -> Result<String, LinkError> {
-    let ports = serialport::available_ports()
-        .map_err(|e| LinkError::Discovery(format!("cannot list serial ports: {e}")))?;
-    let boards: Vec<String> = ports
-        .into_iter()
-        .filter(|p| {
-            matches!(&p.port_type, serialport::SerialPortType::UsbPort(usb)
-                if usb.vid == USB_VID && usb.pid == USB_PID)
-        })
-        .map(|p| p.port_name)
-        .collect();
-    match boards.as_slice() {
-        [one] => Ok(one.clone()),
-        [] => Err(LinkError::Discovery(format!(
-            "no avp edge board found (USB {USB_VID:04x}:{USB_PID:04x}); pass --port DEV"
-        ))),
-        many => Err(LinkError::Discovery(format!(
-            "several avp edge boards found, pick one with --port: {}",
-            many.join(", ")
-        ))),
-    }
+    Discovery::Usb.find_one().map(|c| c.path)
 }

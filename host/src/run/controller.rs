@@ -121,6 +121,11 @@ pub enum Event {
         /// When.
         t: Seconds,
     },
+    /// The edge's DSP changed: the audio history restarted with the frame that arrived at `t`.
+    AudioRestarted {
+        /// When.
+        t: Seconds,
+    },
 }
 
 /// Counters over the controller's life.
@@ -154,6 +159,8 @@ pub struct ControllerStats {
     pub bad_clouds: u64,
     /// Re-anchorings after the NUC refused to resume.
     pub re_anchors: u64,
+    /// Restarts of the audio history (the edge's DSP changed mid-run).
+    pub audio_restarts: u64,
 }
 
 impl ControllerStats {
@@ -227,11 +234,15 @@ impl Controller {
         self.stop.clone()
     }
 
-    /// Takes in one sensor sample (host-time stamped).
+    /// Takes in one sensor sample (host-time stamped). An audio frame feeds the watchdog at
+    /// its arrival: its stamp is the edge's word, its arrival the host's.
     pub fn observe(&mut self, sample: Sample) {
-        let t = sample.t();
+        let mut t = sample.t();
         let sensor = match &sample {
-            Sample::Audio(_) => Sensor::Audio,
+            Sample::Audio(f) => {
+                t = Seconds::from_us(f.t_rx_us);
+                Sensor::Audio
+            }
             Sample::Cloud(c) => {
                 if c.points.len() != self.config.layout.n_points {
                     self.stats.bad_clouds += 1;
@@ -250,7 +261,12 @@ impl Controller {
                 Sensor::RobotState
             }
         };
+        let restarts = self.history.audio_restarts();
         self.history.push(sample);
+        if self.history.audio_restarts() != restarts {
+            self.stats.audio_restarts += 1;
+            self.events.push(Event::AudioRestarted { t });
+        }
         self.supervisor.feed(sensor, t);
         let slot = &mut self.last_fed[sensor as usize];
         if slot.is_none_or(|last| t.0 > last.0) {

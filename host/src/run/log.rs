@@ -71,6 +71,7 @@ impl RunLog {
                 self.write("not_ready", *t, json!({"missing": missing.to_string()}))
             }
             Event::ReAnchored { t } => self.write("re_anchor", *t, json!({})),
+            Event::AudioRestarted { t } => self.write("audio_restart", *t, json!({})),
         }
     }
 
@@ -295,6 +296,7 @@ mod tests {
         let mel_q = [code; avp_edge::N_MELS];
         TimedFrame {
             t_host_us,
+            t_rx_us: t_host_us,
             frame: FrameRecord {
                 seq,
                 t_edge_us: t_host_us,
@@ -302,6 +304,7 @@ mod tests {
                 mel_db: mel_q.map(avp_edge::quant::dequantise),
                 onset_strength: 0.0,
                 onset_us: None,
+                dsp_epoch: 0,
             },
         }
     }

@@ -16,6 +16,11 @@
 //!   before `t`).
 //! - **robot state**: the newest state at or before `s` (same fallback), as the 10-D layout of
 //!   ARCHITECTURE.md: position, the first two columns of the rotation matrix, closure.
+//!
+//! Audio frames of one DSP epoch only ([`crate::edge_link::FrameRecord::dsp_epoch`]): a frame
+//! of another epoch than those held (the edge's `Hello` changed how frames are computed or
+//! read) restarts the audio history, as [`History::restart_audio`] does, so no window mixes
+//! frames read two ways. The first windows after a restart are padded as at a run's start.
 
 use std::collections::VecDeque;
 
@@ -140,6 +145,9 @@ pub enum NotReady {
 pub struct History {
     layout: ObservationLayout,
     audio: VecDeque<TimedFrame>,
+    /// The DSP epoch of the frames in `audio`.
+    audio_epoch: Option<u32>,
+    audio_restarts: u64,
     clouds: VecDeque<TimedCloud>,
     states: VecDeque<TimedState>,
 }
@@ -155,6 +163,8 @@ impl History {
         Self {
             layout,
             audio: VecDeque::new(),
+            audio_epoch: None,
+            audio_restarts: 0,
             clouds: VecDeque::new(),
             states: VecDeque::new(),
         }
@@ -175,12 +185,31 @@ impl History {
     pub fn push(&mut self, sample: Sample) {
         match sample {
             Sample::Audio(f) => {
+                let epoch = f.frame.dsp_epoch;
+                if self.audio_epoch.is_some_and(|held| held != epoch) {
+                    tracing::info!(epoch, "audio window restarted: the edge's DSP changed");
+                    self.restart_audio();
+                }
+                self.audio_epoch = Some(epoch);
                 let cap = self.audio_kept();
                 insert_sorted(&mut self.audio, f, |f| f.t_host_us as f64, cap);
             }
             Sample::Cloud(c) => insert_sorted(&mut self.clouds, c, |c| c.t.0, CLOUDS_KEPT),
             Sample::Robot(s) => insert_sorted(&mut self.states, s, |s| s.t.0, STATES_KEPT),
         }
+    }
+
+    /// Forgets every audio frame: the next window starts with the next frame, padded as at
+    /// the start of a run.
+    pub fn restart_audio(&mut self) {
+        self.audio.clear();
+        self.audio_epoch = None;
+        self.audio_restarts += 1;
+    }
+
+    /// Times the audio history was restarted.
+    pub fn audio_restarts(&self) -> u64 {
+        self.audio_restarts
     }
 
     /// The newest frame's host time.
@@ -322,6 +351,7 @@ mod tests {
     fn frame(seq: u32, t_us: u64) -> TimedFrame {
         TimedFrame {
             t_host_us: t_us,
+            t_rx_us: t_us,
             frame: FrameRecord {
                 seq,
                 t_edge_us: 0,
@@ -329,6 +359,7 @@ mod tests {
                 mel_db: [seq as f32; 64],
                 onset_strength: 0.0,
                 onset_us: None,
+                dsp_epoch: 0,
             },
         }
     }
@@ -361,6 +392,24 @@ mod tests {
         let w = h.audio_window(Seconds(0.5), Seconds(1.3)).unwrap();
         assert!(w.iter().all(|f| f.frame.seq == 0));
         assert!(h.audio_window(Seconds(0.5), Seconds(0.6)).is_none());
+    }
+
+    #[test]
+    fn a_new_dsp_epoch_restarts_the_audio_window() {
+        let mut h = History::new(layout());
+        for seq in 0..150 {
+            let mut f = frame(seq, 1_000_000 + u64::from(seq) * 10_000);
+            f.frame.dsp_epoch = u32::from(seq >= 120);
+            h.push(Sample::Audio(f));
+        }
+        assert_eq!(h.audio_restarts(), 1);
+        // Every window, at any step, holds frames of the new epoch only: the oldest new frame
+        // pads the start, and steps before it take that frame throughout.
+        for s in [2.49, 2.3, 2.2, 2.0] {
+            let w = h.audio_window(Seconds(s), Seconds(2.49)).unwrap();
+            assert!(w.iter().all(|f| f.frame.dsp_epoch == 1), "step {s}");
+            assert_eq!(w[0].frame.seq, 120);
+        }
     }
 
     #[test]

@@ -438,6 +438,7 @@ mod tests {
         if us.is_multiple_of(10_000) {
             r.observe(Sample::Audio(TimedFrame {
                 t_host_us: us,
+                t_rx_us: us,
                 frame: FrameRecord {
                     seq: (us / 10_000) as u32,
                     t_edge_us: us,
@@ -445,6 +446,7 @@ mod tests {
                     mel_db: [0.0; 64],
                     onset_strength: 0.0,
                     onset_us: None,
+                    dsp_epoch: 0,
                 },
             }));
         }

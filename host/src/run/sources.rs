@@ -25,7 +25,7 @@ use super::cloud_stream::CloudClient;
 use super::config::{AudioSource, CloudFrame, CloudSource, ConfigError, ReplaySource, RunConfig};
 use super::observation::{Sample, TimedCloud, TimedState};
 use crate::edge_link::{
-    find_board, EdgeEvent, EdgeLink, EdgeSession, FrameRecord, LinkError, LinkOptions, TimedFrame,
+    Discovery, EdgeEvent, EdgeLink, EdgeSession, FrameRecord, LinkError, LinkOptions, TimedFrame,
 };
 use crate::host_time;
 use crate::microphone::{Microphone, MicrophoneError};
@@ -214,12 +214,15 @@ fn start_audio(
 ) -> Result<(String, Option<JoinHandle<()>>), SourceError> {
     match source {
         AudioSource::Serial { port } => {
-            let port = if port == "auto" {
-                find_board()?
+            // `auto` finds the board by its USB identity, and finds it again if it comes back
+            // under another name.
+            let options = if port == "auto" {
+                LinkOptions::auto(Discovery::Usb)?
             } else {
-                port.clone()
+                LinkOptions::new(port)
             };
-            let link = EdgeLink::open(LinkOptions::new(&port))?;
+            let port = options.port.clone();
+            let link = EdgeLink::open(options)?;
             let t = spawn("edge-forward", move || forward_edge(link, &tx, &stop))?;
             Ok((format!("edge {port}"), Some(t)))
         }
@@ -325,6 +328,7 @@ fn microphone(
             for frame in frames {
                 let timed = TimedFrame {
                     t_host_us: frame.t_edge_us,
+                    t_rx_us: frame.t_edge_us,
                     frame,
                 };
                 if tx.send(SourceEvent::Sample(Sample::Audio(timed))).is_err() {
@@ -385,6 +389,7 @@ fn replay_frames(r: &ReplaySource) -> Result<Vec<FrameRecord>, SourceError> {
                 mel_db: mel_q.map(avp_edge::quant::dequantise),
                 onset_strength: s,
                 onset_us: (on != 0).then_some(0),
+                dsp_epoch: 0,
             }
         })
         .collect();
@@ -427,6 +432,7 @@ fn replay_audio(
             frame.onset_us = f.onset_us.map(|_| t);
             let timed = TimedFrame {
                 t_host_us: t,
+                t_rx_us: t,
                 frame,
             };
             if tx.send(SourceEvent::Sample(Sample::Audio(timed))).is_err() {
