@@ -401,3 +401,19 @@ impl FaultInjector {
         seq
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rename_and_reboot_parse_and_bad_values_are_refused() {
+        let spec: FaultSpec = "unplug=3s:300ms,rename=true,reboot=20s".parse().unwrap();
+        assert!(spec.rename);
+        assert_eq!(spec.reboot, Some(Duration::from_secs(20)));
+        assert!(!spec.is_clean());
+        let err = "rename=maybe".parse::<FaultSpec>().unwrap_err();
+        assert!(err.to_string().contains("true or false"), "{err}");
+        assert!("reboot=0s".parse::<FaultSpec>().is_err());
+    }
+}
