@@ -18,9 +18,7 @@ use avp_hil::mcu::{Bench, BenchOptions, Pace};
 use avp_host::edge_link::{Discovery, EdgeLink, LinkOptions, LinkState, TimedFrame};
 use avp_host::host_time;
 use avp_host::motion::{Pose, Seconds, CONTROL_PERIOD};
-use avp_host::run::{
-    Controller, ControllerConfig, History, ObservationLayout, Sample, TimedState,
-};
+use avp_host::run::{Controller, ControllerConfig, History, ObservationLayout, Sample, TimedState};
 use avp_host::safety::{HoldReason, SafetyConfig, Sensor, WatchdogConfig};
 use avp_protocol::edge_link::{DspConfig, EdgeMsg, FeatureFrame, Hello, Pong};
 use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
@@ -215,7 +213,9 @@ fn an_unmatched_pong_does_not_move_the_clock_map() {
             t_edge_tx_us: t_edge,
         }));
     }
-    wait_state(&link, 5, "both forged pongs", |s| s.stats.pongs_unmatched == 2);
+    wait_state(&link, 5, "both forged pongs", |s| {
+        s.stats.pongs_unmatched == 2
+    });
     // Real pongs after them.
     let samples = link.state().clock_estimate().unwrap().samples;
     wait_state(&link, 5, "another real sample", |s| {
@@ -251,7 +251,9 @@ fn an_edge_reboot_mid_run_resumes_with_a_fresh_clock_map() {
     // time is that of their first sample, a few tens of ms before their arrival, by a map
     // made of the new clock only. A map mixing both clocks would be off by the old epoch.
     let seen = link.state().stats.frames;
-    wait_state(&link, 5, "frames after the new map", |s| s.stats.frames >= seen + 30);
+    wait_state(&link, 5, "frames after the new map", |s| {
+        s.stats.frames >= seen + 30
+    });
     let s = link.state();
     let fresh: Vec<&TimedFrame> = s
         .ring

@@ -57,10 +57,14 @@ impl McuArgs {
             ));
         }
         if faults.rename && self.link.is_none() {
-            return Err(BadInput::msg("rename faults need --link PATH: it is the name that changes"));
+            return Err(BadInput::msg(
+                "rename faults need --link PATH: it is the name that changes",
+            ));
         }
         if faults.reboot.is_some() && self.qemu {
-            return Err(BadInput::msg("reboot faults need the in-process MCU (not --qemu)"));
+            return Err(BadInput::msg(
+                "reboot faults need the in-process MCU (not --qemu)",
+            ));
         }
         let pcm = load_pcm16k(&self.wav).map_err(BadInput::from_error)?;
         Ok(BenchOptions {

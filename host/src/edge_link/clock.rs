@@ -170,7 +170,10 @@ impl PingTracker {
         self.in_flight.remove(at);
         let (offset, rtt_us) = pong.offset_and_rtt(t_rx_us);
         if pong.t_edge_tx_us < pong.t_edge_rx_us || rtt_us > MAX_RTT_US {
-            return Err(PongRejected::RoundTrip { id: pong.id, rtt_us });
+            return Err(PongRejected::RoundTrip {
+                id: pong.id,
+                rtt_us,
+            });
         }
         Ok((offset, rtt_us))
     }

@@ -659,11 +659,19 @@ fn clock_fell_back(state: &LinkState, t_edge_us: u64, t_rx_us: u64) -> bool {
 fn rebooted(state: &mut LinkState, how: &str) {
     state.clock.reset();
     state.stats.reboots += 1;
-    tracing::warn!(reboots = state.stats.reboots, "edge rebooted ({how}): clock map restarted");
+    tracing::warn!(
+        reboots = state.stats.reboots,
+        "edge rebooted ({how}): clock map restarted"
+    );
 }
 
 /// Applies one event to the state.
-fn apply(state: &mut LinkState, pings: &mut PingTracker, event: EdgeEvent, t_rx_us: u64) -> Applied {
+fn apply(
+    state: &mut LinkState,
+    pings: &mut PingTracker,
+    event: EdgeEvent,
+    t_rx_us: u64,
+) -> Applied {
     match event {
         EdgeEvent::Hello(hello) => {
             if hello.protocol_version != PROTOCOL_VERSION {

@@ -623,6 +623,37 @@ mod tests {
     }
 
     #[test]
+    fn the_audio_watchdog_goes_by_arrival_not_by_the_edge_stamp() {
+        let mut config = *controller().config();
+        config.safety.watchdog.audio = Seconds(0.2);
+        let mut c = Controller::new(config, Seconds(0.0), &start(0.0)).unwrap();
+        // A frame whose stamp claims an hour from now, arriving at 0.1 s.
+        c.observe(Sample::Audio(crate::edge_link::TimedFrame {
+            t_host_us: 3_600_000_000,
+            t_rx_us: 100_000,
+            frame: crate::edge_link::FrameRecord {
+                seq: 0,
+                t_edge_us: 0,
+                mel_q: [0; 64],
+                mel_db: [0.0; 64],
+                onset_strength: 0.0,
+                onset_us: None,
+                dsp_epoch: 0,
+            },
+        }));
+        feed(&mut c, 0.25);
+        assert!(c.hold_reason().is_none());
+        feed(&mut c, 0.31);
+        assert!(matches!(
+            c.hold_reason(),
+            Some(HoldReason::Stale {
+                sensor: Sensor::Audio,
+                ..
+            })
+        ));
+    }
+
+    #[test]
     fn ticks_at_10_hz_and_one_request_at_a_time() {
         let mut c = controller();
         let mut requests = Vec::new();
