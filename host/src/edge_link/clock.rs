@@ -332,10 +332,9 @@ mod tests {
         );
         // Ping 2 is answered just within the bound; ping 3 just after it, when it has been
         // forgotten; ping 4's edge claims to have answered before it heard it.
-        assert!(matches!(
-            pings.answer(&pong(2, 1_050_000, 9_100_000), 1_050_000 + MAX_RTT_US),
-            Ok(_)
-        ));
+        assert!(pings
+            .answer(&pong(2, 1_050_000, 9_100_000), 1_050_000 + MAX_RTT_US)
+            .is_ok());
         pings.sent(3, 2_000_000);
         assert_eq!(
             pings.answer(&pong(3, 2_000_000, 9_100_000), 2_000_000 + MAX_RTT_US + 1),
