@@ -37,9 +37,11 @@
 //! ```
 //!
 //! - [`Controller::observe`]`(Sample)` — [`Sample::Audio`] (a [`crate::edge_link::TimedFrame`]:
-//!   host time from the edge clock mapping), [`Sample::Cloud`] ([`TimedCloud`]: N points, base
-//!   frame), [`Sample::Robot`] ([`TimedState`]: measured pose, closure, the NUC's flags). Feeds
-//!   the histories and the per-sensor watchdogs.
+//!   host time from the edge clock mapping, capped at its arrival), [`Sample::Cloud`]
+//!   ([`TimedCloud`]: N points, base frame), [`Sample::Robot`] ([`TimedState`]: measured pose,
+//!   closure, the NUC's flags). Feeds the histories and the per-sensor watchdogs (audio by
+//!   arrival, so an edge clock running ahead cannot keep it fed); a frame of a new DSP epoch
+//!   restarts the audio history ([`Event::AudioRestarted`]).
 //! - [`Controller::plan`]`(now) -> Option<InferenceRequest>` — at each 10 Hz tick, when no
 //!   inference is in flight, the robot is not held and every sensor has delivered: the
 //!   observation for `t_obs` (the tick, or the newest time audio and robot state have both
