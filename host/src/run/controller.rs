@@ -121,6 +121,11 @@ pub enum Event {
         /// When.
         t: Seconds,
     },
+    /// The edge's DSP changed: the audio history restarted with the frame that arrived at `t`.
+    AudioRestarted {
+        /// When.
+        t: Seconds,
+    },
 }
 
 /// Counters over the controller's life.
@@ -154,6 +159,8 @@ pub struct ControllerStats {
     pub bad_clouds: u64,
     /// Re-anchorings after the NUC refused to resume.
     pub re_anchors: u64,
+    /// Restarts of the audio history (the edge's DSP changed mid-run).
+    pub audio_restarts: u64,
 }
 
 impl ControllerStats {
@@ -227,11 +234,15 @@ impl Controller {
         self.stop.clone()
     }
 
-    /// Takes in one sensor sample (host-time stamped).
+    /// Takes in one sensor sample (host-time stamped). An audio frame feeds the watchdog at
+    /// its arrival: its stamp is the edge's word, its arrival the host's.
     pub fn observe(&mut self, sample: Sample) {
-        let t = sample.t();
+        let mut t = sample.t();
         let sensor = match &sample {
-            Sample::Audio(_) => Sensor::Audio,
+            Sample::Audio(f) => {
+                t = Seconds::from_us(f.t_rx_us);
+                Sensor::Audio
+            }
             Sample::Cloud(c) => {
                 if c.points.len() != self.config.layout.n_points {
                     self.stats.bad_clouds += 1;
@@ -250,7 +261,12 @@ impl Controller {
                 Sensor::RobotState
             }
         };
+        let restarts = self.history.audio_restarts();
         self.history.push(sample);
+        if self.history.audio_restarts() != restarts {
+            self.stats.audio_restarts += 1;
+            self.events.push(Event::AudioRestarted { t });
+        }
         self.supervisor.feed(sensor, t);
         let slot = &mut self.last_fed[sensor as usize];
         if slot.is_none_or(|last| t.0 > last.0) {
@@ -604,6 +620,37 @@ mod tests {
             points: vec![[0.5, 0.0, 0.1]; 4],
         }));
         c.step(Seconds(t));
+    }
+
+    #[test]
+    fn the_audio_watchdog_goes_by_arrival_not_by_the_edge_stamp() {
+        let mut config = *controller().config();
+        config.safety.watchdog.audio = Seconds(0.2);
+        let mut c = Controller::new(config, Seconds(0.0), &start(0.0)).unwrap();
+        // A frame whose stamp claims an hour from now, arriving at 0.1 s.
+        c.observe(Sample::Audio(crate::edge_link::TimedFrame {
+            t_host_us: 3_600_000_000,
+            t_rx_us: 100_000,
+            frame: crate::edge_link::FrameRecord {
+                seq: 0,
+                t_edge_us: 0,
+                mel_q: [0; 64],
+                mel_db: [0.0; 64],
+                onset_strength: 0.0,
+                onset_us: None,
+                dsp_epoch: 0,
+            },
+        }));
+        feed(&mut c, 0.25);
+        assert!(c.hold_reason().is_none());
+        feed(&mut c, 0.31);
+        assert!(matches!(
+            c.hold_reason(),
+            Some(HoldReason::Stale {
+                sensor: Sensor::Audio,
+                ..
+            })
+        ));
     }
 
     #[test]
