@@ -4,6 +4,8 @@
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc;
 
+use avp_models::rng::{mix, SplitMix64};
+
 /// Number of worker threads to use by default: the machine's cores.
 pub fn default_threads() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -55,17 +57,24 @@ where
     })
 }
 
-/// Seed of episode `i` of a run seeded with `seed` (SplitMix64 of both).
+/// Seed of episode `i` of a run seeded with `seed` (SplitMix64's mix of both).
 pub fn episode_seed(seed: u64, i: usize) -> u64 {
-    let mut x = seed ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    x ^ (x >> 31)
+    mix(seed ^ (i as u64).wrapping_mul(SplitMix64::GAMMA))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Episode seeds are part of every pinned run: they must never change.
+    #[test]
+    fn episode_seeds_are_pinned() {
+        let got: Vec<u64> = (0..3).map(|i| episode_seed(42, i)).collect();
+        assert_eq!(
+            got,
+            [0xA759_EA27_D472_7622, 0xBDD7_3226_2FEB_6E95, 0xD963_9A00_6C85_ADB0]
+        );
+    }
 
     #[test]
     fn results_come_in_order() {

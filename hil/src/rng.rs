@@ -1,8 +1,10 @@
-//! A small deterministic random generator (xoshiro256** seeded through SplitMix64), so that an
+//! The simulator's generator (xoshiro256** seeded through [`SplitMix64`]), so that an
 //! episode is the same for a seed on every machine and with every dependency version.
 //!
 //! Independent streams (robot noise, camera noise, audio) are forked from one seed with
 //! [`SimRng::fork`], so drawing more numbers in one stream never shifts another.
+
+use avp_models::rng::SplitMix64;
 
 /// xoshiro256** with Box–Muller normals.
 #[derive(Debug, Clone)]
@@ -11,24 +13,11 @@ pub struct SimRng {
     spare_normal: Option<f64>,
 }
 
-fn splitmix64(x: &mut u64) -> u64 {
-    *x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    let mut z = *x;
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
 impl SimRng {
     /// A generator for `seed`.
     pub fn new(seed: u64) -> Self {
-        let mut x = seed;
-        let s = [
-            splitmix64(&mut x),
-            splitmix64(&mut x),
-            splitmix64(&mut x),
-            splitmix64(&mut x),
-        ];
+        let mut x = SplitMix64::new(seed);
+        let s = [x.next_u64(), x.next_u64(), x.next_u64(), x.next_u64()];
         Self {
             s,
             spare_normal: None,
@@ -37,8 +26,7 @@ impl SimRng {
 
     /// An independent generator for stream `stream` of the same seed.
     pub fn fork(seed: u64, stream: u64) -> Self {
-        let mut x = seed ^ stream.wrapping_mul(0xD6E8_FEB8_6659_FD93);
-        Self::new(splitmix64(&mut x))
+        Self::new(SplitMix64::new(seed ^ stream.wrapping_mul(0xD6E8_FEB8_6659_FD93)).next_u64())
     }
 
     /// The next 64 random bits.
@@ -92,6 +80,15 @@ impl SimRng {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every pinned episode rests on these numbers: they must never change.
+    #[test]
+    fn sequences_are_pinned() {
+        let mut r = SimRng::new(7);
+        assert_eq!(r.next_u64(), 0xB358_FAF7_4EF9_765A);
+        assert_eq!(r.next_u64(), 0x475C_3D96_4F48_2CD2);
+        assert_eq!(SimRng::fork(7, 2).next_u64(), 0x128E_BD3F_4480_8CC8);
+    }
 
     #[test]
     fn streams_are_deterministic_and_distinct() {

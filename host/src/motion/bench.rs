@@ -13,6 +13,7 @@
 use std::fmt;
 use std::time::Instant;
 
+use avp_models::rng::SplitMix64;
 use nalgebra::{UnitQuaternion, Vector3};
 
 use super::raw::RawExecutor;
@@ -132,20 +133,12 @@ impl fmt::Display for StepCost {
     }
 }
 
-/// Deterministic normal noise (splitmix64 + Box–Muller), so figures are reproducible.
-struct Noise(u64);
+/// Deterministic normal noise (SplitMix64 + Box–Muller), so figures are reproducible.
+struct Noise(SplitMix64);
 
 impl Noise {
-    fn uniform(&mut self) -> f64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-    }
-
     fn normal(&mut self) -> f64 {
-        let (u, v) = (self.uniform().max(1e-300), self.uniform());
+        let (u, v) = (self.0.unit().max(1e-300), self.0.unit());
         (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
     }
 
@@ -170,7 +163,7 @@ pub fn demo_pose(t: f64) -> (Pose, f64) {
 
 /// The scenario's chunks: `(arrival time, chunk)`.
 pub fn scenario_chunks(s: &Scenario, executed: usize) -> Vec<(Seconds, TimedActions)> {
-    let mut noise = Noise(s.seed);
+    let mut noise = Noise(SplitMix64::new(s.seed));
     let period = CONTROL_PERIOD.0 * executed as f64;
     (0..s.chunks)
         .map(|j| {
