@@ -53,7 +53,11 @@ impl Args {
         } else if let Some(path) = token.strip_prefix(b"pcm=") {
             self.pcm = (end - path.len(), end);
         } else if let Some(ppm) = token.strip_prefix(b"drift_ppm=") {
-            self.drift_ppm = parse_i32(ppm).unwrap_or(0);
+            // A malformed figure means no drift, as if the argument were absent.
+            self.drift_ppm = core::str::from_utf8(ppm)
+                .ok()
+                .and_then(|s| s.parse::<i32>().ok())
+                .unwrap_or(0);
         }
     }
 
@@ -61,18 +65,4 @@ impl Args {
     pub fn pcm_path(&self) -> &[u8] {
         &self.buf[self.pcm.0..self.pcm.1]
     }
-}
-
-fn parse_i32(s: &[u8]) -> Option<i32> {
-    let (neg, digits) = match s.split_first() {
-        Some((b'-', rest)) => (true, rest),
-        _ => (false, s),
-    };
-    let mut v: i32 = 0;
-    for &d in digits {
-        v = v
-            .checked_mul(10)?
-            .checked_add(i32::from(d.checked_sub(b'0').filter(|d| *d < 10)?))?;
-    }
-    Some(if neg { -v } else { v })
 }
