@@ -15,6 +15,7 @@ pub mod bench;
 pub mod blind;
 pub mod cabinet;
 pub mod camera;
+pub mod cli;
 pub mod collect;
 pub mod container;
 pub mod controller;

@@ -1,42 +1,12 @@
 //! `avp-hil`: the test bench binary. Each subcommand lives in its own library module; add one
-//! by adding a variant to `Command` and a line to `dispatch`.
+//! by adding a variant to `avp_hil::cli::Command` and a line to `dispatch`.
 
 use std::process::ExitCode;
 
+use avp_hil::cli::{Cli, Command};
 use avp_hil::error::HilError;
 use avp_hil::{bench, collect, diagnose, render};
-use clap::{Parser, Subcommand};
-
-#[derive(Debug, Parser)]
-#[command(
-    name = "avp-hil",
-    version,
-    about = "The avp test bench: simulated pouring and cabinet tasks, experts, datasets"
-)]
-struct Cli {
-    #[command(subcommand)]
-    command: Command,
-}
-
-#[derive(Debug, Subcommand)]
-enum Command {
-    /// Collect demonstrations into a DP3 replay buffer (Zarr v2).
-    Collect(collect::CollectArgs),
-    /// Draw an episode of a store: spectrogram with onsets, air column or door angle, path, cloud.
-    Render(render::RenderArgs),
-    /// Compare the expert with the blind and audio-only controllers (metric tables).
-    Diagnose(diagnose::DiagnoseArgs),
-    /// Measure speed: farthest-point sampling, or collection.
-    Bench(bench::BenchArgs),
-    /// The emulated MCU (in process, or the real firmware under QEMU) behind a serial device.
-    Mcu(avp_hil::mcu::command::McuArgs),
-    /// A learned policy in closed loop on the simulated tasks: metric table, JSON.
-    Eval(avp_hil::policy_eval::EvalArgs),
-    /// Checkpoint tools (export-f16).
-    Policy(avp_hil::policy_eval::PolicyArgs),
-    /// Does a policy's audio embedding hear the level (or the latch)? Linear read-out, R².
-    Probe(avp_hil::probe::ProbeArgs),
-}
+use clap::Parser;
 
 fn dispatch(command: Command) -> anyhow::Result<()> {
     match command {

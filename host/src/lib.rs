@@ -1,6 +1,7 @@
 //! avp host controller library: what the `avp` binary is made of.
 
 pub mod audio_file;
+pub mod cli;
 pub mod commands;
 pub mod edge_link;
 pub mod figure;

@@ -1,37 +1,11 @@
 //! `avp`: the host controller binary.
 
-use avp_host::commands::features::{run_features, run_onsets, FeaturesArgs, OnsetsArgs};
-use avp_host::commands::listen::{self, ListenArgs};
-use avp_host::commands::{bench, record, run as run_cmd, train};
+use avp_host::cli::{Cli, Command};
+use avp_host::commands::features::{run_features, run_onsets};
+use avp_host::commands::{bench, listen, record, run as run_cmd, train};
 use avp_host::BadInput;
-use clap::{Parser, Subcommand};
+use clap::Parser;
 use std::process::ExitCode;
-
-/// avp: an audio-informed diffusion-policy controller for a Franka Panda.
-#[derive(Debug, Parser)]
-#[command(name = "avp", version, about)]
-struct Cli {
-    #[command(subcommand)]
-    command: Command,
-}
-
-#[derive(Debug, Subcommand)]
-enum Command {
-    /// Per-hop edge features of a WAV file as CSV, exactly as the host receives them.
-    Features(FeaturesArgs),
-    /// Onset times of a WAV file in seconds, one per line.
-    Onsets(OnsetsArgs),
-    /// Live edge stream with statistics, from a serial device or a local microphone.
-    Listen(ListenArgs),
-    /// Train a policy on a replay buffer.
-    Train(train::Args),
-    /// Benchmarks (`avp bench policy …`).
-    Bench(bench::Args),
-    /// Run a policy on the robot (`--config robot.toml`), or draw a run log (`--plot`).
-    Run(run_cmd::Args),
-    /// Record kinesthetic demonstrations into a replay buffer (`--config robot.toml`).
-    Record(record::Args),
-}
 
 fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
