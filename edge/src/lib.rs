@@ -1,4 +1,5 @@
-//! avp-edge: the portable audio front end of avp (log-Mel, onsets, quantisation).
+//! avp-edge: the audio front end (log-Mel, onsets, quantisation) and the firmware core of every
+//! board.
 //!
 //! `no_std`, no heap, fixed memory: everything is sized at compile time and every function is
 //! total (no panics on any input), so the same code runs on the Cortex-M4F firmware and on the

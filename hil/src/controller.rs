@@ -1,5 +1,6 @@
 //! Controllers: everything that turns observations into end-effector targets at 10 Hz (the
-//! scripted experts, the diagnostic controllers and, later, the learned policy).
+//! scripted experts, the diagnostic controllers and the learned policy's
+//! [`crate::policy_controller::PolicyController`]).
 
 use std::fmt;
 use std::str::FromStr;

@@ -1,7 +1,9 @@
-//! avp hardware-in-the-loop bench library: the simulated pouring and cabinet tasks (physics at
-//! 1 kHz, audio at 16 kHz through the edge front end, a D455-like depth camera through the
-//! host's point-cloud preprocessing, control at 10 Hz), the scripted experts and diagnostic
-//! controllers, and DP3-compatible demonstration datasets.
+//! avp-hil: the bench that stands in for the robot, and the `avp-hil` binary's commands.
+//!
+//! It holds the simulated pouring and cabinet tasks (physics at 1 kHz, audio at 16 kHz through
+//! the edge front end, a D455-like depth camera through the host's point-cloud preprocessing,
+//! control at 10 Hz), the scripted experts and diagnostic controllers, the emulated MCU and NUC,
+//! the closed loops that evaluate a policy, and DP3-compatible demonstration datasets.
 //!
 //! The layers, bottom up: [`rng`], [`pose`], [`robot`], [`acoustics`], [`camera`],
 //! [`container`], the tasks ([`pouring`], [`cabinet`] behind [`task::Task`]), the stepping

@@ -11,7 +11,7 @@
 //! newest observation's step), are the targets of this and the next steps, 100 ms apart
 //! (receding horizon: at most N_a of them before the next chunk).
 //!
-//! How it differs from the host's controller (`avp run`, and the later `avp-hil eval` built on
+//! How it differs from the host's controller (`avp run`, and `avp-hil eval`'s host loop built on
 //! it): it sets the world's end-effector target directly at 10 Hz — no Ruckig smoothing, no
 //! workspace governor or safety supervisor, no edge or NUC wire — and the world waits for the
 //! policy, so inference time costs nothing in simulated time. It is a building block for quick

@@ -1,5 +1,6 @@
-//! The 10-D state/action layout of ARCHITECTURE.md: end-effector position (3, m), rotation as
-//! the first two columns of the rotation matrix (6), closure of the gripper or hand in [0, 1].
+//! The 10-D state/action layout (the root ARCHITECTURE.md, "Contracts"): end-effector position
+//! (3, m), rotation as the first two columns of the rotation matrix (6), closure of the gripper
+//! or hand in [0, 1].
 
 use nalgebra::{UnitQuaternion, Vector3};
 

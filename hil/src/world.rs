@@ -1,7 +1,7 @@
 //! The stepping world: robot, task, microphone and edge front end, camera. Physics runs at
 //! 1 kHz, audio at 16 kHz (16 samples per tick) through the edge front end exactly as on the
-//! MCU, and the camera renders on demand. A controller (or, later, the emulated NUC) sets the
-//! end-effector target; [`World::step`] advances time.
+//! MCU, and the camera renders on demand. A controller (or, in a real-time episode, the
+//! emulated NUC) sets the end-effector target; [`World::step`] advances time.
 
 use avp_edge::quant::onset_strength_from_u16;
 use avp_edge::{FrontEnd, HOP_LEN, N_MELS};

@@ -1,4 +1,5 @@
-//! avp host controller library: what the `avp` binary is made of.
+//! avp-host: the controller at the robot (edge and robot links, point clouds, the policy loop,
+//! motion smoothing, safety) and the `avp` binary's commands.
 
 pub mod audio_file;
 pub mod cli;

@@ -275,8 +275,7 @@ pub fn farthest_point_indices_reference(cloud: &Cloud, k: usize) -> Vec<usize> {
 }
 
 /// Exact farthest-point sampling: the same indices as [`farthest_point_indices_reference`], on
-/// the calling thread (a 220 000-point cloud → 1024 points in about 12 ms on one core of the
-/// development machine; `avp-hil bench fps` measures it).
+/// the calling thread (`avp-hil bench fps` measures it; the README's Figures give the time).
 pub fn farthest_point_indices(cloud: &Cloud, k: usize) -> Vec<usize> {
     let n = cloud.len();
     if n == 0 || k == 0 {

@@ -1,5 +1,5 @@
-//! Policy configurations: the two reference ones of ARCHITECTURE.md (`cpu`, `dp3`) and tiny ones
-//! for tests. Every dimension the networks use lives here, so a checkpoint's manifest can record
+//! Policy configurations: the two reference ones (`cpu`, `dp3`: the root ARCHITECTURE.md,
+//! "Contracts"), the compact `small` and the `tiny` one for tests. Every dimension the networks use lives here, so a checkpoint's manifest can record
 //! them and a loader can rebuild exactly the same network.
 use serde::{Deserialize, Serialize};
 

@@ -1,5 +1,5 @@
-//! Replay buffers: reader and writer of the Zarr v2 Diffusion-Policy / DP3 layout that
-//! ARCHITECTURE.md fixes, so the Python tooling of those projects reads what we write.
+//! Replay buffers: reader and writer of the Zarr v2 Diffusion-Policy / DP3 layout (the root
+//! ARCHITECTURE.md, "Contracts"), so the Python tooling of those projects reads what we write.
 //!
 //! ```text
 //! PATH.zarr/

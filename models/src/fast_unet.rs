@@ -89,7 +89,7 @@ pub enum Engine {
     /// device: the CUDA path, and the CPU fallback where the native kernels do not apply).
     Libtorch,
     /// [`crate::native::NativeUnet`]: hand-written CPU kernels with no per-operator dispatch
-    /// (the fastest for small networks on an AVX-512 CPU, where dispatch dominates).
+    /// (the fastest on an AVX-512 or AVX2 CPU, where dispatch dominates the small layers).
     Native,
 }
 
@@ -116,11 +116,10 @@ impl Engine {
         }
     }
 
-    /// The faster engine for `cfg` on `device`: native on an AVX-512 CPU when it supports the
-    /// widths (multiples of 16), libtorch otherwise. Measured on the 2-core AMX box, bf16, batch
-    /// 1, 1 thread: `cpu` chunk 20 ms native vs 52 ms libtorch, `dp3` 500–550 ms vs 825 ms (the
-    /// native kernels stream the same bf16 bytes as oneDNN's AMX GEMMs, without the operator
-    /// calls around them).
+    /// The faster engine for `cfg` on `device`: native on an AVX-512 or AVX2 CPU when it supports
+    /// the widths (multiples of 16), libtorch otherwise. Native is faster wherever it runs: its
+    /// kernels stream the same weight bytes as oneDNN's GEMMs, without the operator calls around
+    /// them (figures: `models/NOTES.md`, `avp bench policy --engine native|libtorch`).
     pub fn default_for(device: Device, cfg: &crate::config::PolicyConfig) -> Self {
         use crate::native::NativeUnet;
         if NativeUnet::supports(cfg, device) && NativeUnet::has_vector_kernels() {
@@ -162,11 +161,10 @@ struct PackedConv {
     split: bool,
 }
 
-/// Convolutions with fewer weights than this stay in f32 even on the bf16 path: the native f32
-/// kernel beats the GEMM layout's extra operator calls there (measured on the 2-core AMX box: a
-/// 128→128 k5 L=16 conv takes 80 µs natively in f32, 133 µs as a bf16 GEMM; 256→256 L=8 281 µs vs
-/// 144 µs; 2048→2048 L=4 22.8 ms vs 12.5 ms). In the `cpu` configuration this puts the 256- and
-/// 384-channel levels on AMX (−30% CPU time per chunk), in `dp3` all but the first level.
+/// Convolutions with fewer weights than this stay in f32 even on the bf16 path: below it the
+/// native f32 kernel beats the GEMM layout's extra operator calls, above it the bf16 GEMM wins
+/// (the crossover was measured per layer on an AMX CPU). In the `cpu` configuration this puts
+/// the 256- and 384-channel levels on bf16 GEMMs, in `dp3` all but the first level.
 pub const BF16_MIN_WEIGHTS: i64 = 1 << 18;
 /// DDIM steps at the end of the schedule that the bf16 path runs in f32.
 pub const TAIL_STEPS_F32: usize = 1;

@@ -1,12 +1,16 @@
-//! avp policy networks in tch: the hierarchical audio-visual-proprioceptive fusion diffusion
-//! policy of the paper (Sections III–IV), its baselines and ablations, training, checkpoints and
-//! fast inference; plus the replay-buffer datasets they train from.
+//! avp-models: the diffusion policy, its training, checkpoints and inference engines, and the
+//! replay buffers it trains from.
+//!
+//! The policy is the paper's hierarchical audio-visual-proprioceptive fusion (Sections III–IV),
+//! with its baselines and ablations, in tch; [`native`] runs its inference on the CPU without
+//! libtorch's operator overhead (`models/NOTES.md`: why each engine and precision exists).
 //!
 //! - [`dataset`]: Zarr v2 replay buffers (reader and crash-safe writer).
 //! - [`policy`]: the inference API ([`policy::Policy::load`], [`policy::Policy::act`]).
 //! - [`train`]: `avp train` (policy training, audio-encoder pre-training).
 //! - [`bench`]: `avp bench policy`.
 //! - [`cuda`]: whether `--device cuda` can run here, and why not.
+//! - [`rng`]: SplitMix64, the one seeded generator of the workspace.
 pub mod attention;
 pub mod audio_encoder;
 pub mod bench;
@@ -49,7 +53,7 @@ pub fn set_num_threads(n: usize) {
 /// allocation, and returns the top of its heap when the tail is free: a training step frees and
 /// re-allocates the same few hundred MB of activations and gradients, so every step page-faulted
 /// them in again, zero-filled by the kernel: a third of a `cpu` step's CPU time (models/NOTES.md,
-/// Training speed). Process-wide; the training entry points call it.
+/// "Training step"). Process-wide; the training entry points call it.
 pub fn reuse_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only sets allocator parameters; glibc serialises it with allocations.

@@ -4,7 +4,7 @@
 //!
 //! Why: the per-tensor formulation costs ~14 tch calls per parameter tensor, each a separate pass
 //! over memory with its own temporary; the fused kernel reads the gradient, moments and weights
-//! once. See models/NOTES.md (Training speed).
+//! once. See models/NOTES.md ("Training step").
 use std::ffi::{c_char, CStr};
 
 use tch::{TchError, Tensor};

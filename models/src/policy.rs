@@ -156,7 +156,7 @@ fn native_threads() -> usize {
 /// Runs libtorch on one intra-op thread until dropped. On the native engine what is left to
 /// libtorch (the state encoder, tensor glue: a few small operators) gains nothing from
 /// OpenMP, whose workers would then spin for milliseconds against the native threads on a
-/// 2-core machine (measured: 2.0 → 4.0 ms per chunk and twice the CPU time).
+/// 2-core machine (measured: twice the time and CPU time of those operators).
 struct OneLibtorchThread(i32);
 
 impl OneLibtorchThread {

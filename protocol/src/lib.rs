@@ -8,9 +8,8 @@
 //! - [`framing`]: `[version] ‖ postcard(msg) ‖ CRC-32C` → COBS → `0x00`, generic over any
 //!   serde message; the streaming [`Decoder`] with resynchronisation and error counters.
 //! - [`edge_link`]: the edge (MCU) ↔ host messages.
+//! - [`nuc_link`]: the host ↔ NUC messages, one [`framing`] frame per UDP datagram.
 //! - [`seq`]: [`SeqTracker`], frame-loss accounting from sequence numbers.
-//!
-//! Host ↔ NUC messages will live in a sibling module (`nuc_link`) and reuse [`framing`].
 //!
 //! ```
 //! use avp_protocol::edge_link::{EdgeMsg, EdgeMsgDecoder, FeatureFrame, MAX_WIRE_FRAME};

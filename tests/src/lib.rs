@@ -1,1 +1,2 @@
-//! End-to-end scenarios live in `tests/tests/`; this library is empty on purpose.
+//! avp-tests: end-to-end scenarios across the crates, in `tests/tests/`; this library is empty
+//! on purpose.

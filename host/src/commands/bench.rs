@@ -2,8 +2,8 @@
 //!
 //! ```text
 //! avp bench policy --config cpu|dp3|small --fusion NAME [--device cpu|cuda] [--threads N]
-//!                  [--precision reference|f32|bf16] [--engine native|libtorch] [--profile]
-//!                  [--train-batch B] [--train-steps N] [--json]
+//!                  [--precision reference|f32|bf16|int8] [--engine native|libtorch] [--profile]
+//!                  [--iters N] [--train-batch B] [--train-steps N] [--no-reference] [--json]
 //! ```
 use avp_models::bench::{bench_policy, BenchOptions};
 use avp_models::{Engine, FusionKind, PolicyConfig, Precision};

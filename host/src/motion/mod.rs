@@ -58,7 +58,7 @@ pub use ruckig_smoother::{
 
 /// Width of a state or action vector: position (3), 6-D rotation (6), closure (1).
 pub const ACTION_DIM: usize = 10;
-/// One policy action in the 10-D layout of ARCHITECTURE.md.
+/// One policy action in the 10-D layout (the root ARCHITECTURE.md, "Contracts").
 pub type Action = [f32; ACTION_DIM];
 /// Actions of a chunk that are executed (N_a).
 pub const EXECUTED_ACTIONS: usize = 8;

@@ -15,7 +15,8 @@
 //! - **point cloud**: the newest cloud at or before `s` (else the oldest held, if it is at or
 //!   before `t`).
 //! - **robot state**: the newest state at or before `s` (same fallback), as the 10-D layout of
-//!   ARCHITECTURE.md: position, the first two columns of the rotation matrix, closure.
+//!   the root ARCHITECTURE.md ("Contracts"): position, the first two columns of the rotation
+//!   matrix, closure.
 
 use std::collections::VecDeque;
 

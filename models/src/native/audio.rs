@@ -3,7 +3,7 @@
 //! ReLU, mean and max over the convolved axis (or, for a positional spectral branch, every
 //! position), then Linear → LayerNorm to D.
 //!
-//! In libtorch these ~14 small ops took ~1 ms per chunk on one thread for ~6 M multiply-adds;
+//! In libtorch these ~14 small ops cost far more in operator calls than their ~6 M multiply-adds;
 //! here the four (observation step × branch) units are shared among the chunk's threads.
 use std::sync::Mutex;
 

@@ -1,8 +1,8 @@
 //! The six fusion variants ([`crate::fusion::Fusion`]) without libtorch, term for term: the
 //! attention blocks, MLPs and FiLM on the N_o step tokens of one observation.
 //!
-//! They are ~1 M multiply-adds per chunk for `cpu` / hierarchical, but ~60 libtorch calls
-//! (~0.8 ms on one thread); here they are a few plain loops over rows.
+//! They are ~1 M multiply-adds per chunk for `cpu` / hierarchical, but ~60 libtorch calls, each
+//! dearer than its arithmetic; here they are a few plain loops over rows.
 use tch::Tensor;
 
 use super::linear::{LayerNorm, Linear};

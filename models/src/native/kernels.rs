@@ -3,7 +3,7 @@
 //!
 //! A convolution over a (C_in, L ≤ 16) activation is a GEMM with at most 16 columns: every
 //! weight is used only L times, so at L = 4 the weights' bytes set the speed (one core draws
-//! ~15–25 GB/s from L3 here) and from L = 8 on the multiply-adds do.
+//! only so many bytes per second from L3) and from L = 8 on the multiply-adds do.
 //! The weights are packed per panel of 16 output channels as [tap][c_in][16] (f32) or
 //! [tap][c_in/2][16][2] (bf16 pairs for `vdpbf16ps`), so one panel streams linearly from memory;
 //! each input value is broadcast from a channel-major activation ([C][L_padded], zero padding

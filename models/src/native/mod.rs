@@ -24,13 +24,12 @@
 //!   weights and activations (`vdpbf16ps`, f32 accumulation), as the libtorch fast path does;
 //! - [`Precision::Bf16`] on AVX2 only: bf16 weights widened to f32 in registers;
 //! - [`Precision::Int8`] (AVX2): int8 weights with a scale per output channel, f32 activations
-//!   and arithmetic. Where the CPU has no bf16 instructions streaming the weights from DRAM
-//!   bounds the U-Net (~17 GB/s for the 2-core box's two cores), so a quarter of the bytes is
-//!   the lever: the `cpu` chunk went 35 ms (f32) → 25 (widened bf16) → 23 (int8) there.
+//!   and arithmetic. Where the CPU has no bf16 instructions, streaming the weights from DRAM
+//!   bounds the U-Net (the `cpu` U-Net's weights do not fit in a small L3), so a quarter of the
+//!   bytes is the lever (figures: `models/NOTES.md`).
 //!
 //! [`NativePointEncoder`], [`NativeAudioEncoder`] and [`NativeFusion`] do the same for the
-//! point and audio encoders and the fusion, which libtorch ran in ~2.7, ~1 and ~0.8 ms per
-//! chunk on the 2-core AVX2 box.
+//! point and audio encoders and the fusion, where libtorch spent its time in operator calls.
 mod aligned;
 mod audio;
 mod epilogue;
@@ -66,9 +65,8 @@ use team::{run_team, share, SpinBarrier};
 /// bf16 only pays where a layer streams its weights: this CPU's `vdpbf16ps` retires 32
 /// multiply-adds in ~1.4 cycles against 32 per cycle for two f32 FMAs, so layers with L ≥ 8
 /// (8+ multiply-adds per weight, compute-bound) are faster in f32, while the L = 4 levels (4 per
-/// weight, bound by the ~15–25 GB/s one core draws from L3) gain from half the bytes. Measured on
-/// the 2-core box, `cpu` chunk, 1 thread: all f32 18.8–19.5 ms, bf16 wherever ≥ 2^18 weights
-/// 16.5–16.9 ms, this rule 16.2–16.4 ms (and fewer rounded layers).
+/// weight, bound by what one core draws from L3) gain from half the bytes. On a `cpu` chunk this
+/// rule beat both all-f32 and bf16 by weight count alone, with fewer rounded layers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Bf16Rule {
     pub min_weights: usize,
@@ -316,8 +314,8 @@ pub struct NativeUnet {
 /// Falls back to one thread while the scheduler keeps the team's threads on one CPU.
 ///
 /// On a loaded machine Linux sometimes wakes the worker on the caller's CPU for a whole run;
-/// the threads then take turns on one core and a `cpu` chunk costs ~26 ms (one thread's work
-/// plus a context switch per barrier) against ~20 ms on one thread. A chunk whose barrier waits
+/// the threads then take turns on one core and a chunk costs more than on one thread (one
+/// thread's work plus a context switch per barrier). A chunk whose barrier waits
 /// found the threads sharing a CPU at least half the time sends the next [`SOLO_CHUNKS`] chunks
 /// to one thread; the one after probes the team again.
 #[derive(Debug, Default)]

@@ -3,7 +3,7 @@
 //! Spawning a thread per chunk costs little on an idle machine, but on a loaded one the new
 //! thread starts at the back of the scheduler's queue, while a parked thread that is woken gets
 //! the credit of its sleep and runs at once; a 2-thread chunk waits for its slowest thread at
-//! the first barrier, so that start-up latency was measured as ~2 ms per chunk.
+//! the first barrier, so that start-up latency lands on every chunk.
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};

@@ -1,14 +1,14 @@
 //! The threads of one action chunk: the same sampling program runs on every thread (each computes
 //! its share of every layer's output channels) and the threads meet at a spin barrier between
-//! layers. A layer here takes 5–200 µs, so a futex-based barrier (a few µs per wake-up, ~30
-//! barriers per U-Net step) would cost as much as the work; the spin barrier costs well under a
-//! µs when both threads are on a core. When the other thread does not arrive within
+//! layers. A layer here takes a few to a few hundred µs, so a futex-based barrier (a few µs per
+//! wake-up, ~30 barriers per U-Net step) would cost as much as the work; the spin barrier costs
+//! well under a µs when both threads are on a core. When the other thread does not arrive within
 //! [`SPIN_FOR`] it has been descheduled (a machine shared with other work), and the waiter parks
 //! until the last thread to arrive unparks it: spinning then would burn the CPU share that the
 //! scheduler hands this process, and yielding would give a whole time slice away. A waiter whose
 //! partner was last seen on its own CPU (the scheduler put both threads on one core, as it does on
-//! a loaded machine) parks at once: spinning there only delays the partner (measured: 35 ms per
-//! `cpu` chunk in that state with 30 µs spins, against 20 ms on one thread).
+//! a loaded machine) parks at once: spinning there only delays the partner (a chunk in that state
+//! took longer than on one thread).
 use std::cell::Cell;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::OnceLock;

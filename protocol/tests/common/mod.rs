@@ -6,7 +6,7 @@ use avp_protocol::N_MELS;
 use heapless::String;
 use proptest::prelude::*;
 
-/// The architecture's front end, with a plausible quantisation.
+/// The front end of the root ARCHITECTURE.md ("Contracts"), with a plausible quantisation.
 pub fn dsp() -> DspConfig {
     DspConfig {
         sample_rate_hz: 16_000,
