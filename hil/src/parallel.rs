@@ -72,7 +72,11 @@ mod tests {
         let got: Vec<u64> = (0..3).map(|i| episode_seed(42, i)).collect();
         assert_eq!(
             got,
-            [0xA759_EA27_D472_7622, 0xBDD7_3226_2FEB_6E95, 0xD963_9A00_6C85_ADB0]
+            [
+                0xA759_EA27_D472_7622,
+                0xBDD7_3226_2FEB_6E95,
+                0xD963_9A00_6C85_ADB0
+            ]
         );
     }
 

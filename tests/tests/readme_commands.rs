@@ -299,8 +299,14 @@ fn every_documented_command_parses() {
             .count()
     };
     for program in ["avp", "avp-hil"] {
-        assert!(count(program, false) >= 2, "few {program} block commands found");
-        assert!(count(program, true) >= 5, "few {program} inline commands found");
+        assert!(
+            count(program, false) >= 2,
+            "few {program} block commands found"
+        );
+        assert!(
+            count(program, true) >= 5,
+            "few {program} inline commands found"
+        );
     }
 }
 
