@@ -2,7 +2,7 @@
 //! the same program as on the NUC, with a simulated arm instead of panda-py): hello, states,
 //! setpoint tracking and the bridge's 50 ms watchdog, over UDP on loopback, also while a rogue
 //! floods it with 100 000 datagrams. Every check waits for the state it expects under a
-//! deadline. Prints SKIPPED when `python3` is not on PATH.
+//! deadline. Skipped without `python3` (a failure under `AVP_REQUIRE_TOOLS`, as in CI).
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
@@ -31,10 +31,7 @@ fn key() -> avp_host::robot_link::Psk {
 }
 
 fn start_bridge(dir: &Path) -> Option<(Bridge, u16)> {
-    if Command::new("python3").arg("--version").output().is_err() {
-        println!("SKIPPED: python3 not on PATH; the Python bridge test did not run");
-        return None;
-    }
+    avp_testkit::python3("the Python bridge test")?;
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../nuc/avp_nuc_bridge.py");
     let key_file = {
         use std::os::unix::fs::PermissionsExt;
@@ -176,8 +173,7 @@ fn robot_link_talks_to_the_python_bridge() {
 #[test]
 fn the_python_bridge_refuses_a_group_readable_key_file_with_exit_2() {
     use std::os::unix::fs::PermissionsExt;
-    if Command::new("python3").arg("--version").output().is_err() {
-        println!("SKIPPED: python3 not on PATH");
+    if avp_testkit::python3("the Python bridge's key-file check").is_none() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();

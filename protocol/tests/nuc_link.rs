@@ -210,14 +210,7 @@ fn state() -> RobotState {
 }
 
 fn python() -> Option<&'static str> {
-    let ok = Command::new("python3")
-        .arg("--version")
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !ok {
-        println!("SKIPPED: python3 not on PATH; the Python codec interop test did not run");
-    }
-    ok.then_some("python3")
+    avp_testkit::python3("the Python codec interop test").map(|_| "python3")
 }
 
 fn codec_path() -> std::path::PathBuf {
