@@ -157,7 +157,7 @@ pub struct FaultReport {
     pub stalls: u64,
     /// Unplug/replug cycles performed.
     pub unplugs: u64,
-    /// Host time ([`avp_host::host_time`], µs) at which each replug completed.
+    /// Host time ([`avp_protocol::host_time`], µs) at which each replug completed.
     pub replug_times_us: Vec<u64>,
 }
 

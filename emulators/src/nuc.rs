@@ -3,7 +3,7 @@
 //!
 //! It speaks [`avp_protocol::nuc_link`], streams [`RobotState`]s at 1 kHz to whoever said hello,
 //! holds by itself after 50 ms without setpoints, and drives any [`RobotModel`] (the simple
-//! [`FirstOrderRobot`] here; the simulated world's arm in [`crate::realtime::WorldArm`]). Link
+//! [`FirstOrderRobot`] here; the simulated world's arm in `avp_hil::realtime::WorldArm`). Link
 //! faults (dropped or reordered states, paused streaming) can be injected for the tests.
 
 mod core;

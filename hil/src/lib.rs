@@ -6,7 +6,8 @@
 //! The layers, bottom up: [`rng`], [`pose`], [`robot`], [`acoustics`], [`camera`],
 //! [`container`], the tasks ([`pouring`], [`cabinet`] behind [`task::Task`]), the stepping
 //! [`world`], the [`controller`]s ([`expert`], [`blind`], [`audio_only`]), one [`episode`], and
-//! the commands ([`collect`], [`diagnose`], [`render`], [`bench`]).
+//! the commands ([`collect`], [`diagnose`], [`render`], [`bench`], [`mcu_command`]). The
+//! emulated MCU and NUC the bench runs the host against are `avp-emulators`.
 
 pub mod acoustics;
 pub mod audio_features;
@@ -25,12 +26,10 @@ pub mod episode_plot;
 pub mod episode_trace;
 pub mod error;
 pub mod expert;
-pub mod faults;
 pub mod host_loop;
 pub mod injection;
-pub mod mcu;
+pub mod mcu_command;
 pub mod motion;
-pub mod nuc;
 pub mod parallel;
 pub mod policy_controller;
 pub mod policy_eval;

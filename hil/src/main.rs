@@ -29,7 +29,7 @@ enum Command {
     /// Measure speed: farthest-point sampling, or collection.
     Bench(bench::BenchArgs),
     /// The emulated MCU (in process, or the real firmware under QEMU) behind a serial device.
-    Mcu(avp_hil::mcu::command::McuArgs),
+    Mcu(avp_hil::mcu_command::McuArgs),
     /// A learned policy in closed loop on the simulated tasks: metric table, JSON.
     Eval(avp_hil::policy_eval::EvalArgs),
     /// Checkpoint tools (export-f16).
@@ -48,7 +48,7 @@ fn dispatch(command: Command) -> anyhow::Result<()> {
         }
         Command::Diagnose(a) => print!("{}", diagnose::table(&diagnose::run(&a)?)),
         Command::Bench(a) => println!("{}", bench::run(&a)?),
-        Command::Mcu(a) => avp_hil::mcu::command::run(&a, &mut std::io::stdout().lock())?,
+        Command::Mcu(a) => avp_hil::mcu_command::run(&a, &mut std::io::stdout().lock())?,
         Command::Eval(a) => print!("{}", avp_hil::policy_eval::run_eval_command(&a)?),
         Command::Policy(a) => print!("{}", avp_hil::policy_eval::run(&a)?),
         Command::Probe(a) => print!("{}", avp_hil::probe::run(&a)?),

@@ -1,9 +1,9 @@
 //! `avp-hil mcu`: the emulated MCU behind a serial device node.
 
-use super::bench::{Bench, BenchOptions, BenchReport, Pace};
-use super::qemu::default_firmware;
-use crate::faults::FaultSpec;
 use anyhow::Context;
+use avp_emulators::faults::FaultSpec;
+use avp_emulators::mcu::bench::{Bench, BenchError, BenchOptions, BenchReport, Pace};
+use avp_emulators::mcu::qemu::{default_firmware, QemuError};
 use avp_host::audio_file::load_pcm16k;
 use avp_host::BadInput;
 use std::io::Write;
@@ -78,9 +78,7 @@ impl McuArgs {
 pub fn run(args: &McuArgs, out: &mut impl Write) -> anyhow::Result<()> {
     let options = args.options()?;
     let bench = Bench::start(options).map_err(|e| match e {
-        super::bench::BenchError::Qemu(q @ super::qemu::QemuError::Missing) => {
-            BadInput::from_error(q)
-        }
+        BenchError::Qemu(q @ QemuError::Missing) => BadInput::from_error(q),
         other => anyhow::Error::new(other),
     })?;
     writeln!(out, "avp-hil: edge on {}", bench.path().display())?;

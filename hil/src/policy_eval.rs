@@ -735,9 +735,8 @@ pub fn first_chunk_deviation(a: &Policy, b: &Policy) -> Result<f64, ModelError> 
 pub mod fixtures {
     use std::path::Path;
 
-    use avp_models::checkpoint::{self, Manifest};
+    use avp_models::fixtures::random_tiny_checkpoint;
     use avp_models::normaliser::LimitsNormaliser;
-    use avp_models::policy_net::PolicyNet;
     use avp_models::{FusionKind, PolicyConfig};
 
     use crate::container::ContainerId;
@@ -792,23 +791,6 @@ pub mod fixtures {
         norm.min[9] = norm.min[9].clamp(0.0, 1.0);
         norm.max[9] = norm.max[9].clamp(0.0, 1.0);
         random_tiny_checkpoint(dir, fusion, norm, 3).expect("tiny checkpoint saved")
-    }
-
-    /// A `PolicyConfig::tiny` checkpoint with weights drawn from `seed` and `norm` as both
-    /// normalisers, so `norm` alone decides where its actions land.
-    pub fn random_tiny_checkpoint(
-        dir: &Path,
-        fusion: FusionKind,
-        norm: LimitsNormaliser,
-        seed: i64,
-    ) -> Result<PolicyConfig, avp_models::CheckpointError> {
-        let cfg = PolicyConfig::tiny();
-        tch::manual_seed(seed);
-        let vs = tch::nn::VarStore::new(tch::Device::Cpu);
-        let _net = PolicyNet::new(&vs.root(), &cfg, fusion);
-        let manifest = Manifest::new(&cfg, fusion, norm.clone(), norm);
-        checkpoint::save(dir, &manifest, &vs, &[])?;
-        Ok(cfg)
     }
 }
 

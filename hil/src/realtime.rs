@@ -1,7 +1,7 @@
 //! `avp-hil eval --realtime`: one simulated episode with the policy in the loop through the
 //! deployment path, every part on its own as at the robot: the emulated MCU behind a pty
-//! hearing the simulated world's audio live ([`crate::mcu::Bench::start_live`]), the emulated
-//! NUC over UDP moving the simulated arm ([`crate::nuc::EmulatedNuc`] around [`WorldArm`]), the
+//! hearing the simulated world's audio live ([`avp_emulators::mcu::Bench::start_live`]), the emulated
+//! NUC over UDP moving the simulated arm ([`avp_emulators::nuc::EmulatedNuc`] around [`WorldArm`]), the
 //! point-cloud TCP stream ([`avp_host::run::cloud_stream`]), and `avp run --config …` as a
 //! child process, stopped with SIGINT as a user's Ctrl-C would.
 //!
@@ -24,15 +24,16 @@ use std::sync::mpsc::{self, Sender};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use avp_host::host_time;
+use avp_emulators::faults::FaultSpec;
+use avp_emulators::mcu::{Bench, BenchOptions, LivePcm, Pace};
+use avp_emulators::nuc::{CommandedPose, EmulatedNuc, ModelState, NucConfig, RobotModel, READY_Q};
 use avp_host::motion::{AxisLimits, Limits};
 use avp_host::point_cloud::WorkspaceBox;
 use avp_host::run::cloud_stream::{spawn_server, StreamCloud};
 use avp_host::run::log::{self as run_log, Record};
 use avp_host::safety::Workspace;
 use avp_models::checkpoint::{self, Manifest};
-use avp_models::config::FusionKind;
-use avp_models::normaliser::LimitsNormaliser;
+use avp_protocol::host_time;
 use avp_protocol::nuc_link::{ErrorFlags, Setpoint};
 use nalgebra::Vector3;
 
@@ -40,9 +41,6 @@ use crate::episode::{max_duration_s, noise_seed, SETTLE_S};
 use crate::episode_end::{DoneRule, EpisodeEnd};
 use crate::episode_trace::EpisodeTrace;
 use crate::error::HilError;
-use crate::faults::FaultSpec;
-use crate::mcu::{Bench, BenchOptions, LivePcm, Pace};
-use crate::nuc::{CommandedPose, EmulatedNuc, ModelState, NucConfig, RobotModel, READY_Q};
 use crate::pose::Pose;
 use crate::realtime_trace::TraceRecorder;
 use crate::score::Verdict;
@@ -236,21 +234,9 @@ pub fn find_avp() -> Result<PathBuf, HilError> {
 /// every action within 5 cm of `around`, at its orientation (±1e-3 on the rotation columns),
 /// closure 0 … 1: a stand-in for a trained checkpoint in bench tests. Saved as `dir/policy`.
 pub fn random_policy(dir: &Path, around: &Pose, seed: i64) -> Result<PathBuf, HilError> {
-    let mut centre = around.to_vec10().map(f64::from);
-    centre[9] = 0.5;
-    let half = [0.05, 0.05, 0.05, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 0.5];
-    let norm = LimitsNormaliser {
-        min: centre.iter().zip(half).map(|(c, h)| c - h).collect(),
-        max: centre.iter().zip(half).map(|(c, h)| c + h).collect(),
-    };
     let out = dir.join("policy");
-    crate::policy_eval::fixtures::random_tiny_checkpoint(
-        &out,
-        FusionKind::Hierarchical,
-        norm,
-        seed,
-    )
-    .map_err(|e| HilError::Runtime(e.to_string()))?;
+    avp_models::fixtures::random_tiny_near(&out, &around.to_vec10(), seed)
+        .map_err(|e| HilError::Runtime(e.to_string()))?;
     Ok(out)
 }
 
@@ -686,7 +672,7 @@ fn bench_options(qemu: bool) -> BenchOptions {
     BenchOptions {
         pcm: Vec::new(),
         qemu,
-        firmware: crate::mcu::qemu::default_firmware(),
+        firmware: avp_emulators::mcu::qemu::default_firmware(),
         icount: false,
         pace: Pace::Realtime,
         looping: false,

@@ -17,8 +17,8 @@
 //! when it began; the frames' own 10 ms grid does the rest ([`frame_grid`]).
 
 use avp_host::figure::HOP_S;
-use avp_host::host_time;
 use avp_host::run::log::{frame_grid, Record};
+use avp_protocol::host_time;
 
 use crate::episode_trace::EpisodeTrace;
 use crate::pose::Pose;

@@ -264,7 +264,7 @@ fn hostile_inputs_stop_the_bench_with_one_line() {
         min: vec![-1.0; 10],
         max: vec![1.0; 10],
     };
-    avp_hil::policy_eval::fixtures::random_tiny_checkpoint(
+    avp_models::fixtures::random_tiny_checkpoint(
         &policy,
         avp_models::FusionKind::Hierarchical,
         norm,

@@ -4,7 +4,7 @@
 use std::thread::sleep;
 use std::time::{Duration, Instant};
 
-use avp_hil::nuc::{EmulatedNuc, FirstOrderRobot, LinkFaults, NucConfig};
+use avp_emulators::nuc::{EmulatedNuc, FirstOrderRobot, LinkFaults, NucConfig};
 use avp_host::motion::{to_action, Pose, Seconds, Smoother, SmootherConfig, TimedActions};
 use avp_host::robot_link::RobotLink;
 use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
@@ -81,7 +81,7 @@ fn setpoints_move_the_emulated_robot_and_states_come_back() {
     assert_eq!(c.decode_errors, 0);
     assert!(nuc.stats().setpoints_applied > 300);
     // Age for the watchdog: fresh while streaming.
-    let age = link.state_age(avp_host::host_time::now_us()).unwrap();
+    let age = link.state_age(avp_protocol::host_time::now_us()).unwrap();
     assert!(age < Duration::from_millis(50), "{age:?}");
 }
 
@@ -181,11 +181,11 @@ fn paused_states_make_the_link_stale() {
         ..LinkFaults::default()
     });
     sleep(Duration::from_millis(120));
-    let age = link.state_age(avp_host::host_time::now_us()).unwrap();
+    let age = link.state_age(avp_protocol::host_time::now_us()).unwrap();
     assert!(age > Duration::from_millis(100), "{age:?}");
     nuc.set_faults(LinkFaults::default());
     sleep(Duration::from_millis(20));
-    assert!(link.state_age(avp_host::host_time::now_us()).unwrap() < Duration::from_millis(20));
+    assert!(link.state_age(avp_protocol::host_time::now_us()).unwrap() < Duration::from_millis(20));
 }
 
 #[test]

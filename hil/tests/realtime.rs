@@ -220,7 +220,7 @@ fn killing_the_nuc_holds_within_one_watchdog_period() {
 /// the firmware ELF: `cargo xtask firmware`).
 #[test]
 fn the_real_firmware_under_qemu_hears_the_world_live() {
-    let firmware = avp_hil::mcu::qemu::default_firmware();
+    let firmware = avp_emulators::mcu::qemu::default_firmware();
     let qemu = std::env::split_paths(&std::env::var_os("PATH").unwrap_or_default())
         .any(|p| p.join("qemu-system-arm").is_file());
     if !(qemu && firmware.is_file()) {

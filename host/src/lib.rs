@@ -4,7 +4,6 @@ pub mod audio_file;
 pub mod commands;
 pub mod edge_link;
 pub mod figure;
-pub mod host_time;
 pub mod mel_scale;
 pub mod microphone;
 pub mod motion;

@@ -1,4 +1,4 @@
-//! The host's UDP client to the NUC bridge (`nuc/`, or `avp_hil::nuc` in the bench).
+//! The host's UDP client to the NUC bridge (`nuc/`, or `avp_emulators::nuc` in the bench).
 //!
 //! One datagram is one frame of [`avp_protocol::nuc_link`]. [`RobotLink::connect`] says hello
 //! and waits for the bridge's answer; from then on a background thread receives
@@ -21,8 +21,8 @@ use avp_protocol::nuc_link::{
 use avp_protocol::{encode, EncodeError, SeqEvent, SeqTracker, PROTOCOL_VERSION};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
-use crate::host_time;
 use crate::motion::{Pose, Setpoint};
+use avp_protocol::host_time;
 
 /// How long [`RobotLink::connect`] waits for the bridge's hello by default.
 pub const HELLO_TIMEOUT: Duration = Duration::from_secs(2);

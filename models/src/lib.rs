@@ -7,6 +7,7 @@
 //! - [`train`]: `avp train` (policy training, audio-encoder pre-training).
 //! - [`bench`]: `avp bench policy`.
 //! - [`cuda`]: whether `--device cuda` can run here, and why not.
+//! - [`fixtures`]: untrained tiny checkpoints for tests and smoke runs.
 pub mod attention;
 pub mod audio_encoder;
 pub mod bench;
@@ -19,6 +20,7 @@ pub mod durable;
 pub mod ema;
 pub mod error;
 pub mod fast_unet;
+pub mod fixtures;
 pub mod fusion;
 pub mod layers;
 pub mod multi_tensor;

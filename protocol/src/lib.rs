@@ -9,6 +9,7 @@
 //!   serde message; the streaming [`Decoder`] with resynchronisation and error counters.
 //! - [`edge_link`]: the edge (MCU) ↔ host messages.
 //! - [`seq`]: [`SeqTracker`], frame-loss accounting from sequence numbers.
+//! - `host_time` (feature `std`): the host's clock, on which the wire's `t_host_us` stamps are.
 //!
 //! Host ↔ NUC messages will live in a sibling module (`nuc_link`) and reuse [`framing`].
 //!
@@ -33,6 +34,10 @@
 
 pub mod edge_link;
 pub mod framing;
+// Here rather than in the host so the bench's emulators stamp on the very clock the host logs
+// with, without depending on the host.
+#[cfg(feature = "std")]
+pub mod host_time;
 pub mod nuc_link;
 pub mod seq;
 

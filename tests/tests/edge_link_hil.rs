@@ -3,8 +3,8 @@
 //! the same audio.
 
 use avp_edge::firmware::{stream_recording, BoardInfo};
-use avp_hil::faults::FaultSpec;
-use avp_hil::mcu::{Bench, BenchOptions, Pace};
+use avp_emulators::faults::FaultSpec;
+use avp_emulators::mcu::{Bench, BenchOptions, Pace};
 use avp_host::commands::features::frames_from_wire;
 use avp_host::edge_link::{EdgeLink, FrameRecord, LinkOptions, LinkState};
 use avp_protocol::edge_link::CostUnit;
@@ -50,7 +50,7 @@ fn options(
     BenchOptions {
         pcm,
         qemu,
-        firmware: avp_hil::mcu::qemu::default_firmware(),
+        firmware: avp_emulators::mcu::qemu::default_firmware(),
         icount: false,
         pace: Pace::Realtime,
         looping,

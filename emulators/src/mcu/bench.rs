@@ -307,7 +307,7 @@ impl Runner {
                 self.injector
                     .report_mut()
                     .replug_times_us
-                    .push(avp_host::host_time::now_us());
+                    .push(avp_protocol::host_time::now_us());
             }
             (_, LinkPhase::Stalled) => self.injector.report_mut().stalls += 1,
             _ => {}

@@ -1,4 +1,4 @@
-//! The emulated MCU behind a serial device node: `avp-hil mcu`.
+//! The emulated MCU behind a serial device node (`avp-hil mcu` runs one).
 //!
 //! The MCU is either the firmware core running in process ([`inprocess`]) or the real
 //! firmware ELF under QEMU ([`qemu`]). Either way its UART output passes through the
@@ -7,7 +7,6 @@
 //! stream (the simulated world's audio in real time).
 
 pub mod bench;
-pub mod command;
 pub mod inprocess;
 pub mod live;
 pub mod pty;

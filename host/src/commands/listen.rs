@@ -5,11 +5,11 @@ use crate::edge_link::{
     find_board, ClockEstimate, EdgeEvent, EdgeLink, EdgeSession, LinkError, LinkOptions,
     SessionCounters,
 };
-use crate::host_time;
 use crate::microphone::{Microphone, MicrophoneError};
 use crate::BadInput;
 use avp_edge::firmware::{BoardInfo, Firmware};
 use avp_protocol::edge_link::CostUnit;
+use avp_protocol::host_time;
 use serde::Serialize;
 use std::io::Write;
 use std::time::{Duration, Instant};

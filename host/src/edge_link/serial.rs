@@ -4,8 +4,8 @@
 use super::clock::{ClockEstimate, ClockMap};
 use super::ring::{FrameRing, TimedFrame};
 use super::session::{EdgeEvent, EdgeSession, SessionCounters};
-use crate::host_time;
 use avp_protocol::edge_link::{Heartbeat, Hello, HostMsg, Ping, MAX_WIRE_FRAME};
+use avp_protocol::host_time;
 use avp_protocol::PROTOCOL_VERSION;
 use std::io::{Read, Write};
 use std::sync::atomic::{AtomicBool, Ordering};

@@ -66,7 +66,7 @@ pub const EXECUTED_ACTIONS: usize = 8;
 pub const CONTROL_PERIOD: Seconds = Seconds(0.1);
 
 /// A time or duration on the host clock, in seconds (host time: since the host epoch of
-/// [`crate::host_time`]).
+/// [`avp_protocol::host_time`]).
 #[derive(Debug, Clone, Copy, Default, PartialEq, PartialOrd)]
 pub struct Seconds(pub f64);
 
@@ -88,7 +88,7 @@ impl Seconds {
 
     /// Host time now.
     pub fn now() -> Self {
-        Self::from_us(crate::host_time::now_us())
+        Self::from_us(avp_protocol::host_time::now_us())
     }
 }
 

@@ -14,7 +14,7 @@
 //! ```
 //!
 //! Time crosses the process boundary as `CLOCK_MONOTONIC`, because each process's host time
-//! ([`crate::host_time`]) counts from its own start: [`monotonic_from_host`] and
+//! ([`avp_protocol::host_time`]) counts from its own start: [`monotonic_from_host`] and
 //! [`host_from_monotonic`] convert. The server keeps only the newest cloud for a slow client
 //! (clouds are state, not a log) and waits for the next client when one leaves.
 
@@ -25,7 +25,7 @@ use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::sync::Arc;
 use std::time::Duration;
 
-use crate::host_time;
+use avp_protocol::host_time;
 
 /// What the server says first.
 pub const HELLO: [u8; 8] = *b"AVPCLD\x00\x01";

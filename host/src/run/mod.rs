@@ -4,7 +4,7 @@
 //!
 //! [`Controller`] is the whole decision path from sensor samples to setpoints, and it never
 //! reads a clock: every call takes the host time `now` ([`Seconds`], seconds on the base of
-//! [`crate::host_time`]). The real-time runner ([`runner`]) calls it from a 1 kHz loop with
+//! [`avp_protocol::host_time`]). The real-time runner ([`runner`]) calls it from a 1 kHz loop with
 //! `Seconds::now()`; the bench's fast evaluation steps a simulated world and calls it with
 //! simulated time, deterministically.
 //!

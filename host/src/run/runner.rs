@@ -481,7 +481,7 @@ impl Loop {
         *last_hello = Instant::now();
         let hello = HostToNuc::Hello(HostHello {
             protocol_version: avp_protocol::PROTOCOL_VERSION,
-            t_host_us: crate::host_time::now_us(),
+            t_host_us: avp_protocol::host_time::now_us(),
         });
         let _ = self.robot.send(&hello);
     }

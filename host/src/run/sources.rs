@@ -27,11 +27,11 @@ use super::observation::{Sample, TimedCloud, TimedState};
 use crate::edge_link::{
     find_board, EdgeEvent, EdgeLink, EdgeSession, FrameRecord, LinkError, LinkOptions, TimedFrame,
 };
-use crate::host_time;
 use crate::microphone::{Microphone, MicrophoneError};
 use crate::motion::{Seconds, CONTROL_PERIOD};
 use crate::point_cloud::{farthest_point_indices, Cloud, PointCloudError, WorkspaceBox};
 use crate::robot_link::ReceivedState;
+use avp_protocol::host_time;
 
 /// What a source thread reports.
 // Samples go by value through a channel at ~100 Hz; boxing the audio frame would allocate each.

@@ -12,12 +12,12 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use avp_hil::faults::FaultSpec;
-use avp_hil::mcu::{Bench, BenchOptions, Pace};
-use avp_hil::nuc::{EmulatedNuc, FirstOrderRobot, NucConfig};
-use avp_host::host_time;
+use avp_emulators::faults::FaultSpec;
+use avp_emulators::mcu::{Bench, BenchOptions, Pace};
+use avp_emulators::nuc::{EmulatedNuc, FirstOrderRobot, NucConfig};
 use avp_host::run::cloud_stream::{spawn_server, StreamCloud};
 use avp_models::dataset::{Episode, EpisodeMeta, ReplayBufferWriter, Step};
+use avp_protocol::host_time;
 use nalgebra::{UnitQuaternion, Vector3};
 
 /// Where the robot starts: inside the default workspace, gripper open, identity orientation.
@@ -29,11 +29,14 @@ pub fn init() {
 }
 
 /// A tiny hierarchical policy with random weights whose actions stay within 5 cm of
-/// [`START`] at the identity orientation (the bench's [`avp_hil::realtime::random_policy`]).
-/// Saved under `dir/policy`.
+/// [`START`] at the identity orientation. Saved under `dir/policy`.
 pub fn tiny_policy(dir: &Path) -> PathBuf {
-    let around = avp_hil::pose::Pose::new(Vector3::from(START), UnitQuaternion::identity(), 0.5);
-    avp_hil::realtime::random_policy(dir, &around, 3).expect("checkpoint saved")
+    let [x, y, z] = START.map(|v| v as f32);
+    // 10-D action: position, the identity's first two rotation columns, closure.
+    let around = [x, y, z, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0];
+    let out = dir.join("policy");
+    avp_models::fixtures::random_tiny_near(&out, &around, 3).expect("checkpoint saved");
+    out
 }
 
 /// The emulated MCU on a pty, playing a click every 50 ms over noise, looping, in real time.

@@ -96,8 +96,8 @@ pub struct Rig {
     pub dir: tempfile::TempDir,
     pub config: PathBuf,
     pub store: PathBuf,
-    _bench: avp_hil::mcu::Bench,
-    _nuc: avp_hil::nuc::EmulatedNuc<avp_hil::nuc::FirstOrderRobot>,
+    _bench: avp_emulators::mcu::Bench,
+    _nuc: avp_emulators::nuc::EmulatedNuc<avp_emulators::nuc::FirstOrderRobot>,
 }
 
 /// A rig recording 32-point clouds into `demos.zarr`, task `pour`.

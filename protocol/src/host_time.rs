@@ -1,6 +1,7 @@
 //! The host's one time base: monotonic microseconds since the process started. Audio
 //! frames (through the edge clock mapping), point clouds and robot states are all stamped
-//! on it, so aligning them is a comparison of numbers.
+//! on it, so aligning them is a comparison of numbers. The wire's `t_host_us` stamps are on it,
+//! and so are the bench emulators' event times (replugs), which the tests hold against host logs.
 
 use std::sync::OnceLock;
 use std::time::Instant;

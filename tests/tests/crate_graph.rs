@@ -1,0 +1,121 @@
+//! The workspace's crates form no cycle, dev- and build-dependencies included: each concept has
+//! one owner below everything that uses it (ARCHITECTURE.md, code map). Cargo allows a
+//! dev-dependency cycle, so only this test keeps one from coming back.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::Command;
+
+/// Workspace crate → the workspace crates it depends on, with the kind ("normal", "dev",
+/// "build") of each edge.
+type Graph = BTreeMap<String, Vec<(String, String)>>;
+
+/// The workspace's own dependency graph, from `cargo metadata`.
+fn workspace_graph() -> Graph {
+    let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
+    let manifest = Path::new(env!("CARGO_MANIFEST_DIR")).join("../Cargo.toml");
+    let out = Command::new(cargo)
+        .args([
+            "metadata",
+            "--format-version",
+            "1",
+            "--no-deps",
+            "--offline",
+        ])
+        .arg("--manifest-path")
+        .arg(&manifest)
+        .output()
+        .expect("cargo metadata runs");
+    assert!(
+        out.status.success(),
+        "cargo metadata failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let meta: serde_json::Value = serde_json::from_slice(&out.stdout).expect("metadata is JSON");
+    let packages = meta["packages"].as_array().expect("packages");
+    let members: Vec<&str> = packages.iter().filter_map(|p| p["name"].as_str()).collect();
+    packages
+        .iter()
+        .map(|p| {
+            let deps = p["dependencies"]
+                .as_array()
+                .into_iter()
+                .flatten()
+                .filter_map(|d| {
+                    let name = d["name"].as_str()?;
+                    let kind = d["kind"].as_str().unwrap_or("normal");
+                    members
+                        .contains(&name)
+                        .then(|| (name.to_string(), kind.to_string()))
+                })
+                .collect();
+            (p["name"].as_str().unwrap_or_default().to_string(), deps)
+        })
+        .collect()
+}
+
+/// A cycle in `graph` as the path of crates around it (first = last), if there is one.
+fn find_cycle(graph: &Graph) -> Option<Vec<String>> {
+    fn visit(node: &str, graph: &Graph, path: &mut Vec<String>, done: &mut Vec<String>) -> bool {
+        if let Some(at) = path.iter().position(|n| n == node) {
+            path.drain(..at);
+            path.push(node.to_string());
+            return true;
+        }
+        if done.iter().any(|n| n == node) {
+            return false;
+        }
+        path.push(node.to_string());
+        for (dep, _) in graph.get(node).into_iter().flatten() {
+            if visit(dep, graph, path, done) {
+                return true;
+            }
+        }
+        path.pop();
+        done.push(node.to_string());
+        false
+    }
+    let mut done = Vec::new();
+    graph.keys().find_map(|start| {
+        let mut path = Vec::new();
+        visit(start, graph, &mut path, &mut done).then_some(path)
+    })
+}
+
+#[test]
+fn no_crate_depends_on_one_that_depends_back() {
+    let graph = workspace_graph();
+    // The graph is read, not empty: the emulators' two users are in it.
+    for user in ["avp-host", "avp-hil"] {
+        assert!(
+            graph[user].iter().any(|(d, _)| d == "avp-emulators"),
+            "{user} should depend on avp-emulators: {:?}",
+            graph[user]
+        );
+    }
+    assert_eq!(find_cycle(&graph), None, "a dependency cycle in {graph:#?}");
+}
+
+#[test]
+fn the_emulators_stand_below_host_and_bench() {
+    let graph = workspace_graph();
+    for (dep, kind) in &graph["avp-emulators"] {
+        assert!(
+            !matches!(dep.as_str(), "avp-host" | "avp-hil"),
+            "avp-emulators must not depend on {dep} ({kind})"
+        );
+    }
+}
+
+#[test]
+fn a_dev_dependency_back_is_a_cycle() {
+    let edge = |to: &str, kind: &str| (to.to_string(), kind.to_string());
+    let mut graph = Graph::new();
+    graph.insert("a".into(), vec![edge("b", "normal")]);
+    graph.insert("b".into(), vec![edge("c", "normal")]);
+    graph.insert("c".into(), vec![]);
+    assert_eq!(find_cycle(&graph), None);
+    graph.insert("c".into(), vec![edge("a", "dev")]);
+    let cycle = find_cycle(&graph).expect("the dev edge closes a cycle");
+    assert_eq!(cycle, ["a", "b", "c", "a"]);
+}
