@@ -27,7 +27,7 @@ pub enum Command {
     /// Measure speed: farthest-point sampling, or collection.
     Bench(bench::BenchArgs),
     /// The emulated MCU (in process, or the real firmware under QEMU) behind a serial device.
-    Mcu(crate::mcu::command::McuArgs),
+    Mcu(crate::mcu_command::McuArgs),
     /// A learned policy in closed loop on the simulated tasks: metric table, JSON.
     Eval(crate::policy_eval::EvalArgs),
     /// Checkpoint tools (export-f16).

@@ -5,7 +5,7 @@
 use std::thread::sleep;
 use std::time::{Duration, Instant};
 
-use avp_hil::nuc::{EmulatedNuc, FirstOrderRobot, LinkFaults, NucConfig};
+use avp_emulators::nuc::{EmulatedNuc, FirstOrderRobot, LinkFaults, NucConfig};
 use avp_host::motion::{to_action, Pose, Seconds, Smoother, SmootherConfig, TimedActions};
 use avp_host::robot_link::{Psk, RobotLink};
 use avp_protocol::nuc_link::{ControllerMode, ErrorFlags, Refusal};
@@ -121,7 +121,7 @@ fn setpoints_move_the_emulated_robot_and_states_come_back() {
     assert_eq!(c.decode_errors, 0);
     assert!(nuc.stats().setpoints_applied > 300);
     // Age for the watchdog: fresh while streaming.
-    let age = link.state_age(avp_host::host_time::now_us()).unwrap();
+    let age = link.state_age(avp_protocol::host_time::now_us()).unwrap();
     assert!(age < Duration::from_millis(50), "{age:?}");
 }
 
@@ -226,7 +226,7 @@ fn paused_states_make_the_link_stale() {
         pause: true,
         ..LinkFaults::default()
     });
-    let age = || link.state_age(avp_host::host_time::now_us()).unwrap();
+    let age = || link.state_age(avp_protocol::host_time::now_us()).unwrap();
     assert!(
         wait_until(Duration::from_secs(2), || age()
             > Duration::from_millis(100)),

@@ -16,7 +16,7 @@ use std::sync::{Arc, Mutex};
 use std::thread::sleep;
 use std::time::{Duration, Instant};
 
-use avp_hil::nuc::{EmulatedNuc, FirstOrderRobot, NucConfig, NucStats};
+use avp_emulators::nuc::{EmulatedNuc, FirstOrderRobot, NucConfig, NucStats};
 use avp_host::motion::{MotionMode, Pose, Seconds, Setpoint, Twist};
 use avp_host::robot_link::{Psk, RobotLink};
 use avp_protocol::nuc_link::auth::{open, seal, Direction, MacKey};
@@ -183,7 +183,7 @@ fn sealed(msg: &HostToNuc, key: &MacKey) -> Vec<u8> {
 fn rogue_setpoint(seq: u32) -> HostToNuc {
     HostToNuc::Setpoint(WireSetpoint {
         seq,
-        t_host_us: avp_host::host_time::now_us(),
+        t_host_us: avp_protocol::host_time::now_us(),
         position: [0.5, (Y + 0.001) as f32, (Z + 0.001) as f32],
         orientation: [1.0, 0.0, 0.0, 0.0],
         linear_velocity: [0.0; 3],
@@ -332,7 +332,7 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_genuine_session() {
                             .store(flood_sent.load(Ordering::SeqCst) as u64, Ordering::SeqCst);
                     }
                     if !is_paused {
-                        let age = link.state_age(avp_host::host_time::now_us()).unwrap();
+                        let age = link.state_age(avp_protocol::host_time::now_us()).unwrap();
                         g.max_state_age_ms = g.max_state_age_ms.max(age.as_secs_f64() * 1e3);
                     }
                 }

@@ -220,7 +220,7 @@ fn killing_the_nuc_holds_within_one_watchdog_period() {
 /// the firmware ELF, unless tools are required: `cargo xtask test` builds and installs both).
 #[test]
 fn the_real_firmware_under_qemu_hears_the_world_live() {
-    let firmware = avp_hil::mcu::qemu::default_firmware();
+    let firmware = avp_emulators::mcu::qemu::default_firmware();
     let test = "the_real_firmware_under_qemu_hears_the_world_live";
     if avp_testkit::qemu_with_firmware(test, &firmware).is_none() {
         return;

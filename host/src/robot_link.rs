@@ -1,4 +1,4 @@
-//! The host's UDP client to the NUC bridge (`nuc/`, or `avp_hil::nuc` in the bench).
+//! The host's UDP client to the NUC bridge (`nuc/`, or `avp_emulators::nuc` in the bench).
 //!
 //! One datagram is one authenticated frame of [`avp_protocol::nuc_link`] (HMAC-SHA256 with a
 //! pre-shared key, [`load_key`]). [`RobotLink::connect`] says hello with a fresh nonce, waits
@@ -18,7 +18,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 pub use avp_protocol::nuc_link::auth::Psk;
-use avp_protocol::nuc_link::auth::{open, seal, Direction, KeyParseError, MacKey};
+use avp_protocol::nuc_link::auth::{open, random_bytes, seal, Direction, KeyParseError, MacKey};
 use avp_protocol::nuc_link::{
     Hold, HostHello, HostToNuc, Nonce, NucHello, NucToHost, NucVersionMismatch, RobotState,
     Setpoint as WireSetpoint, HOST_TO_NUC_MAX_WIRE, MAX_DATAGRAM, NUC_LINK_VERSION,
@@ -26,8 +26,8 @@ use avp_protocol::nuc_link::{
 use avp_protocol::{EncodeError, SeqEvent, SeqTracker};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
-use crate::host_time;
 use crate::motion::{Pose, Setpoint};
+use avp_protocol::host_time;
 
 /// How long [`RobotLink::connect`] waits for the bridge's hello by default.
 pub const HELLO_TIMEOUT: Duration = Duration::from_secs(2);
@@ -105,13 +105,6 @@ pub fn write_key_file(path: &Path) -> io::Result<Psk> {
     writeln!(file, "{hex}")?;
     file.sync_all()?;
     Ok(Psk::from_bytes(key))
-}
-
-/// `N` bytes from the operating system's random source (`/dev/urandom`).
-pub fn random_bytes<const N: usize>() -> io::Result<[u8; N]> {
-    let mut out = [0u8; N];
-    std::fs::File::open("/dev/urandom")?.read_exact(&mut out)?;
-    Ok(out)
 }
 
 /// Why the link failed.

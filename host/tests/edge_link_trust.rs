@@ -12,15 +12,15 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use avp_hil::faults::FaultSpec;
-use avp_hil::mcu::pty::Pty;
-use avp_hil::mcu::{Bench, BenchOptions, Pace};
+use avp_emulators::faults::FaultSpec;
+use avp_emulators::mcu::pty::Pty;
+use avp_emulators::mcu::{Bench, BenchOptions, Pace};
 use avp_host::edge_link::{Discovery, EdgeLink, LinkOptions, LinkState, TimedFrame};
-use avp_host::host_time;
 use avp_host::motion::{Pose, Seconds, CONTROL_PERIOD};
 use avp_host::run::{Controller, ControllerConfig, History, ObservationLayout, Sample, TimedState};
 use avp_host::safety::{HoldReason, SafetyConfig, Sensor, WatchdogConfig};
 use avp_protocol::edge_link::{DspConfig, EdgeMsg, FeatureFrame, Hello, Pong};
+use avp_protocol::host_time;
 use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
 use nalgebra::{UnitQuaternion, Vector3};
 
@@ -281,7 +281,7 @@ fn a_device_that_comes_back_under_another_name_is_found() {
     // A decoy that sorts before the new name and never answers: a serial device that is not
     // an avp edge.
     let decoy = Pty::open().unwrap();
-    avp_hil::mcu::pty::point_link(&dir.path().join("ttyACM-decoy"), decoy.path()).unwrap();
+    avp_emulators::mcu::pty::point_link(&dir.path().join("ttyACM-decoy"), decoy.path()).unwrap();
     let first = dir.path().join("ttyACM0");
     let bench = bench("unplug=2s:300ms,rename=true", Some(first.clone()));
     let mut o = options(&first);

@@ -11,6 +11,7 @@
 //! - [`bench`]: `avp bench policy`.
 //! - [`cuda`]: whether `--device cuda` can run here, and why not.
 //! - [`rng`]: SplitMix64, the one seeded generator of the workspace.
+//! - [`fixtures`]: untrained tiny checkpoints for tests and smoke runs.
 pub mod attention;
 pub mod audio_encoder;
 pub mod bench;
@@ -23,6 +24,7 @@ pub mod durable;
 pub mod ema;
 pub mod error;
 pub mod fast_unet;
+pub mod fixtures;
 pub mod fusion;
 pub mod layers;
 pub mod multi_tensor;

@@ -12,6 +12,7 @@
 //!   strictly increasing command numbers.
 //! - [`nuc_link`]: the host ↔ NUC messages over UDP; with the `auth` feature,
 //!   `nuc_link::auth`, their authenticated datagrams (HMAC-SHA256).
+//! - `host_time` (feature `std`): the host's clock, on which the wire's `t_host_us` stamps are.
 //!
 //! ```
 //! use avp_protocol::edge_link::{EdgeMsg, EdgeMsgDecoder, FeatureFrame, MAX_WIRE_FRAME};
@@ -34,6 +35,10 @@
 
 pub mod edge_link;
 pub mod framing;
+// Here rather than in the host so the bench's emulators stamp on the very clock the host logs
+// with, without depending on the host.
+#[cfg(feature = "std")]
+pub mod host_time;
 pub mod nuc_link;
 pub mod seq;
 

@@ -28,6 +28,15 @@ use sha2::Sha256;
 use super::{Nonce, MAX_DATAGRAM, MIN_BODY, NUC_LINK_VERSION, TAG_LEN};
 use crate::framing::{EncodeError, FrameError, CRC32C, CRC_LEN};
 
+/// `N` bytes from the operating system's random source (`/dev/urandom`): nonces and keys.
+#[cfg(feature = "std")]
+pub fn random_bytes<const N: usize>() -> std::io::Result<[u8; N]> {
+    use std::io::Read;
+    let mut out = [0u8; N];
+    std::fs::File::open("/dev/urandom")?.read_exact(&mut out)?;
+    Ok(out)
+}
+
 /// Bytes of the pre-shared key.
 pub const KEY_LEN: usize = 32;
 

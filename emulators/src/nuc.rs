@@ -8,7 +8,7 @@
 //! datagrams read per tick; it holds by itself after 50 ms without setpoints, refuses steps
 //! beyond the Panda's limits or outside its workspace box, and drives any [`RobotModel`] (the
 //! simple [`FirstOrderRobot`] here; the simulated world's arm in
-//! [`crate::realtime::WorldArm`]). Link faults (dropped or reordered states, paused streaming)
+//! `avp_hil::realtime::WorldArm`). Link faults (dropped or reordered states, paused streaming)
 //! can be injected for the tests.
 
 mod core;
@@ -336,7 +336,7 @@ fn on_hello<M: RobotModel>(
     {
         (s.host_nonce, s.nuc_nonce)
     } else {
-        let nuc_nonce: Nonce = match avp_host::robot_link::random_bytes() {
+        let nuc_nonce: Nonce = match avp_protocol::nuc_link::auth::random_bytes() {
             Ok(n) => n,
             Err(_) => return,
         };

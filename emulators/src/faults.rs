@@ -166,13 +166,13 @@ pub struct FaultReport {
     pub stalls: u64,
     /// Unplug/replug cycles performed.
     pub unplugs: u64,
-    /// Host time ([`avp_host::host_time`], µs) at which each replug completed.
+    /// Host time ([`avp_protocol::host_time`], µs) at which each replug completed.
     pub replug_times_us: Vec<u64>,
     /// The device name each renamed replug came back under.
     pub renames: Vec<std::path::PathBuf>,
     /// MCU reboots performed.
     pub reboots: u64,
-    /// Host time ([`avp_host::host_time`], µs) of each reboot.
+    /// Host time ([`avp_protocol::host_time`], µs) of each reboot.
     pub reboot_times_us: Vec<u64>,
 }
 

@@ -313,7 +313,9 @@ impl Runner {
         if self.mcu.reboot(t_us) {
             let report = self.injector.report_mut();
             report.reboots += 1;
-            report.reboot_times_us.push(avp_host::host_time::now_us());
+            report
+                .reboot_times_us
+                .push(avp_protocol::host_time::now_us());
         }
     }
 
@@ -380,7 +382,7 @@ impl Runner {
                 self.injector
                     .report_mut()
                     .replug_times_us
-                    .push(avp_host::host_time::now_us());
+                    .push(avp_protocol::host_time::now_us());
             }
             (_, LinkPhase::Stalled) => self.injector.report_mut().stalls += 1,
             _ => {}
