@@ -2,6 +2,7 @@
 //! loop; loss and reordering counters; the NUC's 50 ms watchdog; the resume rule. Every check
 //! waits for the state it expects under a deadline. The rogue sender is `nuc_rogue.rs`.
 
+use avp_testkit::wait_until;
 use std::thread::sleep;
 use std::time::{Duration, Instant};
 
@@ -13,20 +14,6 @@ use nalgebra::{UnitQuaternion, Vector3};
 
 fn key() -> Psk {
     Psk::from_bytes([0x5a; 32])
-}
-
-/// Waits up to `timeout` for `f` to hold; whether it did.
-fn wait_until(timeout: Duration, mut f: impl FnMut() -> bool) -> bool {
-    let deadline = Instant::now() + timeout;
-    loop {
-        if f() {
-            return true;
-        }
-        if Instant::now() >= deadline {
-            return false;
-        }
-        sleep(Duration::from_micros(200));
-    }
 }
 
 fn home() -> Pose {

@@ -10,6 +10,7 @@
 //! relay's socket is the session's address as the NUC sees it, so sending from it is a replay
 //! with a forged source.
 
+use avp_testkit::wait_until;
 use std::net::{SocketAddr, UdpSocket};
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
@@ -58,20 +59,6 @@ fn setpoint(t: f64, position: Vector3<f64>) -> Setpoint {
         gripper_velocity: 0.0,
         gripper_acceleration: 0.0,
         mode: MotionMode::Tracking,
-    }
-}
-
-/// Waits up to `timeout` for `f` to hold; whether it did.
-fn wait_until(timeout: Duration, mut f: impl FnMut() -> bool) -> bool {
-    let deadline = Instant::now() + timeout;
-    loop {
-        if f() {
-            return true;
-        }
-        if Instant::now() >= deadline {
-            return false;
-        }
-        sleep(Duration::from_micros(200));
     }
 }
 
@@ -495,6 +482,19 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_genuine_session() {
         paused.store(true, Ordering::SeqCst);
         // The streamer sends under the lock: once it is free, no setpoint follows.
         drop(genuine.lock().unwrap());
+        // A setpoint sent just before the pause may still be in the relay: wait until the NUC
+        // has read nothing new for 50 ms, so every datagram counted below is the rogue's.
+        let mut last = (nuc.stats().datagrams, Instant::now());
+        assert!(
+            wait_until(Duration::from_secs(5), || {
+                let now = nuc.stats().datagrams;
+                if now != last.0 {
+                    last = (now, Instant::now());
+                }
+                last.1.elapsed() >= Duration::from_millis(50)
+            }),
+            "the genuine link never went quiet"
+        );
         let before = nuc.stats();
         let drops_before = kernel_drops(nuc_addr);
         let (rogue, flood_sent) = (&rogue, &flood_sent);

@@ -4,6 +4,7 @@
 //! floods it with 100 000 datagrams. Every check waits for the state it expects under a
 //! deadline. Skipped without `python3` (a failure under `AVP_REQUIRE_TOOLS`, as in CI).
 
+use avp_testkit::wait_until;
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
@@ -84,20 +85,6 @@ fn setpoint(t: f64, x: f64) -> Setpoint {
         gripper_velocity: 0.0,
         gripper_acceleration: 0.0,
         mode: avp_host::motion::MotionMode::Tracking,
-    }
-}
-
-/// Waits up to `timeout` for `f` to hold; whether it did.
-fn wait_until(timeout: Duration, mut f: impl FnMut() -> bool) -> bool {
-    let deadline = Instant::now() + timeout;
-    loop {
-        if f() {
-            return true;
-        }
-        if Instant::now() >= deadline {
-            return false;
-        }
-        sleep(Duration::from_micros(200));
     }
 }
 

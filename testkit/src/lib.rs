@@ -1,5 +1,6 @@
 //! Test support: finds the external programs that tests prove our files and peers against
-//! (python3, Python's `zarr`, QEMU), and refuses to let a test skip where they are required.
+//! (python3, Python's `zarr`, QEMU), refuses to let a test skip where they are required, and
+//! waits for states under a deadline.
 //!
 //! A test that needs one asks for it here; when it is missing the test is skipped with a
 //! `SKIPPED` line, unless [`REQUIRE_TOOLS`] is set (as `cargo xtask test` does after its
@@ -7,6 +8,7 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::time::{Duration, Instant};
 
 /// Set to `1` to turn every skip for a missing program into a failure.
 pub const REQUIRE_TOOLS: &str = "AVP_REQUIRE_TOOLS";
@@ -78,6 +80,21 @@ pub fn copy_tree(from: &Path, to: &Path) {
         } else {
             std::fs::copy(entry.path(), target).unwrap();
         }
+    }
+}
+
+/// Waits up to `timeout` for `f` to hold, polling every 200 µs; whether it did. Tests wait for
+/// a state like this instead of sleeping and then asserting it.
+pub fn wait_until(timeout: Duration, mut f: impl FnMut() -> bool) -> bool {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if f() {
+            return true;
+        }
+        if Instant::now() >= deadline {
+            return false;
+        }
+        std::thread::sleep(Duration::from_micros(200));
     }
 }
 

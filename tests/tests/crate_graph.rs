@@ -37,6 +37,7 @@ fn workspace_graph() -> Graph {
     packages
         .iter()
         .map(|p| {
+            let own = p["name"].as_str().unwrap_or_default();
             let deps = p["dependencies"]
                 .as_array()
                 .into_iter()
@@ -44,12 +45,13 @@ fn workspace_graph() -> Graph {
                 .filter_map(|d| {
                     let name = d["name"].as_str()?;
                     let kind = d["kind"].as_str().unwrap_or("normal");
-                    members
-                        .contains(&name)
+                    // A dev-dependency on itself only turns features on for the crate's own
+                    // tests (avp-protocol's `auth`): no other crate is involved.
+                    (members.contains(&name) && name != own)
                         .then(|| (name.to_string(), kind.to_string()))
                 })
                 .collect();
-            (p["name"].as_str().unwrap_or_default().to_string(), deps)
+            (own.to_string(), deps)
         })
         .collect()
 }

@@ -1,5 +1,5 @@
-//! The fuzz smoke run of `cargo xtask test`: the protocol decoder under libFuzzer for a short
-//! while, on the stable toolchain.
+//! The fuzz smoke run of `cargo xtask test`: the protocol's decoders (edge link, NUC datagrams)
+//! under libFuzzer for a short while each, on the stable toolchain.
 //!
 //! cargo-fuzz's default AddressSanitizer needs `-Zsanitizer`, i.e. nightly; `--sanitizer none`
 //! keeps only the coverage instrumentation (`-Cpasses=sancov-module`, stable `-C` flags), and
@@ -11,33 +11,32 @@ use crate::{run_in, Result};
 use std::path::Path;
 use std::process::Command;
 
-const TARGET: &str = "decoder";
+/// Each target, and whether it has a committed seed corpus (`seeds/TARGET`): the edge-link
+/// decoders, and the authenticated NUC datagrams (postcard behind a valid MAC).
+const TARGETS: &[(&str, bool)] = &[("decoder", true), ("nuc_datagram", false)];
 /// Long enough to get past the seeds into real mutation, short enough for every test run.
 const SECONDS: u32 = 30;
 
-/// Installs cargo-fuzz if needed and fuzzes the decoder for [`SECONDS`] (plus build time).
+/// Installs cargo-fuzz if needed and fuzzes each target for [`SECONDS`] (plus build time).
 pub fn smoke(root: &Path) -> Result {
     install_cargo_fuzz()?;
     let dir = root.join("protocol/fuzz");
-    // The working corpus is git-ignored, and libFuzzer refuses a corpus path that is missing.
-    let corpus = format!("corpus/{TARGET}");
-    std::fs::create_dir_all(dir.join(&corpus))
-        .map_err(|e| format!("cannot create {}: {e}", dir.join(&corpus).display()))?;
-    let seeds = format!("seeds/{TARGET}");
-    let time = format!("-max_total_time={SECONDS}");
-    // The first corpus directory receives new inputs; the committed seeds are only read.
-    let args = [
-        "fuzz",
-        "run",
-        "--sanitizer",
-        "none",
-        TARGET,
-        &corpus,
-        &seeds,
-        "--",
-        &time,
-    ];
-    run_in(&dir, env!("CARGO"), &args)
+    for &(target, has_seeds) in TARGETS {
+        // The working corpus is git-ignored, and libFuzzer refuses a corpus path that is missing.
+        let corpus = format!("corpus/{target}");
+        std::fs::create_dir_all(dir.join(&corpus))
+            .map_err(|e| format!("cannot create {}: {e}", dir.join(&corpus).display()))?;
+        let seeds = format!("seeds/{target}");
+        let time = format!("-max_total_time={SECONDS}");
+        // The first corpus directory receives new inputs; the committed seeds are only read.
+        let mut args = vec!["fuzz", "run", "--sanitizer", "none", target, &corpus];
+        if has_seeds {
+            args.push(&seeds);
+        }
+        args.extend(["--", &time]);
+        run_in(&dir, env!("CARGO"), &args)?;
+    }
+    Ok(())
 }
 
 fn install_cargo_fuzz() -> Result {
