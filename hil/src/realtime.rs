@@ -538,8 +538,10 @@ impl Session {
                 }
             }
             if let Some(k) = kill.filter(|k| killed_us.is_none() && t >= k.at_s()) {
-                self.kill(k);
+                // Stamped before the kill: stopping a part may take a while (the bench joins
+                // its threads), and the part is silent from the start of it.
                 killed_us = Some(host_time::now_us());
+                self.kill(k);
             }
             if let Some(status) = child.try_wait().ok().flatten() {
                 if !status.success() {
