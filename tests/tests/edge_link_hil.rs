@@ -8,7 +8,7 @@ use avp_emulators::mcu::{Bench, BenchOptions, Pace};
 use avp_host::commands::features::frames_from_wire;
 use avp_host::edge_link::{EdgeLink, FrameRecord, LinkOptions, LinkState};
 use avp_protocol::edge_link::CostUnit;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -220,7 +220,7 @@ fn faults_never_let_a_corrupt_frame_through_and_loss_is_counted_exactly() {
     assert_arrivals(&received, &expected, edge_dropped, "ber+garbage+unplug");
     assert_eq!(
         state.counters.seq.lost,
-        lost.len() as u64 + edge_dropped,
+        visible_losses(lost, &received) + edge_dropped,
         "the host's loss counter equals what was injected plus what the edge reported dropping"
     );
     assert_eq!(state.stats.reconnects, 5);
@@ -254,6 +254,13 @@ fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
 
 /// Frames the edge says it dropped itself (its transmit queue overflows while the host is
 /// away for long: an unplug, a stall), from its last heartbeat.
+/// The injected losses the host can know of: a gap shows only when a later frame arrives, so
+/// frames lost after the last one received cannot be counted yet.
+fn visible_losses(lost: &BTreeSet<u32>, received: &BTreeSet<u32>) -> u64 {
+    let newest = received.last().copied().unwrap_or(0);
+    lost.iter().filter(|&&s| s < newest).count() as u64
+}
+
 fn edge_dropped(state: &avp_host::edge_link::LinkState) -> u64 {
     u64::from(state.heartbeat.as_ref().map_or(0, |h| h.frames_dropped))
 }
@@ -314,13 +321,9 @@ fn run_faults(spec: &str, seconds: usize) -> Option<avp_host::edge_link::ClockEs
         .collect();
     let edge_dropped = edge_dropped(&state);
     assert_arrivals(&received, &expected, edge_dropped, spec);
-    // A gap shows only when a later frame arrives: frames lost after the last one received
-    // cannot be counted yet.
-    let newest = received.last().copied().unwrap_or(0);
-    let visible = lost.iter().filter(|&&s| s < newest).count() as u64;
     assert_eq!(
         state.counters.seq.lost,
-        visible + edge_dropped,
+        visible_losses(lost, &received) + edge_dropped,
         "{spec}: loss counted exactly"
     );
     state.clock_estimate()
