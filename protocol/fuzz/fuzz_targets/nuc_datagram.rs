@@ -10,7 +10,7 @@
 //! since NaN != NaN).
 #![no_main]
 
-use avp_protocol::nuc_link::auth::{open_with, seal, Direction, MacKey, OpenError, Psk};
+use avp_protocol::nuc_link::auth::{open_with, seal, Direction, MacKey, Psk};
 use avp_protocol::nuc_link::{HostToNuc, NucToHost, MAX_DATAGRAM};
 use libfuzzer_sys::fuzz_target;
 use serde::de::DeserializeOwned;
@@ -64,9 +64,10 @@ fn check<M: Serialize + DeserializeOwned>(keys: &Keys, dir: Direction, data: &[u
     };
     if data.first() != Some(&0) {
         let mut copy = sealed[..n].to_vec();
+        // Refused as unauthenticated, or earlier for its framing (an empty body is truncated).
         let forged = open_with::<M>(&mut copy, dir, &keys.hello, Some(&keys.stranger));
         assert!(
-            matches!(forged, Err(OpenError::BadMac(_))),
+            forged.is_err(),
             "a datagram opened under another session key"
         );
     }
