@@ -12,9 +12,10 @@
 
 use avp_protocol::edge_link::{EdgeMsgDecoder, HostMsgDecoder};
 use avp_protocol::{encode, Decoder, FrameError};
+use avp_protocol_fuzz::Raw;
 use libfuzzer_sys::fuzz_target;
 use serde::de::DeserializeOwned;
-use serde::ser::{Serialize, SerializeTuple, Serializer};
+use serde::ser::Serialize;
 
 fuzz_target!(|data: &[u8]| {
     check(EdgeMsgDecoder::new(), data);
@@ -25,19 +26,6 @@ fuzz_target!(|data: &[u8]| {
         check(HostMsgDecoder::new(), &framed[..n]);
     }
 });
-
-/// Bytes serialised as themselves (a postcard tuple of u8: no length prefix).
-struct Raw<'a>(&'a [u8]);
-
-impl Serialize for Raw<'_> {
-    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        let mut t = s.serialize_tuple(self.0.len())?;
-        for b in self.0 {
-            t.serialize_element(b)?;
-        }
-        t.end()
-    }
-}
 
 /// Each verdict, with an OK message as its canonical encoding.
 type Verdict = Result<Vec<u8>, FrameError>;

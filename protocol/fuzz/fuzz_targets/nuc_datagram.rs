@@ -12,9 +12,10 @@
 
 use avp_protocol::nuc_link::auth::{open_with, seal, Direction, MacKey, Psk};
 use avp_protocol::nuc_link::{HostToNuc, NucToHost, MAX_DATAGRAM};
+use avp_protocol_fuzz::Raw;
 use libfuzzer_sys::fuzz_target;
 use serde::de::DeserializeOwned;
-use serde::ser::{Serialize, SerializeTuple, Serializer};
+use serde::ser::Serialize;
 
 fuzz_target!(|data: &[u8]| {
     let psk = Psk::from_bytes([0x42; 32]);
@@ -31,19 +32,6 @@ struct Keys {
     hello: MacKey,
     session: MacKey,
     stranger: MacKey,
-}
-
-/// Bytes serialised as themselves (a postcard tuple of u8: no length prefix).
-struct Raw<'a>(&'a [u8]);
-
-impl Serialize for Raw<'_> {
-    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        let mut t = s.serialize_tuple(self.0.len())?;
-        for b in self.0 {
-            t.serialize_element(b)?;
-        }
-        t.end()
-    }
 }
 
 fn check<M: Serialize + DeserializeOwned>(keys: &Keys, dir: Direction, data: &[u8]) {
