@@ -17,7 +17,8 @@ use kill_common::{Landings, SplitMix64};
 
 const EPISODES: usize = 4;
 
-fn collect(out: &Path, resume: bool) -> Child {
+/// `avp-hil collect` of `episodes` small cabinet episodes into `out`.
+fn collect_command(out: &Path, episodes: usize) -> Command {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_avp-hil"));
     cmd.args([
         "collect",
@@ -32,12 +33,16 @@ fn collect(out: &Path, resume: bool) -> Child {
         "--points",
         "64",
         "--episodes",
-        &EPISODES.to_string(),
+        &episodes.to_string(),
         "--out",
     ])
-    .arg(out)
-    .stdout(Stdio::null())
-    .stderr(Stdio::piped());
+    .arg(out);
+    cmd
+}
+
+fn collect(out: &Path, resume: bool) -> Child {
+    let mut cmd = collect_command(out, EPISODES);
+    cmd.stdout(Stdio::null()).stderr(Stdio::piped());
     if resume {
         cmd.arg("--resume");
     }
@@ -192,19 +197,7 @@ fn hostile_inputs_stop_the_bench_with_one_line() {
 
     // `render` of a finished store whose arrays were edited.
     let good = dir.path().join("good.zarr");
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_avp-hil"));
-    cmd.args([
-        "collect",
-        "--task",
-        "cabinet",
-        "--seed",
-        "5",
-        "--threads",
-        "1",
-    ])
-    .args(["--points", "64", "--episodes", "1", "--out"])
-    .arg(&good);
-    assert!(cmd.output().unwrap().status.success());
+    assert!(collect_command(&good, 1).output().unwrap().status.success());
     let fig = dir.path().join("fig");
     let drawn = hil(&["render"], &[("", &good), ("--out", &fig)]);
     assert!(
