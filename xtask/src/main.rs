@@ -171,22 +171,9 @@ fn test(root: &Path) -> Result {
 }
 
 /// Kernels that only other CPUs can run are named, so a green run on this machine does not
-/// read as having tested them.
+/// read as having tested them. Detected as the kernels themselves detect them.
 fn report_kernels_not_run() {
-    let missing = cpu_features_missing(&[
-        (
-            "avx512f",
-            "AVX-512 kernels (native U-Net, point-cloud sampling)",
-        ),
-        (
-            "avx512bf16",
-            "bf16 kernels (native U-Net, `--precision bf16`)",
-        ),
-        (
-            "avx2",
-            "AVX2 kernels (native U-Net int8/f32, point-cloud sampling)",
-        ),
-    ]);
+    let missing = kernels_not_run();
     if missing.is_empty() {
         println!("every CPU kernel ran on this machine");
     }
@@ -195,18 +182,36 @@ fn report_kernels_not_run() {
     }
 }
 
-fn cpu_features_missing(
-    wanted: &[(&'static str, &'static str)],
-) -> Vec<(&'static str, &'static str)> {
-    let flags = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let has = |feature: &str| {
-        // cpuinfo spells the bf16 flag avx512_bf16.
-        let flag = if feature == "avx512bf16" {
-            "avx512_bf16"
-        } else {
-            feature
-        };
-        flags.split_whitespace().any(|f| f == flag)
-    };
-    wanted.iter().copied().filter(|(f, _)| !has(f)).collect()
+#[cfg(target_arch = "x86_64")]
+fn kernels_not_run() -> Vec<(&'static str, &'static str)> {
+    use std::arch::is_x86_feature_detected as has;
+    [
+        (
+            has!("avx512f"),
+            "avx512f",
+            "AVX-512 kernels (native U-Net, point-cloud sampling)",
+        ),
+        (
+            has!("avx512bf16"),
+            "avx512bf16",
+            "bf16 kernels (native U-Net, `--precision bf16`)",
+        ),
+        (
+            has!("avx2"),
+            "avx2",
+            "AVX2 kernels (native U-Net int8/f32, point-cloud sampling)",
+        ),
+    ]
+    .into_iter()
+    .filter(|(present, ..)| !present)
+    .map(|(_, feature, what)| (feature, what))
+    .collect()
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn kernels_not_run() -> Vec<(&'static str, &'static str)> {
+    vec![(
+        "x86_64",
+        "every SIMD kernel (native U-Net, point-cloud sampling)",
+    )]
 }
