@@ -33,6 +33,7 @@ pub mod host_loop;
 pub mod injection;
 pub mod mcu_command;
 pub mod motion;
+pub mod mutual_information;
 pub mod parallel;
 pub mod policy_controller;
 pub mod policy_eval;
