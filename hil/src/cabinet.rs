@@ -139,7 +139,7 @@ pub struct CabinetState {
 }
 
 /// The outcome of a cabinet episode (SI inside; the score uses cm and degrees).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct CabinetOutcome {
     /// Remaining opening at the door's free edge (m).
     pub d_slide_m: f64,

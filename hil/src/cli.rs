@@ -34,4 +34,6 @@ pub enum Command {
     Policy(crate::policy_eval::PolicyArgs),
     /// Does a policy's audio embedding hear the level (or the latch)? Linear read-out, R².
     Probe(crate::probe::ProbeArgs),
+    /// The paper's Tables I–IV from one resumable run: collect, train every variant, evaluate.
+    Experiment(crate::experiment::ExperimentArgs),
 }

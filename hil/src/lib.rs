@@ -28,6 +28,7 @@ pub mod episode_end;
 pub mod episode_plot;
 pub mod episode_trace;
 pub mod error;
+pub mod experiment;
 pub mod expert;
 pub mod host_loop;
 pub mod injection;

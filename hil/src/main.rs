@@ -22,6 +22,7 @@ fn dispatch(command: Command) -> anyhow::Result<()> {
         Command::Eval(a) => print!("{}", avp_hil::policy_eval::run_eval_command(&a)?),
         Command::Policy(a) => print!("{}", avp_hil::policy_eval::run(&a)?),
         Command::Probe(a) => print!("{}", avp_hil::probe::run(&a)?),
+        Command::Experiment(a) => println!("{}", avp_hil::experiment::run(&a)?),
     }
     Ok(())
 }

@@ -104,6 +104,8 @@ pub enum LoopMode {
         latency: Seconds,
         replan_every: usize,
         trace: bool,
+        /// Episode time limit (s) when shorter than the task's own.
+        max_s: Option<f64>,
     },
     /// The direct path: targets at 10 Hz, a chunk every `replan_every` steps.
     Direct { replan_every: usize },
@@ -116,13 +118,14 @@ pub fn run_host_episode(
     latency: Seconds,
     replan_every: usize,
     trace: bool,
+    max_s: Option<f64>,
 ) -> Result<PolicyEpisode, HilError> {
     let mut world = World::new(spec, policy.config().n_points);
     let settings = HostLoopSettings {
         latency,
         seed: settings_for(&spec, 1).seed,
         done_rule: DoneRule::for_task(spec.task),
-        max_s: None,
+        max_s,
         trace,
         replan_every,
     };
@@ -202,7 +205,8 @@ pub fn evaluate(
                 latency,
                 replan_every,
                 trace,
-            } => run_host_episode(&mut policy, spec, latency, replan_every, trace),
+                max_s,
+            } => run_host_episode(&mut policy, spec, latency, replan_every, trace, max_s),
         };
         if let Ok(mut p) = pool.lock() {
             p.push(policy);
@@ -526,6 +530,7 @@ pub fn run_eval(args: &EvalArgs) -> Result<Vec<PolicyRow>, HilError> {
             latency: Seconds(args.latency_ms * 1e-3),
             replan_every: args.replan_every,
             trace: args.plot.is_some(),
+            max_s: None,
         },
         LoopKind::Direct => LoopMode::Direct {
             replan_every: args.replan_every,

@@ -179,7 +179,7 @@ pub struct PourState {
 }
 
 /// The outcome of a pouring episode.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PourOutcome {
     /// Final air column (m); lower is better.
     pub air_column_m: f64,

@@ -28,7 +28,7 @@ pub const OPENED_RAD: f64 = 30.0 * std::f64::consts::PI / 180.0;
 pub const CABINET_FAILURE_S: f64 = 0.3 * DOOR * 100.0 * (std::f64::consts::PI / 3.0);
 
 /// An episode's outcome and how it ended.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Verdict {
     /// The task's state at the end (after settling).
     pub outcome: Outcome,

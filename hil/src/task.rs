@@ -60,7 +60,7 @@ pub enum Privileged {
 }
 
 /// How an episode ended.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum Outcome {
     Pour(PourOutcome),
     Cabinet(CabinetOutcome),

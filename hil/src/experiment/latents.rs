@@ -1,0 +1,60 @@
+//! Table IV's samples: the fused embedding z_t along a policy's own held-out rollouts, paired
+//! with the rollout's outcome y (pouring: the poured volume in mL; cabinet: S).
+//!
+//! Each rollout runs through the direct loop with its steps recorded; the steps are then fed
+//! again through a fresh [`PolicyController`] so that z_t at every control step (10 Hz) comes
+//! from exactly the observation the policy acted on at that step.
+
+use avp_models::policy::Policy;
+
+use crate::episode::StepRecord;
+use crate::error::HilError;
+use crate::policy_controller::{PolicyController, PolicySettings};
+use crate::policy_eval::{model_error, run_policy_episode};
+use crate::score::Verdict;
+use crate::task::Outcome;
+use crate::world::{EpisodeSpec, Observation};
+
+/// The outcome Table IV relates z_t to.
+pub fn outcome_of(verdict: &Verdict) -> f64 {
+    match verdict.outcome {
+        Outcome::Pour(p) => p.poured_m3 * 1e6,
+        Outcome::Cabinet(c) => c.score,
+    }
+}
+
+/// z_t at every step of one held-out rollout, and its outcome.
+pub fn rollout(
+    policy: &Policy,
+    spec: EpisodeSpec,
+    settings: PolicySettings,
+) -> Result<(Vec<Vec<f64>>, f64), HilError> {
+    let episode = run_policy_episode(policy, spec, settings, true).map_err(model_error)?;
+    let z = latents(policy, settings, &episode.steps)?;
+    Ok((z, outcome_of(&episode.verdict)))
+}
+
+/// The embedding after each recorded step.
+fn latents(
+    policy: &Policy,
+    settings: PolicySettings,
+    steps: &[StepRecord],
+) -> Result<Vec<Vec<f64>>, HilError> {
+    let mut ctl = PolicyController::new(policy, settings).map_err(model_error)?;
+    let mut out = Vec::with_capacity(steps.len());
+    for (k, s) in steps.iter().enumerate() {
+        ctl.push(&Observation {
+            step: k,
+            time_s: k as f64 * 0.1,
+            state: s.state,
+            point_cloud: s.point_cloud.clone(),
+            audio: s.audio,
+        });
+        let obs = ctl
+            .policy_observation()
+            .ok_or_else(|| HilError::Runtime("no observation after a step".into()))?;
+        let z = policy.latent(&obs).map_err(model_error)?;
+        out.push(z.into_iter().map(f64::from).collect());
+    }
+    Ok(out)
+}
