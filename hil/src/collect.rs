@@ -1,5 +1,5 @@
 //! `avp-hil collect`: expert demonstrations in the DP3 replay-buffer layout (Zarr v2, written by
-//! [`avp_models::dataset`]). Episodes run in parallel on all cores and are appended in order.
+//! [`avp_dataset`]). Episodes run in parallel on all cores and are appended in order.
 //! The store appears at its path only when complete (the writer works in `PATH.partial` and
 //! renames at the end); an interrupted run is continued with `--resume`.
 //!
@@ -9,7 +9,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use avp_models::dataset::{Episode, EpisodeMeta, ReplayBuffer, ReplayBufferWriter, Step};
+use avp_dataset::{Episode, EpisodeMeta, ReplayBuffer, ReplayBufferWriter, Step};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 
@@ -297,7 +297,7 @@ pub fn run(args: &CollectArgs) -> Result<CollectSummary, HilError> {
     let sidecars = partial.join("hil");
     if !sidecars.is_dir() {
         std::fs::create_dir(&sidecars).map_err(|e| HilError::io(&sidecars, e))?;
-        avp_models::durable::sync_dir(&partial).map_err(|e| HilError::io(&partial, e))?;
+        avp_dataset::durable::sync_dir(&partial).map_err(|e| HilError::io(&partial, e))?;
     }
     remove_stale_temporaries(&sidecars)?;
     let todo = args.episodes.saturating_sub(done);
@@ -338,8 +338,11 @@ pub fn run(args: &CollectArgs) -> Result<CollectSummary, HilError> {
         };
         // Durable before the episode is published, so a finished episode has its sidecar.
         let side = sidecar_path(&partial, i);
-        avp_models::durable::write_atomic(&side, sidecar(i, &r, args.noise).to_string().as_bytes())
-            .map_err(|e| HilError::io(&side, e))?;
+        avp_dataset::durable::write_atomic(
+            &side,
+            sidecar(i, &r, args.noise).to_string().as_bytes(),
+        )
+        .map_err(|e| HilError::io(&side, e))?;
         writer.append_episode(&ep, &meta)?;
         metrics.push(r.verdict.score());
         failures += r.verdict.failed() as usize;

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use avp_models::dataset::DatasetError;
+use avp_dataset::DatasetError;
 
 /// Everything a bench command can fail with.
 #[derive(Debug, thiserror::Error)]

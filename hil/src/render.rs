@@ -5,8 +5,8 @@
 
 use std::path::{Path, PathBuf};
 
+use avp_dataset::{Episode, ReplayBuffer};
 use avp_host::figure::{spectrogram_panel, viridis};
-use avp_models::dataset::{Episode, ReplayBuffer};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 

@@ -4,11 +4,11 @@
 use std::path::PathBuf;
 use std::process::Command;
 
+use avp_dataset::ReplayBuffer;
 use avp_hil::collect::{self, partial_path, CollectArgs};
 use avp_hil::container::ContainerId;
 use avp_hil::controller::ControllerKind;
 use avp_hil::task::TaskKind;
-use avp_models::dataset::ReplayBuffer;
 
 const POINTS: usize = 128;
 
@@ -106,7 +106,7 @@ fn interrupted_collection_resumes() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("cab.zarr");
     // An interrupted run: one episode in PATH.partial and no store at PATH.
-    let mut w = avp_models::dataset::ReplayBufferWriter::create(&out, POINTS).unwrap();
+    let mut w = avp_dataset::ReplayBufferWriter::create(&out, POINTS).unwrap();
     let first = avp_hil::episode::run_episode(
         avp_hil::world::EpisodeSpec {
             task: TaskKind::Cabinet,
@@ -118,7 +118,7 @@ fn interrupted_collection_resumes() {
         true,
     );
     let ep = collect::to_dataset_episode(&first, POINTS).unwrap();
-    let meta = avp_models::dataset::EpisodeMeta {
+    let meta = avp_dataset::EpisodeMeta {
         task: "cabinet".into(),
         container: "cabinet".into(),
         seed: first.spec.seed,

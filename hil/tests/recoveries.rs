@@ -3,13 +3,13 @@
 //! each labelled with the expert's correction rather than with where the arm went. Clean
 //! demonstrations contain (almost) none.
 
+use avp_dataset::ReplayBuffer;
 use avp_hil::collect::{self, CollectArgs};
 use avp_hil::container::ContainerId;
 use avp_hil::controller::ControllerKind;
 use avp_hil::pose::Pose;
 use avp_hil::pouring::tilt_of;
 use avp_hil::task::TaskKind;
-use avp_models::dataset::ReplayBuffer;
 
 /// The arm is off the expert's path when its tilt is this far (rad) from the expert's previous
 /// target: 3°, beyond what tracking lags behind a steady target.

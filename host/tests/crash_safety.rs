@@ -18,8 +18,8 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use avp_dataset::{Episode, EpisodeMeta, ReplayBufferWriter, Step};
 use avp_models::checkpoint::{self, TRAIN_STATE_FILE, WEIGHTS_FILE};
-use avp_models::dataset::{Episode, EpisodeMeta, ReplayBufferWriter, Step};
 use avp_models::policy::Policy;
 use avp_models::PolicyConfig;
 use kill_common::{Landings, Snapshot, SplitMix64};

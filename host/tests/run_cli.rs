@@ -196,7 +196,7 @@ fn a_short_run_exits_0_and_its_log_can_be_drawn() {
         .windows(2)
         .all(|w| w[1].seq > w[0].seq && w[1].t >= w[0].t));
     // The run as a replay buffer: what `avp-hil render` draws.
-    let buf = avp_models::dataset::ReplayBuffer::open(&store).unwrap();
+    let buf = avp_dataset::ReplayBuffer::open(&store).unwrap();
     assert_eq!(buf.n_episodes(), 1);
     assert!(buf.n_steps() >= 10, "{} steps", buf.n_steps());
     let fig = dir.path().join("fig");

@@ -7,7 +7,7 @@ mod run_common;
 use std::path::Path;
 use std::time::Duration;
 
-use avp_models::dataset::ReplayBuffer;
+use avp_dataset::ReplayBuffer;
 use run_common::record::{rig, Recording};
 
 fn check_store(path: &Path, episodes: usize) -> ReplayBuffer {

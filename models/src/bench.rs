@@ -8,14 +8,14 @@ use tch::{nn, Device, Kind, Tensor};
 
 use crate::checkpoint::Manifest;
 use crate::config::{FusionKind, PolicyConfig};
-use crate::dataset::{ACTION_DIM, FRAMES_PER_STEP, N_MELS, STATE_DIM};
+use crate::engine::{Engine, Precision};
 use crate::error::ModelError;
-use crate::fast_unet::{Engine, Precision};
 use crate::normaliser::LimitsNormaliser;
 use crate::policy::{Observation, Policy};
 use crate::policy_net::{parameter_count, PolicyNet};
 use crate::rng::SplitMix64;
 use crate::train::{BatchSource, StepTimes, TrainData, Trainer};
+use avp_dataset::{ACTION_DIM, FRAMES_PER_STEP, N_MELS, STATE_DIM};
 
 #[derive(Debug, Clone)]
 pub struct BenchOptions {

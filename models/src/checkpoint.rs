@@ -22,9 +22,9 @@ use sha2::{Digest, Sha256};
 use tch::{nn::VarStore, Device, Tensor};
 
 use crate::config::{FusionKind, PolicyConfig};
-use crate::durable;
 use crate::error::CheckpointError;
 use crate::normaliser::LimitsNormaliser;
+use avp_dataset::durable;
 
 pub const FORMAT: &str = "avp-policy";
 /// Bumped whenever the network layout or the meaning of a manifest field changes.

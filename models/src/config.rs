@@ -321,7 +321,7 @@ impl PolicyConfig {
             ("n_action_exec", self.n_action_exec, 1, MAX_HORIZON),
             ("action_dim", self.action_dim, 1, MAX_VECTOR),
             ("state_dim", self.state_dim, 1, MAX_VECTOR),
-            ("n_points", self.n_points, 1, crate::dataset::MAX_POINTS),
+            ("n_points", self.n_points, 1, avp_dataset::MAX_POINTS),
             ("audio_frames", self.audio_frames, 4, MAX_AUDIO_FRAMES),
             ("n_mels", self.n_mels, 4, MAX_MELS),
             ("audio_channels", self.audio_channels, 1, MAX_WIDTH),

@@ -2,7 +2,7 @@
 //! never a panic.
 use std::path::PathBuf;
 
-use crate::dataset::DatasetError;
+use avp_dataset::DatasetError;
 
 /// Building, running or training a network.
 #[derive(Debug, thiserror::Error)]

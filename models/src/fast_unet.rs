@@ -13,136 +13,11 @@
 //!   DDIM update stay in f32; smaller layers use the native f32 convolution.
 //!
 //! The reference path stays the ground truth: tests compare both on the same noise.
-use serde::{Deserialize, Serialize};
-use tch::{Device, Kind, Tensor};
+use tch::{Kind, Tensor};
 
 use crate::ddim::{Ddim, DdimStep};
+use crate::engine::{Precision, TAIL_STEPS_F32};
 use crate::unet::{Conv1dBlock, ResBlock, Unet};
-
-/// How actions are computed at inference.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Precision {
-    /// The plain U-Net forward in f32 (training's forward; the ground truth).
-    Reference,
-    /// The fast layout in f32 (precomputed FiLM, native convolutions): same numbers as the
-    /// reference up to summation order. The default on CUDA.
-    F32,
-    /// The fast layout with the large convolutions as bf16 GEMMs (the CPU default where the CPU
-    /// has AMX-BF16 or AVX512-BF16); within 1e-2 of the reference in normalised action units.
-    Bf16,
-    /// The native engine with int8 weights (a scale per output channel) and f32 arithmetic, the
-    /// last DDIM step in f32 (the CPU default on AVX2 CPUs without bf16 instructions, where
-    /// streaming the weights bounds the U-Net); within 1e-2 of the reference. On the libtorch
-    /// engine it runs as [`Precision::F32`].
-    Int8,
-}
-
-impl std::str::FromStr for Precision {
-    type Err = crate::error::ModelError;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s {
-            "reference" => Ok(Self::Reference),
-            "f32" => Ok(Self::F32),
-            "bf16" => Ok(Self::Bf16),
-            "int8" => Ok(Self::Int8),
-            _ => Err(crate::error::ModelError::UnknownName {
-                what: "precision",
-                name: s.into(),
-                known: "reference, f32, bf16, int8".into(),
-            }),
-        }
-    }
-}
-
-impl Precision {
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Reference => "reference",
-            Self::F32 => "f32",
-            Self::Bf16 => "bf16",
-            Self::Int8 => "int8",
-        }
-    }
-
-    /// The fastest precision known to stay within tolerance on `device`: bf16 on a CPU with
-    /// native bf16 matrix instructions; int8 on other CPUs with AVX2 (native engine,
-    /// [`crate::native`]); f32 elsewhere.
-    pub fn fastest_for(device: Device) -> Self {
-        if device != Device::Cpu {
-            Self::F32
-        } else if cpu_has_bf16_matmul() {
-            Self::Bf16
-        } else if crate::native::NativeUnet::has_int8_weights() {
-            Self::Int8
-        } else {
-            Self::F32
-        }
-    }
-}
-
-/// Which implementation runs a fast (non-reference) [`Precision`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Engine {
-    /// [`FastUnet`]: libtorch operators on precomputed FiLM and pre-packed GEMM weights (any
-    /// device: the CUDA path, and the CPU fallback where the native kernels do not apply).
-    Libtorch,
-    /// [`crate::native::NativeUnet`]: hand-written CPU kernels with no per-operator dispatch
-    /// (the fastest on an AVX-512 or AVX2 CPU, where dispatch dominates the small layers).
-    Native,
-}
-
-impl std::str::FromStr for Engine {
-    type Err = crate::error::ModelError;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s {
-            "libtorch" => Ok(Self::Libtorch),
-            "native" => Ok(Self::Native),
-            _ => Err(crate::error::ModelError::UnknownName {
-                what: "engine",
-                name: s.into(),
-                known: "libtorch, native".into(),
-            }),
-        }
-    }
-}
-
-impl Engine {
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Libtorch => "libtorch",
-            Self::Native => "native",
-        }
-    }
-
-    /// The faster engine for `cfg` on `device`: native on an AVX-512 or AVX2 CPU when it supports
-    /// the widths (multiples of 16), libtorch otherwise. Native is faster wherever it runs: its
-    /// kernels stream the same weight bytes as oneDNN's GEMMs, without the operator calls around
-    /// them (figures: `models/NOTES.md`, `avp bench policy --engine native|libtorch`).
-    pub fn default_for(device: Device, cfg: &crate::config::PolicyConfig) -> Self {
-        use crate::native::NativeUnet;
-        if NativeUnet::supports(cfg, device) && NativeUnet::has_vector_kernels() {
-            Self::Native
-        } else {
-            Self::Libtorch
-        }
-    }
-}
-
-/// Whether this CPU has AMX-BF16 or AVX512-BF16 (without them bf16 GEMMs are emulated and slow).
-pub fn cpu_has_bf16_matmul() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::fs::read_to_string("/proc/cpuinfo")
-            .map(|s| s.contains(" amx_bf16") || s.contains(" avx512_bf16"))
-            .unwrap_or(false)
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
 
 /// A stride-1 convolution with "same" padding, in one of two layouts:
 /// - f32: libtorch's own convolution (oneDNN's direct kernels; fewest operator calls), and
@@ -166,8 +41,6 @@ struct PackedConv {
 /// (the crossover was measured per layer on an AMX CPU). In the `cpu` configuration this puts
 /// the 256- and 384-channel levels on bf16 GEMMs, in `dp3` all but the first level.
 pub const BF16_MIN_WEIGHTS: i64 = 1 << 18;
-/// DDIM steps at the end of the schedule that the bf16 path runs in f32.
-pub const TAIL_STEPS_F32: usize = 1;
 
 /// From this size on the bf16 GEMM also carries the activation's bf16 remainder (see
 /// [`PackedConv`]): these layers are bound by weight traffic, so the extra columns are free, and

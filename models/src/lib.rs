@@ -1,11 +1,12 @@
-//! avp-models: the diffusion policy, its training, checkpoints and inference engines, and the
-//! replay buffers it trains from.
+//! avp-models: the diffusion policy, its training, checkpoints and inference engines. The
+//! replay buffers it trains from are `avp_dataset`'s.
 //!
 //! The policy is the paper's hierarchical audio-visual-proprioceptive fusion (Sections III–IV),
 //! with its baselines and ablations, in tch; [`native`] runs its inference on the CPU without
-//! libtorch's operator overhead (`models/NOTES.md`: why each engine and precision exists).
+//! libtorch's operator overhead, [`fast_unet`] fast on libtorch (CUDA included), and [`engine`]
+//! chooses between them and the precision (`models/NOTES.md`: why each engine and precision
+//! exists).
 //!
-//! - [`dataset`]: Zarr v2 replay buffers (reader and crash-safe writer).
 //! - [`policy`]: the inference API ([`policy::Policy::load`], [`policy::Policy::act`]).
 //! - [`train`]: `avp train` (policy training, audio-encoder pre-training).
 //! - [`bench`]: `avp bench policy`.
@@ -18,10 +19,9 @@ pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod cuda;
-pub mod dataset;
 pub mod ddim;
-pub mod durable;
 pub mod ema;
+pub mod engine;
 pub mod error;
 pub mod fast_unet;
 pub mod fixtures;
@@ -39,8 +39,8 @@ pub mod train;
 pub mod unet;
 
 pub use config::{FusionKind, PolicyConfig, SpectralPooling};
+pub use engine::{Engine, Precision};
 pub use error::{CheckpointError, ModelError, ObservationError};
-pub use fast_unet::{Engine, Precision};
 pub use policy::{ActionChunk, Observation, Policy};
 
 /// Set the inference and training thread count (the host calls this once at start-up):

@@ -22,17 +22,17 @@ use crate::attention::Mlp2;
 use crate::audio_encoder::{AudioEncoder, DB_FLOOR, DB_STEP};
 use crate::checkpoint::{self, Manifest};
 use crate::config::{FusionKind, PolicyConfig};
-use crate::dataset::{ReplayBuffer, ACTION_DIM, FRAMES_PER_STEP, N_MELS, STATE_DIM};
 use crate::ddim::Ddim;
 use crate::ema;
+use crate::engine::Precision;
 use crate::error::{CheckpointError, ModelError};
-use crate::fast_unet::Precision;
 use crate::multi_tensor::{self, AdamWStep};
 use crate::normaliser::LimitsNormaliser;
 use crate::policy::Policy;
 use crate::policy_net::{parameter_count, ObsTensors, PolicyNet};
 use crate::rng::SplitMix64;
 use crate::state_encoder::StateEncoder;
+use avp_dataset::{ReplayBuffer, ACTION_DIM, FRAMES_PER_STEP, N_MELS, STATE_DIM};
 
 /// A replay buffer held in memory, ready for sampling.
 #[derive(Debug, Clone)]

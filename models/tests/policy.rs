@@ -1,8 +1,8 @@
 //! The policy networks, diffusion, training, checkpoints and the inference API, on tiny
 //! configurations (each test takes a few seconds on 2 cores).
+use avp_dataset::{Episode, EpisodeMeta, ReplayBufferWriter, Step};
 use avp_models::checkpoint::{self, MANIFEST_FILE, WEIGHTS_FILE};
 use avp_models::config::{FusionKind, PolicyConfig};
-use avp_models::dataset::{Episode, EpisodeMeta, ReplayBufferWriter, Step};
 use avp_models::ddim::Ddim;
 use avp_models::native::{
     Bf16Rule, NativeAudioEncoder, NativeFusion, NativePointEncoder, NativeUnet,

@@ -1,6 +1,6 @@
 //! Test support: finds the external programs that tests prove our files and peers against
-//! (python3, Python's `zarr`, QEMU), refuses to let a test skip where they are required, and
-//! waits for states under a deadline.
+//! (python3, Python's `zarr`, QEMU), refuses to let a test skip where they are required, waits
+//! for states under a deadline, and edits the files hostile-input tests damage.
 //!
 //! A test that needs one asks for it here; when it is missing the test is skipped with a
 //! `SKIPPED` line, unless [`REQUIRE_TOOLS`] is set (as `cargo xtask test` does after its
@@ -81,6 +81,21 @@ pub fn copy_tree(from: &Path, to: &Path) {
             std::fs::copy(entry.path(), target).unwrap();
         }
     }
+}
+
+/// The error's message, after asserting it is one line (how every bad input must be answered).
+pub fn one_line(e: &impl std::fmt::Display) -> String {
+    let s = e.to_string();
+    assert!(!s.contains('\n'), "not one line: {s:?}");
+    s
+}
+
+/// Rewrites the JSON file `file` through `f`, e.g. to damage a store's `.zarray` or a manifest.
+pub fn edit_json(file: &Path, f: impl Fn(&mut serde_json::Value)) {
+    let text = std::fs::read_to_string(file).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    f(&mut v);
+    std::fs::write(file, v.to_string()).unwrap();
 }
 
 /// Waits up to `timeout` for `f` to hold, polling every 200 µs; whether it did. Tests wait for

@@ -1,6 +1,7 @@
 //! The workspace's crates form no cycle, dev- and build-dependencies included: each concept has
 //! one owner below everything that uses it (ARCHITECTURE.md, code map). Cargo allows a
-//! dev-dependency cycle, so only this test keeps one from coming back.
+//! dev-dependency cycle, so only this test keeps one from coming back. And the replay-buffer
+//! format's owner, avp-dataset, stands apart from libtorch.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -10,8 +11,9 @@ use std::process::Command;
 /// "build") of each edge.
 type Graph = BTreeMap<String, Vec<(String, String)>>;
 
-/// The workspace's own dependency graph, from `cargo metadata`.
-fn workspace_graph() -> Graph {
+/// `cargo metadata` of the workspace's own packages: each with its direct dependencies, ours
+/// and others.
+fn workspace_packages() -> Vec<serde_json::Value> {
     let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
     let manifest = Path::new(env!("CARGO_MANIFEST_DIR")).join("../Cargo.toml");
     let out = Command::new(cargo)
@@ -32,24 +34,31 @@ fn workspace_graph() -> Graph {
         String::from_utf8_lossy(&out.stderr)
     );
     let meta: serde_json::Value = serde_json::from_slice(&out.stdout).expect("metadata is JSON");
-    let packages = meta["packages"].as_array().expect("packages");
+    meta["packages"].as_array().expect("packages").clone()
+}
+
+/// A package's direct dependencies as (name, kind: "normal", "dev" or "build").
+fn dependencies(package: &serde_json::Value) -> impl Iterator<Item = (&str, &str)> {
+    package["dependencies"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .filter_map(|d| Some((d["name"].as_str()?, d["kind"].as_str().unwrap_or("normal"))))
+}
+
+/// The workspace's own dependency graph, from `cargo metadata`.
+fn workspace_graph() -> Graph {
+    let packages = workspace_packages();
     let members: Vec<&str> = packages.iter().filter_map(|p| p["name"].as_str()).collect();
     packages
         .iter()
         .map(|p| {
             let own = p["name"].as_str().unwrap_or_default();
-            let deps = p["dependencies"]
-                .as_array()
-                .into_iter()
-                .flatten()
-                .filter_map(|d| {
-                    let name = d["name"].as_str()?;
-                    let kind = d["kind"].as_str().unwrap_or("normal");
-                    // A dev-dependency on itself only turns features on for the crate's own
-                    // tests (avp-protocol's `auth`): no other crate is involved.
-                    (members.contains(&name) && name != own)
-                        .then(|| (name.to_string(), kind.to_string()))
-                })
+            let deps = dependencies(p)
+                // A dev-dependency on itself only turns features on for the crate's own
+                // tests (avp-protocol's `auth`): no other crate is involved.
+                .filter(|(name, _)| members.contains(name) && *name != own)
+                .map(|(name, kind)| (name.to_string(), kind.to_string()))
                 .collect();
             (own.to_string(), deps)
         })
@@ -120,4 +129,43 @@ fn a_dev_dependency_back_is_a_cycle() {
     graph.insert("c".into(), vec![edge("a", "dev")]);
     let cycle = find_cycle(&graph).expect("the dev edge closes a cycle");
     assert_eq!(cycle, ["a", "b", "c", "a"]);
+}
+
+#[test]
+fn datasets_are_read_and_written_without_libtorch() {
+    let packages = workspace_packages();
+    let graph = workspace_graph();
+    // avp-dataset and every crate of ours it builds on, through normal dependencies.
+    let mut below = vec!["avp-dataset".to_string()];
+    let mut i = 0;
+    while let Some(name) = below.get(i).cloned() {
+        for (dep, kind) in graph.get(&name).into_iter().flatten() {
+            if kind == "normal" && !below.contains(dep) {
+                below.push(dep.clone());
+            }
+        }
+        i += 1;
+    }
+    for p in packages
+        .iter()
+        .filter(|p| below.iter().any(|b| p["name"] == **b))
+    {
+        for (dep, kind) in dependencies(p) {
+            assert!(
+                kind != "normal" || !matches!(dep, "tch" | "torch-sys"),
+                "{} depends on {dep}: a dataset reader would link libtorch",
+                p["name"]
+            );
+        }
+    }
+    // Training reads, collect and record write, through it.
+    for user in ["avp-models", "avp-hil", "avp-host"] {
+        assert!(
+            graph[user]
+                .iter()
+                .any(|(d, k)| d == "avp-dataset" && k == "normal"),
+            "{user} should depend on avp-dataset: {:?}",
+            graph[user]
+        );
+    }
 }

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
-use avp_models::dataset::{Episode, EpisodeMeta, ReplayBuffer};
+use avp_dataset::{Episode, EpisodeMeta, ReplayBuffer};
 
 pub use avp_models::rng::SplitMix64;
 

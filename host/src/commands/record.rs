@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use std::sync::mpsc::{self, Receiver};
 use std::time::{Duration, Instant};
 
-use avp_models::dataset::EpisodeMeta;
+use avp_dataset::EpisodeMeta;
 
 use crate::motion::Seconds;
 use crate::robot_link::RobotLink;

@@ -22,7 +22,7 @@
 use std::collections::VecDeque;
 use std::path::PathBuf;
 
-use avp_models::dataset::{
+use avp_dataset::{
     DatasetError, Episode, EpisodeMeta, ReplayBufferWriter, Step, FRAMES_PER_STEP, N_MELS,
 };
 
@@ -400,7 +400,7 @@ pub fn open_writer(
             return Err(DatasetError::Exists(store.to_path_buf()));
         }
         // The writer appends to a partial store only: reopen the published one as such.
-        avp_models::durable::rename(store, &partial).map_err(|e| DatasetError::Io {
+        avp_dataset::durable::rename(store, &partial).map_err(|e| DatasetError::Io {
             path: store.to_path_buf(),
             message: e.to_string(),
         })?;
@@ -422,7 +422,7 @@ mod tests {
     use crate::edge_link::{FrameRecord, TimedFrame};
     use crate::motion::Pose;
     use crate::run::observation::{TimedCloud, TimedState};
-    use avp_models::dataset::ReplayBuffer;
+    use avp_dataset::ReplayBuffer;
     use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
     use nalgebra::{UnitQuaternion, Vector3};
 

@@ -61,7 +61,7 @@ pub enum RunError {
     Inference(WorkerError),
     /// The run store could not be written.
     #[error("log.store: {0}")]
-    Store(#[from] avp_models::dataset::DatasetError),
+    Store(#[from] avp_dataset::DatasetError),
     /// The loop thread panicked.
     #[error("the control loop panicked")]
     Panicked,
@@ -295,7 +295,7 @@ pub fn start(
         Some(path) => {
             let writer = open_writer(path, shape.n_points, false)
                 .map_err(|e| config.error("log.store", e.to_string()))?;
-            let meta = avp_models::dataset::EpisodeMeta {
+            let meta = avp_dataset::EpisodeMeta {
                 task: "run".into(),
                 container: String::new(),
                 seed: controller_config.seed,

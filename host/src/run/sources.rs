@@ -16,8 +16,8 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Duration;
 
+use avp_dataset::{DatasetError, ReplayBuffer, FRAMES_PER_STEP, N_MELS};
 use avp_edge::firmware::{BoardInfo, Firmware};
-use avp_models::dataset::{DatasetError, ReplayBuffer, FRAMES_PER_STEP, N_MELS};
 use avp_protocol::edge_link::CostUnit;
 use nalgebra::{Isometry3, Point3};
 

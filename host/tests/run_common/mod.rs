@@ -12,11 +12,11 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Duration;
 
+use avp_dataset::{Episode, EpisodeMeta, ReplayBufferWriter, Step};
 use avp_emulators::faults::FaultSpec;
 use avp_emulators::mcu::{Bench, BenchOptions, Pace};
 use avp_emulators::nuc::{EmulatedNuc, FirstOrderRobot, NucConfig};
 use avp_host::run::cloud_stream::{spawn_server, StreamCloud};
-use avp_models::dataset::{Episode, EpisodeMeta, ReplayBufferWriter, Step};
 use avp_protocol::host_time;
 use nalgebra::{UnitQuaternion, Vector3};
 

@@ -12,7 +12,7 @@ use tch::Tensor;
 use super::kernels::{ConvIo, ConvWeights, Form, Isa, LANES};
 use super::linear::Projection;
 use super::team::{run_team, share, SpinBarrier};
-use super::{bias_values, values};
+use super::weights::{bias_values, values};
 use crate::audio_encoder::AudioEncoder;
 use crate::config::SpectralPooling;
 use crate::error::ModelError;

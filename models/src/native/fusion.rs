@@ -6,7 +6,7 @@
 use tch::Tensor;
 
 use super::linear::{LayerNorm, Linear};
-use super::values;
+use super::weights::values;
 use crate::attention::{AttnBlock, Mlp2};
 use crate::config::FusionKind;
 use crate::error::ModelError;

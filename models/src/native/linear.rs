@@ -3,7 +3,7 @@
 //! run a few thousand multiply-adds per row, where libtorch's per-call cost dominated.
 use tch::nn;
 
-use super::{bias_values, values};
+use super::weights::{bias_values, values};
 use crate::error::ModelError;
 
 /// tch's default LayerNorm ε.

@@ -18,7 +18,7 @@ use super::epilogue::{layer_norm_relu, RowsOut};
 use super::kernels::{ConvIo, ConvWeights, Form, Isa, LANES};
 use super::linear::{LayerNorm, Projection};
 use super::team::{run_team, share, SpinBarrier};
-use super::values;
+use super::weights::values;
 use crate::error::ModelError;
 use crate::point_encoder::PointEncoder;
 
@@ -84,7 +84,7 @@ impl NativePointEncoder {
             }
             widths.push(cout);
             let w = values(&lin.ws)?;
-            let bias = super::bias_values(lin.bs.as_ref(), cout)?;
+            let bias = super::weights::bias_values(lin.bs.as_ref(), cout)?;
             let conv = ConvWeights::pack(
                 cout,
                 cin,

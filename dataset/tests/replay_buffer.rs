@@ -1,7 +1,5 @@
 //! Replay buffers: write → read back, crash-safety and resume, and that Python's zarr reads them.
-use avp_models::dataset::{
-    DatasetError, Episode, EpisodeMeta, ReplayBuffer, ReplayBufferWriter, Step,
-};
+use avp_dataset::{DatasetError, Episode, EpisodeMeta, ReplayBuffer, ReplayBufferWriter, Step};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 

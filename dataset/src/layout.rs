@@ -8,8 +8,8 @@ use zarrs::array::Array;
 use zarrs::metadata::v2::{ArrayMetadataV2, DataTypeMetadataV2};
 use zarrs::storage::{ReadableStorageTraits, StoreKey};
 
-use super::store::DurableStore;
-use super::{zerr, DatasetError};
+use crate::store::DurableStore;
+use crate::{zerr, DatasetError};
 
 /// Points per cloud, at most.
 pub const MAX_POINTS: usize = 1 << 16;

@@ -1,5 +1,8 @@
-//! Replay buffers: reader and writer of the Zarr v2 Diffusion-Policy / DP3 layout (the root
-//! ARCHITECTURE.md, "Contracts"), so the Python tooling of those projects reads what we write.
+//! avp-dataset: replay buffers, reader and writer of the Zarr v2 Diffusion-Policy / DP3 layout
+//! (the root ARCHITECTURE.md, "Contracts"), so the Python tooling of those projects reads what we
+//! write; and [`durable`], the crash-safe file operations under them (and under checkpoints).
+//! No libtorch: whatever reads or writes a dataset (`avp record`, `avp-hil collect`, training)
+//! depends on this crate alone for it.
 //!
 //! ```text
 //! PATH.zarr/
@@ -54,8 +57,8 @@
 //! one-line [`DatasetError::Layout`]. No read allocates more than [`MAX_ARRAY_BYTES`].
 //!
 //! ```no_run
-//! use avp_models::dataset::{Episode, EpisodeMeta, ReplayBuffer, ReplayBufferWriter, Step};
-//! # fn main() -> Result<(), avp_models::dataset::DatasetError> {
+//! use avp_dataset::{Episode, EpisodeMeta, ReplayBuffer, ReplayBufferWriter, Step};
+//! # fn main() -> Result<(), avp_dataset::DatasetError> {
 //! let n_points = 1024;
 //! let mut writer = ReplayBufferWriter::create("pour.zarr", n_points)?;
 //! let mut episode = Episode::new(n_points);
@@ -85,9 +88,9 @@ use zarrs::group::Group;
 use zarrs::metadata::v2::GroupMetadataV2;
 use zarrs::metadata::GroupMetadata;
 
-use crate::durable;
 use store::DurableStore;
 
+pub mod durable;
 mod layout;
 mod store;
 
