@@ -26,8 +26,8 @@ use std::time::{Duration, Instant};
 
 use avp_protocol::nuc_link::auth::{open, seal, Direction, MacKey, Psk};
 use avp_protocol::nuc_link::{
-    ControllerMode, HostToNuc, Nonce, NucHello, NucToHost, RobotState, MAX_DATAGRAM,
-    NUC_LINK_VERSION, NUC_TO_HOST_MAX_WIRE, NUC_WATCHDOG_MS, STATE_RATE_HZ,
+    HostToNuc, Nonce, NucHello, NucToHost, RobotMode, RobotState, MAX_DATAGRAM, NUC_LINK_VERSION,
+    NUC_TO_HOST_MAX_WIRE, NUC_WATCHDOG_MS, STATE_RATE_HZ,
 };
 use avp_protocol::CommandSeq;
 
@@ -135,7 +135,7 @@ impl<M: RobotModel> EmulatedNuc<M> {
     }
 
     /// The controller mode now.
-    pub fn mode(&self) -> ControllerMode {
+    pub fn mode(&self) -> RobotMode {
         lock(&self.shared.core).mode()
     }
 

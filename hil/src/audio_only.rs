@@ -6,18 +6,18 @@
 use nalgebra::Vector3;
 
 use crate::acoustics::air_column_for_hz;
+use crate::actor::{approach, Actor};
 use crate::audio_features::{
     band_level_db, band_rise_db, high_band_rise_db, mean_db, quarter_wave_fundamental,
 };
 use crate::container::ContainerId;
-use crate::controller::{approach, Controller};
 use crate::expert::approach_vec;
-use crate::motion::{
+use crate::pose::Pose;
+use crate::pouring::{onset_tilt, source, CUP_NOMINAL};
+use crate::primitives::{
     ending_step, lip_and_tilt, lip_path, pour_point, pour_target, CabinetBelief, Ending, OpenClose,
     PUSH_LIMIT,
 };
-use crate::pose::Pose;
-use crate::pouring::{onset_tilt, source, CUP_NOMINAL};
 use crate::rng::SimRng;
 use crate::task::Privileged;
 use crate::world::{Observation, StepAudio};
@@ -133,7 +133,7 @@ impl PourAudio {
     }
 }
 
-impl Controller for PourAudio {
+impl Actor for PourAudio {
     fn name(&self) -> &'static str {
         "audio-only"
     }
@@ -264,7 +264,7 @@ impl CabinetAudio {
     }
 }
 
-impl Controller for CabinetAudio {
+impl Actor for CabinetAudio {
     fn name(&self) -> &'static str {
         "audio-only"
     }

@@ -10,10 +10,10 @@ use avp_host::point_cloud::{
 };
 use nalgebra::Isometry3;
 
+use crate::actor::ScriptedActor;
 use crate::camera::{Camera, Shape};
 use crate::collect::{self, CollectArgs};
 use crate::container::ContainerId;
-use crate::controller::ControllerKind;
 use crate::error::HilError;
 use crate::pouring::{pose_for_lip, Pouring};
 use crate::rng::SimRng;
@@ -134,7 +134,7 @@ fn collect_bench(args: &BenchArgs) -> Result<String, HilError> {
         out: out.clone(),
         overwrite: true,
         resume: false,
-        controller: ControllerKind::Expert,
+        controller: ScriptedActor::Expert,
         points: 1024,
         threads: args.threads,
         noise: 0.0,

@@ -4,16 +4,16 @@
 
 use nalgebra::Vector3;
 
+use crate::actor::{approach, Actor};
 use crate::cabinet::GRIP_STIFFNESS;
 use crate::container::ContainerId;
-use crate::controller::{approach, Controller};
 use crate::expert::approach_vec;
-use crate::motion::{
+use crate::pose::Pose;
+use crate::pouring::{onset_tilt, source, CUP_NOMINAL, INITIAL_LEVEL};
+use crate::primitives::{
     ending_step, lip_and_tilt, lip_path, locate_container, pour_point, pour_target, CabinetBelief,
     ContainerSighting, Ending, OpenClose, PUSH_LIMIT,
 };
-use crate::pose::Pose;
-use crate::pouring::{onset_tilt, source, CUP_NOMINAL, INITIAL_LEVEL};
 use crate::rng::SimRng;
 use crate::task::Privileged;
 use crate::world::Observation;
@@ -87,7 +87,7 @@ fn nominal_sighting() -> ContainerSighting {
     }
 }
 
-impl Controller for PourBlind {
+impl Actor for PourBlind {
     fn name(&self) -> &'static str {
         "blind"
     }
@@ -325,7 +325,7 @@ impl CabinetBlind {
     }
 }
 
-impl Controller for CabinetBlind {
+impl Actor for CabinetBlind {
     fn name(&self) -> &'static str {
         "blind"
     }

@@ -13,8 +13,8 @@ use avp_dataset::{Episode, EpisodeMeta, ReplayBuffer, ReplayBufferWriter, Step};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 
+use crate::actor::ScriptedActor;
 use crate::container::ContainerId;
-use crate::controller::ControllerKind;
 use crate::diagnose::Stats;
 use crate::episode::{run_noisy_episode, EpisodeResult};
 use crate::error::HilError;
@@ -48,7 +48,7 @@ pub struct CollectArgs {
     pub resume: bool,
     /// Controller that acts: expert (demonstrations), blind or audio-only.
     #[arg(long, default_value = "expert")]
-    pub controller: ControllerKind,
+    pub controller: ScriptedActor,
     /// Points per cloud.
     #[arg(long, default_value_t = 1024)]
     pub points: usize,

@@ -3,8 +3,8 @@
 
 use std::fmt::Write as _;
 
+use crate::actor::ScriptedActor;
 use crate::container::ContainerId;
-use crate::controller::ControllerKind;
 use crate::episode::run_episode;
 use crate::parallel::{episode_seed, ordered_map};
 use crate::score::{Rate, Verdict};
@@ -48,7 +48,7 @@ impl Stats {
 pub struct Row {
     pub task: TaskKind,
     pub container: Option<ContainerId>,
-    pub controller: ControllerKind,
+    pub controller: ScriptedActor,
     /// The headline score ([`Verdict::score`]): cm for pouring, S for the cabinet.
     pub score: Stats,
     /// The paper's metric where it applies: the air column (cm) of unspilled pours, S of
@@ -69,7 +69,7 @@ pub struct Row {
 /// Verdicts of `episodes` episodes of one controller.
 pub fn verdicts(
     spec: (TaskKind, ContainerId),
-    kind: ControllerKind,
+    kind: ScriptedActor,
     episodes: usize,
     seed: u64,
     threads: usize,
@@ -83,7 +83,7 @@ pub fn verdicts(
 /// Verdicts and control steps of `episodes` episodes of one controller.
 pub fn runs(
     spec: (TaskKind, ContainerId),
-    kind: ControllerKind,
+    kind: ScriptedActor,
     episodes: usize,
     seed: u64,
     threads: usize,
@@ -122,7 +122,7 @@ fn details(o: &Outcome) -> [Option<f64>; 3] {
 pub fn summarise(
     task: TaskKind,
     container: Option<ContainerId>,
-    controller: ControllerKind,
+    controller: ScriptedActor,
     vs: &[Verdict],
 ) -> Row {
     let stats = |f: &dyn Fn(&Verdict) -> Option<f64>| {
@@ -234,7 +234,7 @@ pub struct DiagnoseArgs {
     pub seed: u64,
     /// Controllers to compare (comma-separated).
     #[arg(long, default_value = "expert,blind,audio-only", value_delimiter = ',')]
-    pub controllers: Vec<ControllerKind>,
+    pub controllers: Vec<ScriptedActor>,
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,

@@ -1,6 +1,6 @@
 //! One episode: a world, a controller, the 10 Hz loop between them, and what a dataset keeps.
 
-use crate::controller::{Controller, ControllerKind};
+use crate::actor::{Actor, ScriptedActor};
 use crate::injection::Injector;
 use crate::score::Verdict;
 use crate::task::TaskKind;
@@ -40,7 +40,7 @@ pub struct StepRecord {
 #[derive(Debug, Clone)]
 pub struct EpisodeResult {
     pub spec: EpisodeSpec,
-    pub controller: ControllerKind,
+    pub controller: ScriptedActor,
     pub verdict: Verdict,
     /// Control steps run.
     pub n_steps: usize,
@@ -52,7 +52,7 @@ pub struct EpisodeResult {
 /// Without recording, clouds are still rendered because controllers may look at them.
 pub fn run_episode(
     spec: EpisodeSpec,
-    kind: ControllerKind,
+    kind: ScriptedActor,
     n_points: usize,
     record: bool,
 ) -> EpisodeResult {
@@ -63,7 +63,7 @@ pub fn run_episode(
 /// the robot ([`Injector`]); recorded actions stay the controller's own.
 pub fn run_noisy_episode(
     spec: EpisodeSpec,
-    kind: ControllerKind,
+    kind: ScriptedActor,
     n_points: usize,
     record: bool,
     noise: f64,
@@ -96,7 +96,7 @@ pub struct Ran {
 /// perturbs what the robot is told; the record keeps the controller's clean action.
 pub fn run_loop(
     world: &mut World,
-    controller: &mut dyn Controller,
+    controller: &mut dyn Actor,
     record: bool,
     mut injector: Option<&mut Injector>,
 ) -> Ran {

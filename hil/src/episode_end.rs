@@ -128,8 +128,8 @@ impl EpisodeEnd {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::actor::ScriptedActor;
     use crate::container::ContainerId;
-    use crate::controller::ControllerKind;
     use crate::episode::run_noisy_episode;
     use crate::world::EpisodeSpec;
 
@@ -140,7 +140,7 @@ mod tests {
             container: ContainerId::I,
             seed,
         };
-        let ep = run_noisy_episode(spec, ControllerKind::Expert, 16, true, noise);
+        let ep = run_noisy_episode(spec, ScriptedActor::Expert, 16, true, noise);
         let mut end = EpisodeEnd::new(DoneRule::for_task(task));
         let at = ep
             .steps

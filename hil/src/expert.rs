@@ -4,13 +4,13 @@
 
 use nalgebra::Vector3;
 
-use crate::controller::{approach, Controller};
-use crate::motion::{
+use crate::actor::{approach, Actor};
+use crate::pose::Pose;
+use crate::pouring::{onset_tilt, source};
+use crate::primitives::{
     ending_step, lip_and_tilt, lip_path, pour_point, pour_target, CabinetBelief, Ending,
     MIN_ARC_STEP,
 };
-use crate::pose::Pose;
-use crate::pouring::{onset_tilt, source};
 use crate::rng::SimRng;
 use crate::task::Privileged;
 use crate::world::Observation;
@@ -100,7 +100,7 @@ impl PourExpert {
     }
 }
 
-impl Controller for PourExpert {
+impl Actor for PourExpert {
     fn name(&self) -> &'static str {
         "expert"
     }
@@ -209,7 +209,7 @@ impl CabinetExpert {
     }
 }
 
-impl Controller for CabinetExpert {
+impl Actor for CabinetExpert {
     fn name(&self) -> &'static str {
         "expert"
     }

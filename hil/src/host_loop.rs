@@ -22,13 +22,13 @@ use avp_host::run::{
 };
 use avp_host::safety::Workspace;
 use avp_models::policy::Policy;
-use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
+use avp_protocol::nuc_link::{ErrorFlags, RobotMode};
 
 use crate::episode::{max_duration_s, SETTLE_S};
 use crate::episode_end::{DoneRule, EpisodeEnd};
 use crate::episode_trace::EpisodeTrace;
 use crate::error::HilError;
-use crate::policy_controller::PolicyStats;
+use crate::policy_actor::PolicyStats;
 use crate::pose::Pose;
 use crate::world::{World, PHYSICS_HZ, TICKS_PER_STEP};
 
@@ -121,7 +121,7 @@ fn robot_state(t: Seconds, measured: &Pose) -> TimedState {
         pose: host_pose(measured),
         closure: measured.closure,
         errors: ErrorFlags::NONE,
-        mode: ControllerMode::Tracking,
+        mode: RobotMode::Tracking,
     }
 }
 

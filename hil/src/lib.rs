@@ -7,11 +7,13 @@
 //!
 //! The layers, bottom up: [`rng`], [`pose`], [`robot`], [`acoustics`], [`camera`],
 //! [`container`], the tasks ([`pouring`], [`cabinet`] behind [`task::Task`]), the stepping
-//! [`world`], the [`controller`]s ([`expert`], [`blind`], [`audio_only`]), one [`episode`], and
+//! [`world`], the [`actor`]s ([`expert`], [`blind`], [`audio_only`] with their [`primitives`];
+//! [`policy_actor`]), one [`episode`], and
 //! the commands ([`collect`], [`diagnose`], [`render`], [`bench`], [`mcu_command`]). The
 //! emulated MCU and NUC the bench runs the host against are `avp-emulators`.
 
 pub mod acoustics;
+pub mod actor;
 pub mod audio_features;
 pub mod audio_only;
 pub mod bench;
@@ -21,7 +23,6 @@ pub mod camera;
 pub mod cli;
 pub mod collect;
 pub mod container;
-pub mod controller;
 pub mod diagnose;
 pub mod episode;
 pub mod episode_end;
@@ -32,12 +33,12 @@ pub mod expert;
 pub mod host_loop;
 pub mod injection;
 pub mod mcu_command;
-pub mod motion;
 pub mod parallel;
-pub mod policy_controller;
+pub mod policy_actor;
 pub mod policy_eval;
 pub mod pose;
 pub mod pouring;
+pub mod primitives;
 pub mod probe;
 pub mod realtime;
 pub mod realtime_trace;

@@ -20,7 +20,7 @@ fn dispatch(command: Command) -> anyhow::Result<()> {
         Command::Bench(a) => println!("{}", bench::run(&a)?),
         Command::Mcu(a) => avp_hil::mcu_command::run(&a, &mut std::io::stdout().lock())?,
         Command::Eval(a) => print!("{}", avp_hil::policy_eval::run_eval_command(&a)?),
-        Command::Policy(a) => print!("{}", avp_hil::policy_eval::run(&a)?),
+        Command::Policy(a) => print!("{}", avp_hil::policy_eval::run_policy_command(&a)?),
         Command::Probe(a) => print!("{}", avp_hil::probe::run(&a)?),
     }
     Ok(())

@@ -2,7 +2,7 @@
 
 use anyhow::Context;
 use avp_emulators::faults::FaultSpec;
-use avp_emulators::mcu::bench::{Bench, BenchError, BenchOptions, BenchReport, Pace};
+use avp_emulators::mcu::harness::{Harness, HarnessError, HarnessOptions, HarnessReport, Pace};
 use avp_emulators::mcu::qemu::{default_firmware, QemuError};
 use avp_host::audio_file::load_pcm16k;
 use avp_host::BadInput;
@@ -48,8 +48,8 @@ pub struct McuArgs {
 }
 
 impl McuArgs {
-    /// Bench options from the arguments (bad input is reported as such).
-    pub fn options(&self) -> anyhow::Result<BenchOptions> {
+    /// Harness options from the arguments (bad input is reported as such).
+    pub fn options(&self) -> anyhow::Result<HarnessOptions> {
         let faults: FaultSpec = self.faults.parse().map_err(BadInput::from_error)?;
         if faults.unplug.is_some() && self.link.is_none() {
             return Err(BadInput::msg(
@@ -67,7 +67,7 @@ impl McuArgs {
             ));
         }
         let pcm = load_pcm16k(&self.wav).map_err(BadInput::from_error)?;
-        Ok(BenchOptions {
+        Ok(HarnessOptions {
             pcm,
             qemu: self.qemu,
             firmware: self.firmware.clone().unwrap_or_else(default_firmware),
@@ -87,8 +87,8 @@ impl McuArgs {
 /// Runs the bench until the audio ends (or forever with --loop) or Ctrl-C.
 pub fn run(args: &McuArgs, out: &mut impl Write) -> anyhow::Result<()> {
     let options = args.options()?;
-    let bench = Bench::start(options).map_err(|e| match e {
-        BenchError::Qemu(q @ QemuError::Missing) => BadInput::from_error(q),
+    let bench = Harness::start(options).map_err(|e| match e {
+        HarnessError::Qemu(q @ QemuError::Missing) => BadInput::from_error(q),
         other => anyhow::Error::new(other),
     })?;
     writeln!(out, "avp-hil: edge on {}", bench.path().display())?;
@@ -103,7 +103,7 @@ pub fn run(args: &McuArgs, out: &mut impl Write) -> anyhow::Result<()> {
     print_report(&report, args.json, out)
 }
 
-fn print_report(report: &BenchReport, json: bool, out: &mut impl Write) -> anyhow::Result<()> {
+fn print_report(report: &HarnessReport, json: bool, out: &mut impl Write) -> anyhow::Result<()> {
     let f = &report.faults;
     if json {
         let value = serde_json::json!({

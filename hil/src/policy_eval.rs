@@ -5,14 +5,14 @@
 //! ([`crate::host_loop`], `--loop host`, the default), or through the direct experimental path
 //! below (`--loop direct`).
 //!
-//! Each episode runs a [`PolicyController`] on a fresh [`World`] through
+//! Each episode runs a [`PolicyActor`] on a fresh [`World`] through
 //! [`crate::episode::run_loop`]; episode `i` of a run seeded `S` uses the same seed as
 //! `avp-hil collect`/`diagnose` with `--seed S`, so a policy, the expert and the diagnostic
 //! controllers are compared on the same episodes (and a training store collected with seed `S`
 //! is evaluated on exactly its own episodes: use another seed for held-out ones).
 //!
 //! The direct path sets targets at 10 Hz (no Ruckig, no safety, no wire; see
-//! [`crate::policy_controller`]).
+//! [`crate::policy_actor`]).
 //! [`run_policy_episode`] and [`evaluate`] are the building blocks to call from elsewhere.
 
 use std::fmt::Write as _;
@@ -26,8 +26,8 @@ use avp_models::policy::{parse_device, Policy};
 use avp_models::ModelError;
 use serde_json::json;
 
+use crate::actor::ScriptedActor;
 use crate::container::ContainerId;
-use crate::controller::ControllerKind;
 use crate::diagnose::{self, parse_containers, Row, Stats};
 use crate::episode::{noise_seed, run_loop, StepRecord};
 use crate::episode_end::DoneRule;
@@ -35,7 +35,7 @@ use crate::episode_trace::EpisodeTrace;
 use crate::error::HilError;
 use crate::host_loop::{self, HostLoopSettings};
 use crate::parallel::{default_threads, episode_seed, ordered_map};
-use crate::policy_controller::{PolicyController, PolicySettings, PolicyStats};
+use crate::policy_actor::{PolicyActor, PolicySettings, PolicyStats};
 use crate::realtime::{self, RealtimeEpisode, RealtimeOptions};
 use crate::score::Verdict;
 use crate::task::{Outcome, TaskKind};
@@ -81,7 +81,7 @@ pub fn run_policy_episode(
     settings: PolicySettings,
     record: bool,
 ) -> Result<PolicyEpisode, ModelError> {
-    let mut controller = PolicyController::new(policy, settings)?;
+    let mut controller = PolicyActor::new(policy, settings)?;
     let mut world = World::new(spec, policy.config().n_points);
     let ran = run_loop(&mut world, &mut controller, record, None);
     Ok(PolicyEpisode {
@@ -251,7 +251,7 @@ pub fn summarise(
     let secs: f64 = eps.iter().map(|e| e.stats.inference_s).sum();
     PolicyRow {
         name: name.to_string(),
-        row: diagnose::summarise(task, c, ControllerKind::Expert, &verdicts),
+        row: diagnose::summarise(task, c, ScriptedActor::Expert, &verdicts),
         steps: Stats::of(&eps.iter().map(|e| e.n_steps as f64).collect::<Vec<_>>()),
         ms_per_chunk: if chunks > 0 {
             1e3 * secs / chunks as f64
@@ -366,7 +366,7 @@ pub struct EvalArgs {
     pub out: PathBuf,
     /// Scripted controllers to run on the same episodes (comma-separated, e.g. expert,blind).
     #[arg(long, value_delimiter = ',')]
-    pub baselines: Vec<ControllerKind>,
+    pub baselines: Vec<ScriptedActor>,
     /// cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -400,7 +400,7 @@ pub struct ExportArgs {
 }
 
 /// Runs `avp-hil policy …` and returns what to print.
-pub fn run(args: &PolicyArgs) -> Result<String, HilError> {
+pub fn run_policy_command(args: &PolicyArgs) -> Result<String, HilError> {
     match &args.command {
         PolicyCommand::ExportF16(a) => {
             let r = export_f16(&a.policy, &a.out, a.overwrite)?;
@@ -717,7 +717,7 @@ pub fn first_chunk_deviation(a: &Policy, b: &Policy) -> Result<f64, ModelError> 
     };
     let mut world = World::new(spec, a.config().n_points);
     let obs = world.observe(0);
-    let mut ctl = PolicyController::new(a, settings_for(&spec, 1))?;
+    let mut ctl = PolicyActor::new(a, settings_for(&spec, 1))?;
     ctl.push(&obs);
     let o = ctl
         .policy_observation()
@@ -739,8 +739,8 @@ pub mod fixtures {
     use avp_models::normaliser::LimitsNormaliser;
     use avp_models::{FusionKind, PolicyConfig};
 
+    use crate::actor::Actor;
     use crate::container::ContainerId;
-    use crate::controller::Controller;
     use crate::expert::PourExpert;
     use crate::task::TaskKind;
     use crate::world::{EpisodeSpec, Observation, World, CONTROL_HZ};
@@ -894,7 +894,7 @@ mod tests {
         };
         let sampler = SequenceSampler::new(&data, &cfg);
         let m = policy.manifest();
-        let mut ctl = PolicyController::new(&policy, settings_for(&pour_spec(21), 1)).unwrap();
+        let mut ctl = PolicyActor::new(&policy, settings_for(&pour_spec(21), 1)).unwrap();
         // Window `k` starts at step k − (N_o − 1): its newest observation is step k.
         for (k, o) in obs.iter().enumerate().take(sampler.len()) {
             ctl.push(o);

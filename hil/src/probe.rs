@@ -11,7 +11,7 @@
 //! log-Mel spectrum of the newest control step, 64 dB values) as a reference: a learned encoder
 //! should keep at least what a linear map of its input gives.
 //!
-//! The audio windows are the policy's own ([`PolicyController::policy_observation`]: T frames
+//! The audio windows are the policy's own ([`PolicyActor::policy_observation`]: T frames
 //! ending with the step's last wire frame), so the probe sees exactly what the policy sees.
 
 use std::fmt;
@@ -22,12 +22,12 @@ use avp_models::policy::Policy;
 use nalgebra::{DMatrix, DVector};
 use tch::{nn::Module, Tensor};
 
+use crate::actor::ScriptedActor;
 use crate::container::ContainerId;
-use crate::controller::ControllerKind;
 use crate::episode::{run_episode, StepRecord};
 use crate::error::HilError;
 use crate::parallel::{default_threads, episode_seed, ordered_map};
-use crate::policy_controller::PolicyController;
+use crate::policy_actor::PolicyActor;
 use crate::policy_eval::{load_policy, model_error, settings_for};
 use crate::task::TaskKind;
 use crate::world::{EpisodeSpec, Observation};
@@ -166,7 +166,7 @@ pub fn run(args: &ProbeArgs) -> Result<ProbeReport, HilError> {
         .collect();
     let n_points = policy.config().n_points;
     let mut episodes = Vec::with_capacity(specs.len());
-    let simulate = |i: usize| run_episode(specs[i], ControllerKind::Expert, n_points, true);
+    let simulate = |i: usize| run_episode(specs[i], ScriptedActor::Expert, n_points, true);
     ordered_map(
         specs.len(),
         threads,
@@ -243,7 +243,7 @@ fn probe_episode(
     spec: EpisodeSpec,
     steps: &[StepRecord],
 ) -> Result<Vec<Sample>, HilError> {
-    let mut ctl = PolicyController::new(policy, settings_for(&spec, 1)).map_err(model_error)?;
+    let mut ctl = PolicyActor::new(policy, settings_for(&spec, 1)).map_err(model_error)?;
     let shape = policy.observation_shape();
     let window = shape.audio_frames * shape.n_mels;
     let mut out = Vec::with_capacity(steps.len());

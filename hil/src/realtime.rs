@@ -1,6 +1,6 @@
 //! `avp-hil eval --realtime`: one simulated episode with the policy in the loop through the
 //! deployment path, every part on its own as at the robot: the emulated MCU behind a pty
-//! hearing the simulated world's audio live ([`avp_emulators::mcu::Bench::start_live`]), the emulated
+//! hearing the simulated world's audio live ([`avp_emulators::mcu::Harness::start_live`]), the emulated
 //! NUC over UDP moving the simulated arm ([`avp_emulators::nuc::EmulatedNuc`] around [`WorldArm`]), the
 //! point-cloud TCP stream ([`avp_host::run::cloud_stream`]), and `avp run --config …` as a
 //! child process, stopped with SIGINT as a user's Ctrl-C would.
@@ -25,7 +25,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use avp_emulators::faults::FaultSpec;
-use avp_emulators::mcu::{Bench, BenchOptions, LivePcm, Pace};
+use avp_emulators::mcu::{Harness, HarnessOptions, LivePcm, Pace};
 use avp_emulators::nuc::{CommandedPose, EmulatedNuc, ModelState, NucConfig, RobotModel, READY_Q};
 use avp_host::motion::{AxisLimits, Limits};
 use avp_host::point_cloud::WorkspaceBox;
@@ -371,7 +371,7 @@ struct Session {
     world: Arc<Mutex<World>>,
     received: Arc<Mutex<Vec<Received>>>,
     mic: LivePcm,
-    bench: Option<Bench>,
+    bench: Option<Harness>,
     nuc: Option<EmulatedNuc<WorldArm>>,
     /// The NUC link's key file for `avp run` (mode 0600, in a temporary folder of its own).
     key_file: PathBuf,
@@ -401,7 +401,7 @@ impl Session {
         let world = Arc::new(Mutex::new(world));
         let received = Arc::new(Mutex::new(Vec::new()));
         let mic = LivePcm::new();
-        let bench = Bench::start_live(bench_options(qemu), mic.clone())
+        let bench = Harness::start_live(bench_options(qemu), mic.clone())
             .map_err(|e| HilError::Runtime(format!("emulated MCU: {e}")))?;
         let arm = WorldArm {
             world: world.clone(),
@@ -683,8 +683,8 @@ impl Session {
     }
 }
 
-fn bench_options(qemu: bool) -> BenchOptions {
-    BenchOptions {
+fn bench_options(qemu: bool) -> HarnessOptions {
+    HarnessOptions {
         pcm: Vec::new(),
         qemu,
         firmware: avp_emulators::mcu::qemu::default_firmware(),

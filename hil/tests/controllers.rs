@@ -2,8 +2,8 @@
 //! clearly beats the blind controller (no audio, no privileged state), and hearing alone gets
 //! close to the expert.
 
+use avp_hil::actor::ScriptedActor;
 use avp_hil::container::ContainerId;
-use avp_hil::controller::ControllerKind;
 use avp_hil::diagnose::{verdicts, Stats};
 use avp_hil::score::Verdict;
 use avp_hil::task::{Outcome, TaskKind};
@@ -11,7 +11,7 @@ use avp_hil::task::{Outcome, TaskKind};
 const EPISODES: usize = 6;
 
 /// The mean headline score and the number of failures.
-fn mean_metric(task: TaskKind, kind: ControllerKind) -> (Stats, usize) {
+fn mean_metric(task: TaskKind, kind: ScriptedActor) -> (Stats, usize) {
     let vs = verdicts((task, ContainerId::I), kind, EPISODES, 11, 2);
     let m: Vec<f64> = vs.iter().map(Verdict::score).collect();
     (Stats::of(&m), vs.iter().filter(|v| v.failed()).count())
@@ -19,9 +19,9 @@ fn mean_metric(task: TaskKind, kind: ControllerKind) -> (Stats, usize) {
 
 #[test]
 fn pouring_expert_beats_blind() {
-    let (expert, expert_fail) = mean_metric(TaskKind::Pour, ControllerKind::Expert);
-    let (blind, _) = mean_metric(TaskKind::Pour, ControllerKind::Blind);
-    let (audio, _) = mean_metric(TaskKind::Pour, ControllerKind::AudioOnly);
+    let (expert, expert_fail) = mean_metric(TaskKind::Pour, ScriptedActor::Expert);
+    let (blind, _) = mean_metric(TaskKind::Pour, ScriptedActor::Blind);
+    let (audio, _) = mean_metric(TaskKind::Pour, ScriptedActor::AudioOnly);
     assert_eq!(expert_fail, 0, "the expert spilled");
     assert!(expert.mean < 1.5, "expert air column {expert:?} cm");
     assert!(
@@ -39,7 +39,7 @@ const CABINET_EPISODES: usize = 12;
 
 /// Cabinet verdicts of a controller, their mean score, and how many disturbed the cabinet (slid
 /// it over 1 mm or turned it over 0.1°) or failed (a door left open).
-fn cabinet(kind: ControllerKind) -> (Vec<Verdict>, Stats, usize) {
+fn cabinet(kind: ScriptedActor) -> (Vec<Verdict>, Stats, usize) {
     let vs = verdicts(
         (TaskKind::Cabinet, ContainerId::I),
         kind,
@@ -62,9 +62,9 @@ fn cabinet(kind: ControllerKind) -> (Vec<Verdict>, Stats, usize) {
 
 #[test]
 fn cabinet_expert_beats_blind() {
-    let (expert_vs, expert, expert_disturbed) = cabinet(ControllerKind::Expert);
-    let (_, blind, blind_disturbed) = cabinet(ControllerKind::Blind);
-    let (_, audio, audio_disturbed) = cabinet(ControllerKind::AudioOnly);
+    let (expert_vs, expert, expert_disturbed) = cabinet(ScriptedActor::Expert);
+    let (_, blind, blind_disturbed) = cabinet(ScriptedActor::Blind);
+    let (_, audio, audio_disturbed) = cabinet(ScriptedActor::AudioOnly);
     assert!(
         expert_vs.iter().all(|v| !v.failed()),
         "the expert left the door unlatched"

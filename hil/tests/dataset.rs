@@ -5,9 +5,9 @@ use std::path::PathBuf;
 use std::process::Command;
 
 use avp_dataset::ReplayBuffer;
+use avp_hil::actor::ScriptedActor;
 use avp_hil::collect::{self, partial_path, CollectArgs};
 use avp_hil::container::ContainerId;
-use avp_hil::controller::ControllerKind;
 use avp_hil::task::TaskKind;
 
 const POINTS: usize = 128;
@@ -21,7 +21,7 @@ fn args(task: TaskKind, out: PathBuf, episodes: usize) -> CollectArgs {
         out,
         overwrite: false,
         resume: false,
-        controller: ControllerKind::Expert,
+        controller: ScriptedActor::Expert,
         points: POINTS,
         threads: Some(2),
         noise: 0.0,
@@ -113,7 +113,7 @@ fn interrupted_collection_resumes() {
             container: ContainerId::I,
             seed: avp_hil::parallel::episode_seed(3, 0),
         },
-        ControllerKind::Expert,
+        ScriptedActor::Expert,
         POINTS,
         true,
     );

@@ -1,8 +1,8 @@
 //! Same seed, same episode: states, actions, clouds, audio frames and outcome are identical;
 //! another seed gives another episode.
 
+use avp_hil::actor::ScriptedActor;
 use avp_hil::container::ContainerId;
-use avp_hil::controller::ControllerKind;
 use avp_hil::episode::run_episode;
 use avp_hil::task::TaskKind;
 use avp_hil::world::EpisodeSpec;
@@ -13,8 +13,8 @@ fn same(task: TaskKind) {
         container: ContainerId::I,
         seed: 42,
     };
-    let a = run_episode(spec, ControllerKind::Expert, 256, true);
-    let b = run_episode(spec, ControllerKind::Expert, 256, true);
+    let a = run_episode(spec, ScriptedActor::Expert, 256, true);
+    let b = run_episode(spec, ScriptedActor::Expert, 256, true);
     assert_eq!(a.verdict, b.verdict);
     assert_eq!(a.steps.len(), b.steps.len());
     for (x, y) in a.steps.iter().zip(&b.steps) {
@@ -25,7 +25,7 @@ fn same(task: TaskKind) {
     }
     let c = run_episode(
         EpisodeSpec { seed: 43, ..spec },
-        ControllerKind::Expert,
+        ScriptedActor::Expert,
         256,
         false,
     );

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use avp_emulators::nuc::{EmulatedNuc, FirstOrderRobot, LinkFaults, NucConfig};
 use avp_host::motion::{to_action, Pose, Seconds, Smoother, SmootherConfig, TimedActions};
 use avp_host::robot_link::{Psk, RobotLink};
-use avp_protocol::nuc_link::{ControllerMode, ErrorFlags, Refusal};
+use avp_protocol::nuc_link::{ErrorFlags, Refusal, RobotMode};
 use nalgebra::{UnitQuaternion, Vector3};
 
 fn key() -> Psk {
@@ -62,7 +62,7 @@ fn stream(link: &mut RobotLink, goal: Vector3<f64>, secs: f64) -> Streamed {
         let first = *first.get_or_insert(seq);
         sent = Instant::now();
         tracked |= link.latest().is_some_and(|r| {
-            r.state.last_command_seq >= first && r.state.mode == ControllerMode::Tracking
+            r.state.last_command_seq >= first && r.state.mode == RobotMode::Tracking
         });
         next += Duration::from_millis(1);
         sleep(next.saturating_duration_since(Instant::now()));
@@ -83,7 +83,7 @@ fn setpoints_move_the_emulated_robot_and_states_come_back() {
     let first = link
         .wait_for_state(None, Duration::from_secs(1))
         .expect("states stream");
-    assert_eq!(first.state.mode, ControllerMode::Holding);
+    assert_eq!(first.state.mode, RobotMode::Holding);
     let goal = Vector3::new(0.52, 0.01, 0.3);
     let streamed = stream(&mut link, goal, 0.6);
     assert!(streamed.tracked, "no state said Tracking while streaming");
@@ -162,7 +162,7 @@ fn nuc_watchdog_holds_50_ms_after_the_last_setpoint_and_refuses_far_resumes() {
     assert!(
         wait_until(Duration::from_secs(2), || link
             .latest()
-            .is_some_and(|r| r.state.mode == ControllerMode::Holding)),
+            .is_some_and(|r| r.state.mode == RobotMode::Holding)),
         "the NUC never held"
     );
     let held = stopped.elapsed();
@@ -192,14 +192,14 @@ fn nuc_watchdog_holds_50_ms_after_the_last_setpoint_and_refuses_far_resumes() {
         "no state after the far setpoint"
     );
     let st = link.latest().unwrap().state;
-    assert_eq!(st.mode, ControllerMode::Holding);
+    assert_eq!(st.mode, RobotMode::Holding);
     assert!(st.errors.contains(ErrorFlags::SETPOINT_REJECTED));
     assert_eq!(st.refusal, Refusal::ResumeTooFar);
     link.send_setpoint(s.last_setpoint()).unwrap();
     assert!(
         wait_until(Duration::from_secs(2), || link
             .latest()
-            .is_some_and(|s| s.state.mode == ControllerMode::Tracking)),
+            .is_some_and(|s| s.state.mode == RobotMode::Tracking)),
         "the near setpoint did not resume tracking"
     );
 }

@@ -22,7 +22,7 @@ use avp_host::motion::{MotionMode, Pose, Seconds, Setpoint, Twist};
 use avp_host::robot_link::{Psk, RobotLink};
 use avp_protocol::nuc_link::auth::{open, seal, Direction, MacKey};
 use avp_protocol::nuc_link::{
-    ControllerMode, ErrorFlags, Hold, HostHello, HostToNuc, Setpoint as WireSetpoint, MAX_DATAGRAM,
+    ErrorFlags, Hold, HostHello, HostToNuc, RobotMode, Setpoint as WireSetpoint, MAX_DATAGRAM,
     NUC_LINK_VERSION,
 };
 use nalgebra::{UnitQuaternion, Vector3};
@@ -227,7 +227,7 @@ struct Genuine {
     /// must be Tracking.
     resumed_at: u32,
     /// States that should have been Tracking but were not (seq, mode, errors).
-    not_tracking: Vec<(u32, ControllerMode, ErrorFlags)>,
+    not_tracking: Vec<(u32, RobotMode, ErrorFlags)>,
     /// States acknowledging a command number the genuine host never sent.
     foreign_seq: Vec<u32>,
     /// Arm targets off the genuine path (y, z).
@@ -304,14 +304,14 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_genuine_session() {
                     }
                     if !is_paused
                         && st.last_command_seq >= g.resumed_at
-                        && (st.mode != ControllerMode::Tracking || !st.errors.is_empty())
+                        && (st.mode != RobotMode::Tracking || !st.errors.is_empty())
                     {
                         g.not_tracking
                             .push((st.last_command_seq, st.mode, st.errors));
                     }
                     if is_paused
                         && g.held_at.is_none()
-                        && st.mode == ControllerMode::Holding
+                        && st.mode == RobotMode::Holding
                         && st.errors.contains(ErrorFlags::WATCHDOG)
                     {
                         g.held_at = Some(Instant::now());
@@ -343,7 +343,7 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_genuine_session() {
             }
         }
         let _done = Done(&done);
-        let tracking = || nuc.mode() == ControllerMode::Tracking;
+        let tracking = || nuc.mode() == RobotMode::Tracking;
         assert!(
             wait_until(Duration::from_secs(5), tracking),
             "the genuine session never tracked"

@@ -4,9 +4,9 @@
 //! demonstrations contain (almost) none.
 
 use avp_dataset::ReplayBuffer;
+use avp_hil::actor::ScriptedActor;
 use avp_hil::collect::{self, CollectArgs};
 use avp_hil::container::ContainerId;
-use avp_hil::controller::ControllerKind;
 use avp_hil::pose::Pose;
 use avp_hil::pouring::tilt_of;
 use avp_hil::task::TaskKind;
@@ -30,7 +30,7 @@ fn recoveries(noise: f64) -> (usize, usize) {
         out: out.clone(),
         overwrite: false,
         resume: false,
-        controller: ControllerKind::Expert,
+        controller: ScriptedActor::Expert,
         points: 64,
         threads: Some(2),
         noise,

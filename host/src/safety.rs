@@ -19,7 +19,7 @@ use std::fmt;
 use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::Arc;
 
-use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
+use avp_protocol::nuc_link::{ErrorFlags, RobotMode};
 use nalgebra::{UnitQuaternion, Vector3};
 
 use crate::motion::rotation::{six_d_to_rotation, SixDError};
@@ -421,7 +421,7 @@ pub enum HoldReason {
     /// The NUC reports robot errors.
     RobotFault(ErrorFlags),
     /// The NUC is not tracking (holding on its own watchdog, idle, or in error).
-    RobotNotTracking(ControllerMode),
+    RobotNotTracking(RobotMode),
 }
 
 impl fmt::Display for HoldReason {
@@ -509,7 +509,7 @@ pub struct Supervisor {
     watchdog: Watchdog,
     stop: StopHandle,
     robot_errors: ErrorFlags,
-    robot_mode: Option<ControllerMode>,
+    robot_mode: Option<RobotMode>,
     hold: Option<HoldReason>,
 }
 
@@ -543,7 +543,7 @@ impl Supervisor {
 
     /// The NUC's latest error flags and controller mode (from its `RobotState`): any fault
     /// holds, and so does a NUC in `Error` or `Idle`.
-    pub fn report_robot(&mut self, errors: ErrorFlags, mode: ControllerMode) {
+    pub fn report_robot(&mut self, errors: ErrorFlags, mode: RobotMode) {
         self.robot_errors = errors.faults();
         self.robot_mode = Some(mode);
     }
@@ -585,7 +585,7 @@ impl Supervisor {
         if !self.robot_errors.is_empty() {
             return Some(HoldReason::RobotFault(self.robot_errors));
         }
-        if let Some(mode @ (ControllerMode::Error | ControllerMode::Idle)) = self.robot_mode {
+        if let Some(mode @ (RobotMode::Error | RobotMode::Idle)) = self.robot_mode {
             return Some(HoldReason::RobotNotTracking(mode));
         }
         self.watchdog.check(now).err()

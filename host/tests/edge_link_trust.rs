@@ -14,14 +14,14 @@ use std::time::{Duration, Instant};
 
 use avp_emulators::faults::FaultSpec;
 use avp_emulators::mcu::pty::Pty;
-use avp_emulators::mcu::{Bench, BenchOptions, Pace};
+use avp_emulators::mcu::{Harness, HarnessOptions, Pace};
 use avp_host::edge_link::{Discovery, EdgeLink, LinkOptions, LinkState, TimedFrame};
 use avp_host::motion::{Pose, Seconds, CONTROL_PERIOD};
 use avp_host::run::{Controller, ControllerConfig, History, ObservationLayout, Sample, TimedState};
 use avp_host::safety::{HoldReason, SafetyConfig, Sensor, WatchdogConfig};
 use avp_protocol::edge_link::{DspConfig, EdgeMsg, FeatureFrame, Hello, Pong};
 use avp_protocol::host_time;
-use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
+use avp_protocol::nuc_link::{ErrorFlags, RobotMode};
 use nalgebra::{UnitQuaternion, Vector3};
 
 /// Clicks over noise, one second, looped by the bench.
@@ -40,8 +40,8 @@ fn pcm() -> Vec<i16> {
         .collect()
 }
 
-fn bench(faults: &str, link: Option<PathBuf>) -> Bench {
-    Bench::start(BenchOptions {
+fn bench(faults: &str, link: Option<PathBuf>) -> Harness {
+    Harness::start(HarnessOptions {
         pcm: pcm(),
         qemu: false,
         firmware: PathBuf::new(),
@@ -176,7 +176,7 @@ fn controller(t0: Seconds) -> Controller {
         pose: Pose::new(Vector3::new(0.5, 0.0, 0.3), UnitQuaternion::identity()),
         closure: 0.0,
         errors: ErrorFlags::NONE,
-        mode: ControllerMode::Tracking,
+        mode: RobotMode::Tracking,
     };
     Controller::new(config, t0, &start).unwrap()
 }

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use avp_host::motion::{Pose, Seconds, Setpoint, Twist};
 use avp_host::robot_link::RobotLink;
-use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
+use avp_protocol::nuc_link::{ErrorFlags, RobotMode};
 use nalgebra::{UnitQuaternion, Vector3};
 
 /// Kills the bridge when the test ends, however it ends.
@@ -101,7 +101,7 @@ fn creep(link: &mut RobotLink, t0: f64, secs: f64) -> (Instant, bool) {
         let first = *first.get_or_insert(seq);
         last = Instant::now();
         tracked |= link.latest().is_some_and(|s| {
-            s.state.last_command_seq >= first && s.state.mode == ControllerMode::Tracking
+            s.state.last_command_seq >= first && s.state.mode == RobotMode::Tracking
         });
         sleep(Duration::from_millis(2));
     }
@@ -121,7 +121,7 @@ fn robot_link_talks_to_the_python_bridge() {
             .unwrap()
             .state
             .mode,
-        ControllerMode::Holding
+        RobotMode::Holding
     );
 
     // 0.3 s of setpoints creeping 5 mm in x (Python may not keep a strict 1 kHz; 2 ms here).
@@ -140,7 +140,7 @@ fn robot_link_talks_to_the_python_bridge() {
     assert!(
         wait_until(Duration::from_secs(2), || link
             .latest()
-            .is_some_and(|s| s.state.mode == ControllerMode::Holding)),
+            .is_some_and(|s| s.state.mode == RobotMode::Holding)),
         "the bridge never held"
     );
     let held = last.elapsed();
@@ -247,8 +247,7 @@ fn the_python_bridge_holds_on_its_watchdog_under_a_flood() {
         });
         let holding = wait_until(Duration::from_secs(5), || {
             link.latest().is_some_and(|s| {
-                s.state.mode == ControllerMode::Holding
-                    && s.state.errors.contains(ErrorFlags::WATCHDOG)
+                s.state.mode == RobotMode::Holding && s.state.errors.contains(ErrorFlags::WATCHDOG)
             })
         });
         let (held, at) = (last.elapsed(), sent.load(Ordering::SeqCst));

@@ -5,7 +5,7 @@ mod motion_common;
 
 use avp_host::motion::{MotionMode, Seconds};
 use avp_host::safety::{ChunkError, HoldReason, SafetyConfig, Sensor, StopCause, Supervisor};
-use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
+use avp_protocol::nuc_link::{ErrorFlags, RobotMode};
 use motion_common::{action, check_step, chunk, down, home, Worst};
 use nalgebra::Vector3;
 
@@ -143,10 +143,7 @@ fn stop_request_latches_and_robot_faults_hold() {
         feed(&mut sup, k as f64 * 1e-3, k, &[]);
         sup.step(Seconds(k as f64 * 1e-3));
     }
-    sup.report_robot(
-        ErrorFlags::REFLEX | ErrorFlags::WATCHDOG,
-        ControllerMode::Error,
-    );
+    sup.report_robot(ErrorFlags::REFLEX | ErrorFlags::WATCHDOG, RobotMode::Error);
     sup.step(Seconds(0.021));
     assert_eq!(
         sup.hold_reason(),
@@ -156,7 +153,7 @@ fn stop_request_latches_and_robot_faults_hold() {
         sup.hold_reason().unwrap().to_string(),
         "robot fault: reflex"
     );
-    sup.report_robot(ErrorFlags::NONE, ControllerMode::Holding);
+    sup.report_robot(ErrorFlags::NONE, RobotMode::Holding);
     sup.step(Seconds(0.022));
     assert_eq!(sup.hold_reason(), None);
 }

@@ -14,7 +14,7 @@ use avp_host::run::{
     controller_config, Controller, RunConfig, RunOptions, Sample, TimedCloud, TimedState,
 };
 use avp_models::policy::{ActionChunk, Observation, ObservationShape, Policy};
-use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
+use avp_protocol::nuc_link::{ErrorFlags, RobotMode};
 use nalgebra::{UnitQuaternion, Vector3};
 
 fn state(t: Seconds, pose: Pose) -> TimedState {
@@ -23,7 +23,7 @@ fn state(t: Seconds, pose: Pose) -> TimedState {
         pose,
         closure: 0.0,
         errors: ErrorFlags::NONE,
-        mode: ControllerMode::Tracking,
+        mode: RobotMode::Tracking,
     }
 }
 

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use avp_host::edge_link::{EdgeLink, LinkOptions, TimedFrame};
 use avp_host::motion::{Pose, Seconds, CONTROL_PERIOD};
 use avp_host::run::{History, ObservationLayout, Sample, TimedCloud, TimedState};
-use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
+use avp_protocol::nuc_link::{ErrorFlags, RobotMode};
 use nalgebra::{UnitQuaternion, Vector3};
 
 /// Frames of ~1.6 s from the bench, as the link stamped them, with the clock at the end.
@@ -104,7 +104,7 @@ fn the_window_is_the_last_frames_at_or_before_each_step() {
         pose: Pose::new(Vector3::new(0.5, 0.0, 0.3), UnitQuaternion::identity()),
         closure: 0.0,
         errors: ErrorFlags::NONE,
-        mode: ControllerMode::Tracking,
+        mode: RobotMode::Tracking,
     }));
     let obs = h.observation(t).unwrap();
     let older = h.audio_window(t - CONTROL_PERIOD, t).unwrap();

@@ -19,7 +19,7 @@ struct Rig {
 }
 
 fn start(
-    bench: &avp_emulators::mcu::Bench,
+    bench: &avp_emulators::mcu::Harness,
     nuc: std::net::SocketAddr,
     clouds: &run_common::CloudServer,
 ) -> Rig {

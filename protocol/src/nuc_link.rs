@@ -207,7 +207,7 @@ pub struct Hold {
 
 /// What the robot is doing, as the NUC sees it. Wire indices 0 … 3.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub enum ControllerMode {
+pub enum RobotMode {
     /// 0: no controller running (before the first Hello, after Bye, or while recovering).
     Idle,
     /// 1: following setpoints.
@@ -227,7 +227,7 @@ pub enum Refusal {
     None,
     /// 1: not finite, not a unit quaternion, or gripper outside 0 … 1.
     Invalid,
-    /// 2: the NUC was not tracking or holding (idle, or in [`ControllerMode::Error`]).
+    /// 2: the NUC was not tracking or holding (idle, or in [`RobotMode::Error`]).
     NotReady,
     /// 3: from a hold, farther than [`RESUME_MAX_DISTANCE_M`] / [`RESUME_MAX_ANGLE_RAD`].
     ResumeTooFar,
@@ -384,8 +384,8 @@ pub struct RobotState {
     pub gripper: f32,
     /// Current errors.
     pub errors: ErrorFlags,
-    /// What the controller is doing.
-    pub mode: ControllerMode,
+    /// What the robot is doing (the mode of the NUC's controller).
+    pub mode: RobotMode,
     /// Why the last refused setpoint of this session was refused.
     pub refusal: Refusal,
     /// Setpoints refused in this session (any [`Refusal`]).
@@ -440,7 +440,7 @@ mod tests {
             joint_positions: [0.1; 7],
             gripper: 0.25,
             errors: ErrorFlags(u32::MAX),
-            mode: ControllerMode::Error,
+            mode: RobotMode::Error,
             refusal: Refusal::Workspace,
             refused_setpoints: u32::MAX,
             refused_datagrams: u32::MAX,

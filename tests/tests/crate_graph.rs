@@ -108,7 +108,7 @@ fn no_crate_depends_on_one_that_depends_back() {
 }
 
 #[test]
-fn the_emulators_stand_below_host_and_bench() {
+fn the_emulators_stand_below_host_and_hil() {
     let graph = workspace_graph();
     for (dep, kind) in &graph["avp-emulators"] {
         assert!(

@@ -4,7 +4,7 @@
 
 use avp_edge::firmware::{stream_recording, BoardInfo};
 use avp_emulators::faults::FaultSpec;
-use avp_emulators::mcu::{Bench, BenchOptions, Pace};
+use avp_emulators::mcu::{Harness, HarnessOptions, Pace};
 use avp_host::commands::features::frames_from_wire;
 use avp_host::edge_link::{EdgeLink, FrameRecord, LinkOptions, LinkState};
 use avp_protocol::edge_link::CostUnit;
@@ -46,8 +46,8 @@ fn options(
     faults: FaultSpec,
     link: Option<PathBuf>,
     looping: bool,
-) -> BenchOptions {
-    BenchOptions {
+) -> HarnessOptions {
+    HarnessOptions {
         pcm,
         qemu,
         firmware: avp_emulators::mcu::qemu::default_firmware(),
@@ -102,7 +102,7 @@ fn in_process_mcu_on_a_pty_matches_avp_features_with_no_loss() {
     let _one = one_at_a_time();
     let pcm = demo_pcm();
     let truth = ground_truth(&pcm);
-    let bench = Bench::start(options(pcm, false, FaultSpec::default(), None, false)).unwrap();
+    let bench = Harness::start(options(pcm, false, FaultSpec::default(), None, false)).unwrap();
     let link = EdgeLink::open(lossless(bench.path().to_str().unwrap())).unwrap();
     let last = *truth.keys().last().unwrap();
     let deadline = Instant::now() + Duration::from_secs(30);
@@ -134,7 +134,7 @@ fn qemu_firmware_on_a_pty_matches_avp_features_with_no_loss_at_real_time() {
     let _one = one_at_a_time();
     let pcm = demo_pcm();
     let truth = ground_truth(&pcm);
-    let bench = Bench::start(options(pcm, true, FaultSpec::default(), None, false)).expect(
+    let bench = Harness::start(options(pcm, true, FaultSpec::default(), None, false)).expect(
         "QEMU and the firmware are installed by `cargo xtask setup` and `cargo xtask firmware`",
     );
     let link = EdgeLink::open(lossless(bench.path().to_str().unwrap())).unwrap();
@@ -193,7 +193,7 @@ fn faults_never_let_a_corrupt_frame_through_and_loss_is_counted_exactly() {
         .unwrap();
     let dir = tempfile::tempdir().unwrap();
     let link_path = dir.path().join("edge");
-    let bench = Bench::start(options(pcm, false, spec, Some(link_path.clone()), false)).unwrap();
+    let bench = Harness::start(options(pcm, false, spec, Some(link_path.clone()), false)).unwrap();
     let link = EdgeLink::open(lossless(link_path.to_str().unwrap())).unwrap();
     let got = collect(&link, |_| bench.is_done());
     std::thread::sleep(Duration::from_millis(300));
@@ -295,7 +295,7 @@ fn run_faults(spec: &str, seconds: usize) -> Option<avp_host::edge_link::ClockEs
     let truth = ground_truth(&pcm);
     let dir = tempfile::tempdir().unwrap();
     let link_path = dir.path().join("edge");
-    let bench = Bench::start(options(
+    let bench = Harness::start(options(
         pcm,
         false,
         spec.parse().unwrap(),

@@ -2,7 +2,7 @@
 //! boards run, with an edge clock that has its own offset and, if asked, drift. The
 //! microphone plays a recording, or a [`LivePcm`] stream as it arrives.
 
-use super::bench::Pace;
+use super::harness::Pace;
 use super::live::LivePcm;
 use super::Mcu;
 use avp_edge::firmware::{BoardInfo, Firmware};

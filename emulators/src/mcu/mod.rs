@@ -3,16 +3,16 @@
 //! The MCU is either the firmware core running in process ([`inprocess`]) or the real
 //! firmware ELF under QEMU ([`qemu`]). Either way its UART output passes through the
 //! [`crate::faults`] injector to a pty ([`pty`]) that the host opens exactly as it opens the
-//! real board; [`bench`] runs that loop. The microphone plays a recording, or a [`live`]
+//! real board; [`harness`] runs that loop. The microphone plays a recording, or a [`live`]
 //! stream (the simulated world's audio in real time).
 
-pub mod bench;
+pub mod harness;
 pub mod inprocess;
 pub mod live;
 pub mod pty;
 pub mod qemu;
 
-pub use bench::{Bench, BenchOptions, BenchReport, Pace};
+pub use harness::{Harness, HarnessOptions, HarnessReport, Pace};
 pub use live::LivePcm;
 
 /// The edge side of the cable, whatever runs it.

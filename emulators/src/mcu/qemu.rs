@@ -3,7 +3,7 @@
 //! (see the board's `microphone.rs` for why not a FIFO), fed at real-time pace or all at
 //! once. The bench starts, supervises and cleans up QEMU.
 
-use super::bench::Pace;
+use super::harness::Pace;
 use super::live::LivePcm;
 use super::Mcu;
 use avp_edge::HOP_LEN;

@@ -16,7 +16,7 @@
 //! - A fault from the arm → `Error` until `Recover`.
 
 use avp_protocol::nuc_link::{
-    ControllerMode, ErrorFlags, HostToNuc, Refusal, RobotState, Setpoint, DEFAULT_WORKSPACE_MAX,
+    ErrorFlags, HostToNuc, Refusal, RobotMode, RobotState, Setpoint, DEFAULT_WORKSPACE_MAX,
     DEFAULT_WORKSPACE_MIN, PANDA_MAX_ANGULAR_ACCELERATION, PANDA_MAX_ANGULAR_VELOCITY,
     PANDA_MAX_LINEAR_ACCELERATION, PANDA_MAX_LINEAR_VELOCITY, RESUME_MAX_ANGLE_RAD,
     RESUME_MAX_DISTANCE_M, STEP_MIN_DT_S,
@@ -142,7 +142,7 @@ pub enum SessionEvent {
 /// The state machine around a [`RobotModel`].
 pub struct NucCore<M> {
     model: M,
-    mode: ControllerMode,
+    mode: RobotMode,
     held: CommandedPose,
     reference: Option<Reference>,
     workspace: NucWorkspace,
@@ -162,7 +162,7 @@ impl<M: RobotModel> NucCore<M> {
         let held = measured_command(&model.state());
         Self {
             model,
-            mode: ControllerMode::Idle,
+            mode: RobotMode::Idle,
             held,
             reference: None,
             workspace: NucWorkspace::default(),
@@ -188,7 +188,7 @@ impl<M: RobotModel> NucCore<M> {
         self.last_command = (0, 0);
         self.refusal = Refusal::None;
         self.refused_setpoints = 0;
-        if self.mode != ControllerMode::Error {
+        if self.mode != RobotMode::Error {
             self.hold_at(measured_command(&self.model.state()));
         }
     }
@@ -204,9 +204,9 @@ impl<M: RobotModel> NucCore<M> {
             }
             HostToNuc::Bye(h) => {
                 self.last_command = (h.seq, h.t_host_us);
-                if self.mode != ControllerMode::Error {
+                if self.mode != RobotMode::Error {
                     self.hold_at(self.held.still());
-                    self.mode = ControllerMode::Idle;
+                    self.mode = RobotMode::Idle;
                 }
                 return SessionEvent::Bye;
             }
@@ -216,7 +216,7 @@ impl<M: RobotModel> NucCore<M> {
             }
             HostToNuc::Hold(h) => {
                 self.last_command = (h.seq, h.t_host_us);
-                if self.mode == ControllerMode::Tracking {
+                if self.mode == RobotMode::Tracking {
                     self.hold_at(self.held.still());
                 }
             }
@@ -232,7 +232,7 @@ impl<M: RobotModel> NucCore<M> {
 
     /// Advances the model by `dt` at NUC time `now` (s) and returns the state to send.
     pub fn tick(&mut self, now: f64, dt: f64) -> RobotState {
-        if self.mode == ControllerMode::Tracking && now - self.last_setpoint_at > self.watchdog_s {
+        if self.mode == RobotMode::Tracking && now - self.last_setpoint_at > self.watchdog_s {
             self.stats.watchdog_holds += 1;
             self.stats.watchdog_hold_after_us = ((now - self.last_setpoint_at) * 1e6) as u64;
             self.hold_at(self.held.still());
@@ -240,8 +240,8 @@ impl<M: RobotModel> NucCore<M> {
         }
         self.model.step(dt);
         let s = self.model.state();
-        if !s.errors.faults().is_empty() && self.mode != ControllerMode::Idle {
-            self.mode = ControllerMode::Error;
+        if !s.errors.faults().is_empty() && self.mode != RobotMode::Idle {
+            self.mode = RobotMode::Error;
         }
         self.stats.states += 1;
         let seq = self.state_seq;
@@ -261,7 +261,7 @@ impl<M: RobotModel> NucCore<M> {
     }
 
     /// The controller mode.
-    pub fn mode(&self) -> ControllerMode {
+    pub fn mode(&self) -> RobotMode {
         self.mode
     }
 
@@ -284,22 +284,19 @@ impl<M: RobotModel> NucCore<M> {
         let Some(cmd) = sp.is_valid().then(|| to_command(sp)).flatten() else {
             return self.reject(Refusal::Invalid);
         };
-        if !matches!(
-            self.mode,
-            ControllerMode::Tracking | ControllerMode::Holding
-        ) {
+        if !matches!(self.mode, RobotMode::Tracking | RobotMode::Holding) {
             return self.reject(Refusal::NotReady);
         }
         if !self.workspace.contains(&cmd.position) {
             return self.reject(Refusal::Workspace);
         }
         let mut velocity = None;
-        let resumed = self.mode == ControllerMode::Holding;
+        let resumed = self.mode == RobotMode::Holding;
         if resumed {
             if !near(&cmd, &self.held) {
                 return self.reject(Refusal::ResumeTooFar);
             }
-            self.mode = ControllerMode::Tracking;
+            self.mode = RobotMode::Tracking;
             self.flags = ErrorFlags::NONE;
         } else if let Some(r) = &self.reference {
             match step_check(r, &cmd, sp.t_host_us) {
@@ -336,7 +333,7 @@ impl<M: RobotModel> NucCore<M> {
         self.refusal = why;
         self.refused_setpoints = self.refused_setpoints.saturating_add(1);
         self.flags |= ErrorFlags::SETPOINT_REJECTED;
-        if self.mode == ControllerMode::Tracking {
+        if self.mode == RobotMode::Tracking {
             self.hold_at(self.held.still());
         }
     }
@@ -344,7 +341,7 @@ impl<M: RobotModel> NucCore<M> {
     fn hold_at(&mut self, pose: CommandedPose) {
         self.held = pose;
         self.model.command(&pose);
-        self.mode = ControllerMode::Holding;
+        self.mode = RobotMode::Holding;
         self.reference = None;
     }
 }
@@ -420,7 +417,7 @@ fn robot_state(
     last: (u32, u64),
     s: &ModelState,
     errors: ErrorFlags,
-    mode: ControllerMode,
+    mode: RobotMode,
 ) -> RobotState {
     let q = s.orientation.quaternion();
     RobotState {
@@ -467,15 +464,15 @@ mod tests {
     #[test]
     fn open_then_near_setpoint_tracks_and_watchdog_holds() {
         let mut c = core();
-        assert_eq!(c.mode(), ControllerMode::Idle);
+        assert_eq!(c.mode(), RobotMode::Idle);
         c.open_session();
-        assert_eq!(c.mode(), ControllerMode::Holding);
+        assert_eq!(c.mode(), RobotMode::Holding);
         c.handle(&setpoint(1, 0.505), 0.001);
-        assert_eq!(c.mode(), ControllerMode::Tracking);
+        assert_eq!(c.mode(), RobotMode::Tracking);
         let s = c.tick(0.04, 0.001);
-        assert_eq!((s.mode, s.last_command_seq), (ControllerMode::Tracking, 1));
+        assert_eq!((s.mode, s.last_command_seq), (RobotMode::Tracking, 1));
         let s = c.tick(0.0515, 0.001);
-        assert_eq!(s.mode, ControllerMode::Holding);
+        assert_eq!(s.mode, RobotMode::Holding);
         assert!(s.errors.contains(ErrorFlags::WATCHDOG));
         assert_eq!(c.stats().watchdog_holds, 1);
     }
@@ -485,12 +482,12 @@ mod tests {
         let mut c = core();
         c.open_session();
         c.handle(&setpoint(5, 0.6), 0.0);
-        assert_eq!(c.mode(), ControllerMode::Holding);
+        assert_eq!(c.mode(), RobotMode::Holding);
         let s = c.tick(0.001, 0.001);
         assert!(s.errors.contains(ErrorFlags::SETPOINT_REJECTED));
         assert_eq!((s.refusal, s.refused_setpoints), (Refusal::ResumeTooFar, 1));
         c.handle(&setpoint(6, 0.5), 0.002);
-        assert_eq!(c.mode(), ControllerMode::Tracking);
+        assert_eq!(c.mode(), RobotMode::Tracking);
         c.handle(
             &HostToNuc::Hold(Hold {
                 seq: 7,
@@ -498,7 +495,7 @@ mod tests {
             }),
             0.004,
         );
-        assert_eq!(c.mode(), ControllerMode::Holding);
+        assert_eq!(c.mode(), RobotMode::Holding);
     }
 
     #[test]
@@ -507,13 +504,10 @@ mod tests {
         c.open_session();
         c.handle(&setpoint(1, 0.5), 0.0);
         c.handle(&setpoint(2, 0.5005), 0.001); // 0.5 m/s
-        assert_eq!(c.mode(), ControllerMode::Tracking);
+        assert_eq!(c.mode(), RobotMode::Tracking);
         c.handle(&setpoint(3, 0.5035), 0.002); // 3 m/s
         let s = c.tick(0.002, 0.001);
-        assert_eq!(
-            (s.mode, s.refusal),
-            (ControllerMode::Holding, Refusal::Velocity)
-        );
+        assert_eq!((s.mode, s.refusal), (RobotMode::Holding, Refusal::Velocity));
         // 0 → 1.5 m/s within 1 ms: 1500 m/s².
         c.handle(&setpoint(4, 0.5005), 0.003);
         c.handle(&setpoint(5, 0.5005), 0.004);
@@ -521,7 +515,7 @@ mod tests {
         let s = c.tick(0.005, 0.001);
         assert_eq!(
             (s.mode, s.refusal),
-            (ControllerMode::Holding, Refusal::Acceleration)
+            (RobotMode::Holding, Refusal::Acceleration)
         );
         let mut c = core().with_workspace(NucWorkspace {
             min: Vector3::new(0.0, -0.5, 0.0),
@@ -533,7 +527,7 @@ mod tests {
         let s = c.tick(0.001, 0.001);
         assert_eq!(
             (s.mode, s.refusal, s.refused_setpoints),
-            (ControllerMode::Holding, Refusal::Workspace, 1)
+            (RobotMode::Holding, Refusal::Workspace, 1)
         );
         let st = c.stats();
         assert_eq!((st.refused_workspace, st.setpoints_rejected), (1, 1));
@@ -545,7 +539,7 @@ mod tests {
         c.open_session();
         c.model_mut().inject_fault(ErrorFlags::REFLEX);
         let s = c.tick(0.001, 0.001);
-        assert_eq!(s.mode, ControllerMode::Error);
+        assert_eq!(s.mode, RobotMode::Error);
         assert!(s.errors.contains(ErrorFlags::REFLEX));
         c.handle(&setpoint(1, 0.5), 0.002);
         assert_eq!(c.stats().setpoints_rejected, 1);
@@ -557,9 +551,6 @@ mod tests {
             0.003,
         );
         let s = c.tick(0.004, 0.001);
-        assert_eq!(
-            (s.mode, s.errors),
-            (ControllerMode::Holding, ErrorFlags::NONE)
-        );
+        assert_eq!((s.mode, s.errors), (RobotMode::Holding, ErrorFlags::NONE));
     }
 }

@@ -4,7 +4,7 @@
 //! evaluation drive the very same code.
 
 use avp_models::policy::{ActionChunk, Observation};
-use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
+use avp_protocol::nuc_link::{ErrorFlags, RobotMode};
 
 use super::observation::{History, NotReady, ObservationLayout, Sample, TimedState};
 use crate::motion::{Action, ChunkReport, MotionMode, Seconds, Setpoint, TimedActions, ACTION_DIM};
@@ -476,7 +476,7 @@ impl Controller {
     /// restart): then start over, at rest, at the measured pose.
     fn maybe_re_anchor(&mut self, s: &TimedState) {
         let refused =
-            s.errors.contains(ErrorFlags::SETPOINT_REJECTED) && s.mode == ControllerMode::Holding;
+            s.errors.contains(ErrorFlags::SETPOINT_REJECTED) && s.mode == RobotMode::Holding;
         let recent = self
             .last_re_anchor
             .is_some_and(|t| self.last_step.0 - t.0 < RE_ANCHOR_INTERVAL.0);
@@ -573,7 +573,7 @@ mod tests {
             pose: Pose::new(Vector3::new(0.5, 0.0, 0.3), UnitQuaternion::identity()),
             closure: 0.0,
             errors: ErrorFlags::NONE,
-            mode: ControllerMode::Tracking,
+            mode: RobotMode::Tracking,
         }
     }
 

@@ -26,7 +26,7 @@
 use std::collections::VecDeque;
 
 use avp_models::policy::Observation;
-use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
+use avp_protocol::nuc_link::{ErrorFlags, RobotMode};
 
 use crate::edge_link::TimedFrame;
 use crate::motion::{to_action, Action, Pose, Seconds, CONTROL_PERIOD};
@@ -52,7 +52,7 @@ pub struct TimedState {
     /// The NUC's error flags.
     pub errors: ErrorFlags,
     /// The NUC's controller mode.
-    pub mode: ControllerMode,
+    pub mode: RobotMode,
 }
 
 impl TimedState {
@@ -371,7 +371,7 @@ mod tests {
             pose: Pose::new(Vector3::new(x, 0.0, 0.3), UnitQuaternion::identity()),
             closure: 0.5,
             errors: ErrorFlags::NONE,
-            mode: ControllerMode::Tracking,
+            mode: RobotMode::Tracking,
         }
     }
 

@@ -423,7 +423,7 @@ mod tests {
     use crate::motion::Pose;
     use crate::run::observation::{TimedCloud, TimedState};
     use avp_dataset::ReplayBuffer;
-    use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
+    use avp_protocol::nuc_link::{ErrorFlags, RobotMode};
     use nalgebra::{UnitQuaternion, Vector3};
 
     fn feed(r: &mut Recorder, t: f64) {
@@ -433,7 +433,7 @@ mod tests {
             pose: Pose::new(Vector3::new(0.4 + t, 0.0, 0.3), UnitQuaternion::identity()),
             closure: 0.0,
             errors: ErrorFlags::NONE,
-            mode: ControllerMode::Idle,
+            mode: RobotMode::Idle,
         }));
         if us.is_multiple_of(10_000) {
             r.observe(Sample::Audio(TimedFrame {

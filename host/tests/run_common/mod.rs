@@ -14,7 +14,7 @@ use std::time::Duration;
 
 use avp_dataset::{Episode, EpisodeMeta, ReplayBufferWriter, Step};
 use avp_emulators::faults::FaultSpec;
-use avp_emulators::mcu::{Bench, BenchOptions, Pace};
+use avp_emulators::mcu::{Harness, HarnessOptions, Pace};
 use avp_emulators::nuc::{EmulatedNuc, FirstOrderRobot, NucConfig};
 use avp_host::run::cloud_stream::{spawn_server, StreamCloud};
 use avp_protocol::host_time;
@@ -40,7 +40,7 @@ pub fn tiny_policy(dir: &Path) -> PathBuf {
 }
 
 /// The emulated MCU on a pty, playing a click every 50 ms over noise, looping, in real time.
-pub fn bench() -> Bench {
+pub fn bench() -> Harness {
     let mut pcm = vec![0i16; 16_000];
     let mut seed = 1u32;
     for (i, s) in pcm.iter_mut().enumerate() {
@@ -52,7 +52,7 @@ pub fn bench() -> Bench {
             noise
         };
     }
-    Bench::start(BenchOptions {
+    Harness::start(HarnessOptions {
         pcm,
         qemu: false,
         firmware: PathBuf::new(),

@@ -96,7 +96,7 @@ pub struct Rig {
     pub dir: tempfile::TempDir,
     pub config: PathBuf,
     pub store: PathBuf,
-    _bench: avp_emulators::mcu::Bench,
+    _bench: avp_emulators::mcu::Harness,
     _nuc: avp_emulators::nuc::EmulatedNuc<avp_emulators::nuc::FirstOrderRobot>,
 }
 

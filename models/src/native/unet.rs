@@ -244,8 +244,8 @@ impl Stage {
     }
 }
 
-/// The arenas of one chunk.
-struct Workspace {
+/// The scratch arenas of one chunk: its activations.
+struct Scratch {
     f: AlignedVec<f32>,
     u: AlignedVec<u32>,
 }
@@ -291,7 +291,7 @@ pub struct NativeUnet {
     /// FiLM of the condition (one row) and of every step ([step][film_stride]).
     film_cond: usize,
     film_all: usize,
-    work: Mutex<Workspace>,
+    work: Mutex<Scratch>,
     solo: SoloFallback,
 }
 
@@ -751,7 +751,7 @@ impl NativeUnet {
         b.layout.bufs[x_in.buf].wants_bf = false;
         b.layout.bufs[z_in.buf].wants_bf = false;
         b.layout.finish();
-        let work = Mutex::new(Workspace {
+        let work = Mutex::new(Scratch {
             f: AlignedVec::zeroed(b.layout.f32_len),
             u: AlignedVec::zeroed(b.layout.u32_len.max(1)),
         });

@@ -1,5 +1,6 @@
-//! Motion primitives the scripted controllers share: where the pouring lip goes, how to find the
-//! container in a point cloud, and how to move a grasped handle along a door's arc.
+//! Motion primitives the scripted actors share: where the pouring lip goes, how to find the
+//! container in a point cloud, and how to move a grasped handle along a door's arc. (The
+//! host's `avp_host::motion` is another thing: its smoother and limits.)
 
 use nalgebra::{Vector2, Vector3};
 

@@ -1,4 +1,4 @@
-//! A learned policy ([`avp_models::policy::Policy`]) as a [`Controller`]: the fast experimental
+//! A learned policy ([`avp_models::policy::Policy`]) as an [`Actor`]: the fast experimental
 //! path for closed-loop evaluation of a checkpoint in the simulator ([`crate::policy_eval`]).
 //!
 //! Each control step it keeps the observation (the 10-D measured state, the point cloud and the
@@ -25,13 +25,13 @@ use avp_models::audio_encoder::dequantise_db;
 use avp_models::policy::{Observation as PolicyObservation, ObservationShape, Policy};
 use avp_models::ModelError;
 
-use crate::controller::Controller;
+use crate::actor::Actor;
 use crate::episode_end::{DoneRule, EpisodeEnd};
 use crate::pose::{Pose, POSE_DIM};
 use crate::task::Privileged;
 use crate::world::{Observation, FRAMES_PER_STEP};
 
-/// Settings of a [`PolicyController`].
+/// Settings of a [`PolicyActor`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PolicySettings {
     /// Steps between chunks (1 = re-plan every step; at most N_a).
@@ -62,7 +62,7 @@ struct Step {
 }
 
 /// A learned policy driving the simulated robot (see the module documentation).
-pub struct PolicyController<'p> {
+pub struct PolicyActor<'p> {
     policy: &'p Policy,
     shape: ObservationShape,
     settings: PolicySettings,
@@ -78,7 +78,7 @@ pub struct PolicyController<'p> {
     stats: PolicyStats,
 }
 
-impl<'p> PolicyController<'p> {
+impl<'p> PolicyActor<'p> {
     /// A controller for one episode. Errors when the policy's observation shapes are not what
     /// the simulator produces (10-D state, 64 mels, audio windows of whole wire frames).
     pub fn new(policy: &'p Policy, settings: PolicySettings) -> Result<Self, ModelError> {
@@ -120,7 +120,7 @@ impl<'p> PolicyController<'p> {
         &self.stats
     }
 
-    /// Appends a simulator observation to the history (what [`Controller::act`] does first).
+    /// Appends a simulator observation to the history (what [`Actor::act`] does first).
     pub fn push(&mut self, obs: &Observation) {
         self.steps.push(Step {
             state: obs.state,
@@ -183,7 +183,7 @@ impl<'p> PolicyController<'p> {
     }
 }
 
-impl Controller for PolicyController<'_> {
+impl Actor for PolicyActor<'_> {
     fn name(&self) -> &'static str {
         "policy"
     }

@@ -1,5 +1,6 @@
-//! The bench loop: MCU → fault injector → pty, host commands back, unplug and replug (under
-//! the same name or the next one), MCU reboots, and messages a test forges into the stream.
+//! The MCU harness: the loop MCU → fault injector → pty, host commands back, unplug and replug
+//! (under the same name or the next one), MCU reboots, and messages a test forges into the
+//! stream.
 
 use super::inprocess::InProcessMcu;
 use super::live::LivePcm;
@@ -22,9 +23,9 @@ pub enum Pace {
     Fast,
 }
 
-/// How to run the bench.
+/// How to run the harness.
 #[derive(Debug, Clone)]
-pub struct BenchOptions {
+pub struct HarnessOptions {
     /// 16 kHz mono PCM the microphone plays.
     pub pcm: Vec<i16>,
     /// Run the real firmware under QEMU (else the core in process).
@@ -43,9 +44,9 @@ pub struct BenchOptions {
     pub link: Option<PathBuf>,
 }
 
-/// What the bench did.
+/// What the harness did.
 #[derive(Debug, Clone, Default, PartialEq)]
-pub struct BenchReport {
+pub struct HarnessReport {
     /// Faults injected, frames lost to them.
     pub faults: FaultReport,
     /// Bytes delivered to the host.
@@ -54,9 +55,9 @@ pub struct BenchReport {
     pub bytes_from_host: u64,
 }
 
-/// Why the bench stopped abnormally.
+/// Why the harness stopped abnormally.
 #[derive(Debug, thiserror::Error)]
-pub enum BenchError {
+pub enum HarnessError {
     /// The device node.
     #[error(transparent)]
     Pty(#[from] PtyError),
@@ -68,7 +69,7 @@ pub enum BenchError {
     Unsupported(&'static str),
 }
 
-/// Chunks waiting for the host above which the bench stops taking MCU output (the MCU's own
+/// Chunks waiting for the host above which the harness stops taking MCU output (the MCU's own
 /// queue then fills and it drops frames, as with a host that does not read).
 const BACKLOG_LIMIT: usize = 24;
 /// Chunks written to the pty that are remembered, to tell which the host never read.
@@ -78,25 +79,27 @@ const LINGER: Duration = Duration::from_millis(200);
 /// The loop's tick.
 const TICK: Duration = Duration::from_micros(500);
 
-/// A running bench; the loop runs on its own thread.
-pub struct Bench {
+/// A running MCU harness (the emulated MCU on a pty, with its fault injector); the loop runs on its own thread.
+pub struct Harness {
     path: PathBuf,
-    report: Arc<Mutex<BenchReport>>,
+    report: Arc<Mutex<HarnessReport>>,
     forged: Arc<Mutex<Vec<Vec<u8>>>>,
     stop: Arc<AtomicBool>,
-    thread: Option<std::thread::JoinHandle<Result<(), BenchError>>>,
+    thread: Option<std::thread::JoinHandle<Result<(), HarnessError>>>,
 }
 
-impl Bench {
+impl Harness {
     /// Starts the MCU and exposes it on a pty.
-    pub fn start(options: BenchOptions) -> Result<Self, BenchError> {
+    pub fn start(options: HarnessOptions) -> Result<Self, HarnessError> {
         if options.qemu && options.faults.reboot.is_some() {
-            return Err(BenchError::Unsupported(
+            return Err(HarnessError::Unsupported(
                 "reboot faults need the in-process MCU (not --qemu)",
             ));
         }
         if options.faults.rename && options.link.is_none() {
-            return Err(BenchError::Unsupported("rename faults need a --link path"));
+            return Err(HarnessError::Unsupported(
+                "rename faults need a --link path",
+            ));
         }
         let mcu: Box<dyn Mcu> = if options.qemu {
             Box::new(QemuMcu::start(
@@ -116,9 +119,9 @@ impl Bench {
     }
 
     /// Starts the MCU hearing `pcm` live (the simulated world's audio as it is produced) and
-    /// exposes it on a pty; `options.pcm`, `pace` and `looping` do not apply. The bench is
+    /// exposes it on a pty; `options.pcm`, `pace` and `looping` do not apply. The harness is
     /// done once the stream is closed and everything was delivered.
-    pub fn start_live(options: BenchOptions, pcm: LivePcm) -> Result<Self, BenchError> {
+    pub fn start_live(options: HarnessOptions, pcm: LivePcm) -> Result<Self, HarnessError> {
         let mcu: Box<dyn Mcu> = if options.qemu {
             Box::new(QemuMcu::start_live(pcm, &qemu_options(&options))?)
         } else {
@@ -127,7 +130,7 @@ impl Bench {
         Self::launch(mcu, options)
     }
 
-    fn launch(mcu: Box<dyn Mcu>, options: BenchOptions) -> Result<Self, BenchError> {
+    fn launch(mcu: Box<dyn Mcu>, options: HarnessOptions) -> Result<Self, HarnessError> {
         let pty = Pty::open()?;
         let path = match &options.link {
             Some(link) => {
@@ -136,7 +139,7 @@ impl Bench {
             }
             None => pty.path().to_path_buf(),
         };
-        let report = Arc::new(Mutex::new(BenchReport::default()));
+        let report = Arc::new(Mutex::new(HarnessReport::default()));
         let forged = Arc::new(Mutex::new(Vec::new()));
         let stop = Arc::new(AtomicBool::new(false));
         let mut runner = Runner {
@@ -153,13 +156,13 @@ impl Bench {
             front_sent: 0,
             written: VecDeque::new(),
             report: report.clone(),
-            counts: BenchReport::default(),
+            counts: HarnessReport::default(),
         };
         let stop_flag = stop.clone();
         let thread = std::thread::Builder::new()
             .name("hil-bench".into())
             .spawn(move || runner.run(&stop_flag))
-            .expect("spawning the bench thread");
+            .expect("spawning the harness thread");
         Ok(Self {
             path,
             report,
@@ -186,18 +189,18 @@ impl Bench {
         }
     }
 
-    /// What the bench has done so far.
-    pub fn report(&self) -> BenchReport {
+    /// What the harness has done so far.
+    pub fn report(&self) -> HarnessReport {
         self.report.lock().map(|r| r.clone()).unwrap_or_default()
     }
 
-    /// True once the MCU finished and everything was delivered (or the bench failed).
+    /// True once the MCU finished and everything was delivered (or the harness failed).
     pub fn is_done(&self) -> bool {
         self.thread.as_ref().is_none_or(|t| t.is_finished())
     }
 
-    /// Stops the bench and returns its report.
-    pub fn stop(mut self) -> Result<BenchReport, BenchError> {
+    /// Stops the harness and returns its report.
+    pub fn stop(mut self) -> Result<HarnessReport, HarnessError> {
         self.stop.store(true, Ordering::Relaxed);
         let result = self
             .thread
@@ -207,7 +210,7 @@ impl Bench {
     }
 
     /// Waits for the MCU to finish (audio over, everything delivered).
-    pub fn wait(mut self) -> Result<BenchReport, BenchError> {
+    pub fn wait(mut self) -> Result<HarnessReport, HarnessError> {
         let result = self
             .thread
             .take()
@@ -216,7 +219,7 @@ impl Bench {
     }
 }
 
-impl Drop for Bench {
+impl Drop for Harness {
     fn drop(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
         if let Some(t) = self.thread.take() {
@@ -225,7 +228,7 @@ impl Drop for Bench {
     }
 }
 
-fn qemu_options(options: &BenchOptions) -> QemuOptions {
+fn qemu_options(options: &HarnessOptions) -> QemuOptions {
     QemuOptions {
         firmware: options.firmware.clone(),
         pace: options.pace,
@@ -237,9 +240,9 @@ fn qemu_options(options: &BenchOptions) -> QemuOptions {
 
 struct Runner {
     mcu: Box<dyn Mcu>,
-    /// Messages to send as if from the MCU ([`Bench::forge`]).
+    /// Messages to send as if from the MCU ([`Harness::forge`]).
     forged: Arc<Mutex<Vec<Vec<u8>>>>,
-    /// Bench time of the next reboot fault.
+    /// Harness time of the next reboot fault.
     next_reboot_us: u64,
     pty: Option<Pty>,
     link: Option<PathBuf>,
@@ -249,12 +252,12 @@ struct Runner {
     front_sent: usize,
     /// Chunks written to the current pty: (stream offset of their end, chunk).
     written: VecDeque<(u64, Chunk)>,
-    report: Arc<Mutex<BenchReport>>,
-    counts: BenchReport,
+    report: Arc<Mutex<HarnessReport>>,
+    counts: HarnessReport,
 }
 
 impl Runner {
-    fn run(&mut self, stop: &AtomicBool) -> Result<(), BenchError> {
+    fn run(&mut self, stop: &AtomicBool) -> Result<(), HarnessError> {
         let start = Instant::now();
         let mut phase = LinkPhase::Up;
         let mut raw = Vec::new();
@@ -357,7 +360,7 @@ impl Runner {
         }
     }
 
-    fn transition(&mut self, from: LinkPhase, to: LinkPhase) -> Result<(), BenchError> {
+    fn transition(&mut self, from: LinkPhase, to: LinkPhase) -> Result<(), HarnessError> {
         match (from, to) {
             (_, LinkPhase::Unplugged) => {
                 // Pulling the cable: the device node vanishes, bytes in flight are lost.
