@@ -2,14 +2,14 @@
 //! with the rollout's outcome y (pouring: the poured volume in mL; cabinet: S).
 //!
 //! Each rollout runs through the direct loop with its steps recorded; the steps are then fed
-//! again through a fresh [`PolicyController`] so that z_t at every control step (10 Hz) comes
+//! again through a fresh [`PolicyActor`] so that z_t at every control step (10 Hz) comes
 //! from exactly the observation the policy acted on at that step.
 
 use avp_models::policy::Policy;
 
 use crate::episode::StepRecord;
 use crate::error::HilError;
-use crate::policy_controller::{PolicyController, PolicySettings};
+use crate::policy_actor::{PolicyActor, PolicySettings};
 use crate::policy_eval::{model_error, run_policy_episode};
 use crate::score::Verdict;
 use crate::task::Outcome;
@@ -40,7 +40,7 @@ fn latents(
     settings: PolicySettings,
     steps: &[StepRecord],
 ) -> Result<Vec<Vec<f64>>, HilError> {
-    let mut ctl = PolicyController::new(policy, settings).map_err(model_error)?;
+    let mut ctl = PolicyActor::new(policy, settings).map_err(model_error)?;
     let mut out = Vec::with_capacity(steps.len());
     for (k, s) in steps.iter().enumerate() {
         ctl.push(&Observation {

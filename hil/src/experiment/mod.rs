@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::collect::{self, CollectArgs};
 use crate::container::ContainerId;
-use crate::controller::ControllerKind;
+use crate::actor::ScriptedActor;
 use crate::error::HilError;
 use crate::mutual_information::{self, Samples};
 use crate::parallel::{default_threads, episode_seed};
@@ -366,7 +366,7 @@ impl RunDir {
             out: out.clone(),
             overwrite: out.exists(),
             resume,
-            controller: ControllerKind::Expert,
+            controller: ScriptedActor::Expert,
             points: budget.points,
             noise: budget.noise(task),
             threads: Some(threads),
@@ -500,5 +500,5 @@ fn mutual_information(
 /// Writes `value` as pretty JSON, atomically and durably.
 fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), HilError> {
     let bytes = serde_json::to_vec_pretty(value).map_err(|e| HilError::Runtime(e.to_string()))?;
-    avp_models::durable::write_atomic(path, &bytes).map_err(|e| HilError::io(path, e))
+    avp_dataset::durable::write_atomic(path, &bytes).map_err(|e| HilError::io(path, e))
 }

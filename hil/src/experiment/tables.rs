@@ -14,7 +14,7 @@ use plotters::prelude::*;
 use super::plan::{Budget, Cell, ABLATIONS, COMPARED, NOVEL_CONTAINERS};
 use super::{CellResult, RunSpec};
 use crate::container::ContainerId;
-use crate::controller::ControllerKind;
+use crate::actor::ScriptedActor;
 use crate::diagnose::{self, pm, Row, Stats};
 use crate::error::HilError;
 use crate::mutual_information::BIAS_NOTE;
@@ -100,7 +100,7 @@ fn pooled(
     let c = (task == TaskKind::Pour).then_some(container);
     Ok(Pooled {
         row: (!verdicts.is_empty())
-            .then(|| diagnose::summarise(task, c, ControllerKind::Expert, &verdicts)),
+            .then(|| diagnose::summarise(task, c, ScriptedActor::Expert, &verdicts)),
         seeds: n_seeds,
     })
 }
@@ -216,7 +216,7 @@ pub fn write(
 }
 
 fn write_file(path: &Path, text: &str) -> Result<(), HilError> {
-    avp_models::durable::write_atomic(path, text.as_bytes()).map_err(|e| HilError::io(path, e))
+    avp_dataset::durable::write_atomic(path, text.as_bytes()).map_err(|e| HilError::io(path, e))
 }
 
 fn tasks_of(spec: &RunSpec) -> Vec<TaskKind> {

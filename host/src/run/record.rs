@@ -22,7 +22,7 @@
 use std::collections::VecDeque;
 use std::path::PathBuf;
 
-use avp_models::dataset::{
+use avp_dataset::{
     DatasetError, Episode, EpisodeMeta, ReplayBufferWriter, Step, FRAMES_PER_STEP, N_MELS,
 };
 
@@ -400,7 +400,7 @@ pub fn open_writer(
             return Err(DatasetError::Exists(store.to_path_buf()));
         }
         // The writer appends to a partial store only: reopen the published one as such.
-        avp_models::durable::rename(store, &partial).map_err(|e| DatasetError::Io {
+        avp_dataset::durable::rename(store, &partial).map_err(|e| DatasetError::Io {
             path: store.to_path_buf(),
             message: e.to_string(),
         })?;
@@ -422,8 +422,8 @@ mod tests {
     use crate::edge_link::{FrameRecord, TimedFrame};
     use crate::motion::Pose;
     use crate::run::observation::{TimedCloud, TimedState};
-    use avp_models::dataset::ReplayBuffer;
-    use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
+    use avp_dataset::ReplayBuffer;
+    use avp_protocol::nuc_link::{ErrorFlags, RobotMode};
     use nalgebra::{UnitQuaternion, Vector3};
 
     fn feed(r: &mut Recorder, t: f64) {
@@ -433,7 +433,7 @@ mod tests {
             pose: Pose::new(Vector3::new(0.4 + t, 0.0, 0.3), UnitQuaternion::identity()),
             closure: 0.0,
             errors: ErrorFlags::NONE,
-            mode: ControllerMode::Idle,
+            mode: RobotMode::Idle,
         }));
         if us.is_multiple_of(10_000) {
             r.observe(Sample::Audio(TimedFrame {
