@@ -181,7 +181,11 @@ fn a_short_run_exits_0_and_its_log_can_be_drawn() {
         assert!(kinds.iter().any(|k| k == kind), "no {kind} record");
     }
     // Every wire frame, as received: 100 a second, in order, 64 codes each.
-    let records = avp_host::run::log::read(&log).unwrap();
+    let contents = avp_host::run::log::read(&log).unwrap();
+    let records = contents.records;
+    // Every line the writer wrote is a record this build knows, whole.
+    assert_eq!((records.len(), contents.cut_off), (kinds.len(), None));
+    assert!(!records.contains(&avp_host::run::log::Record::Other));
     let frames: Vec<_> = records
         .iter()
         .filter_map(|r| match r {

@@ -10,6 +10,7 @@ use std::time::Duration;
 use avp_host::edge_link::{FrameRecord, TimedFrame};
 use avp_host::motion::{Pose, Seconds};
 use avp_host::run::inference::ActionSource;
+use avp_host::run::log::Record;
 use avp_host::run::{
     controller_config, Controller, RunConfig, RunOptions, Sample, TimedCloud, TimedState,
 };
@@ -194,19 +195,28 @@ fn real_time_a_slow_inference_is_logged_late() {
     assert!(s.late_chunks >= 3, "{s:?}");
     assert!(s.stale_actions >= 2 * s.chunks_accepted, "{s:?}");
     assert!(s.max_latency.0 >= 0.2);
-    let text = std::fs::read_to_string(&log).unwrap();
-    let chunks: Vec<serde_json::Value> = text
-        .lines()
-        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .filter(|v| v["type"] == "chunk")
+    let records = avp_host::run::log::read(&log).unwrap().records;
+    let chunks: Vec<&Record> = records
+        .iter()
+        .filter(|r| matches!(r, Record::Chunk { .. }))
         .collect();
     assert!(chunks.len() >= 3);
     for c in &chunks {
-        assert_eq!(c["late"], true, "{c}");
-        assert!(c["latency_s"].as_f64().unwrap() >= 0.2);
-        if c["accepted"] == true {
-            assert!(c["dropped_stale"].as_u64().unwrap() >= 2, "{c}");
+        let Record::Chunk {
+            late,
+            latency_s,
+            accepted,
+            dropped_stale,
+            ..
+        } = c
+        else {
+            unreachable!()
+        };
+        assert!(*late, "{c:?}");
+        assert!(*latency_s >= 0.2);
+        if *accepted {
+            assert!(*dropped_stale >= 2, "{c:?}");
         }
     }
-    assert!(text.lines().any(|l| l.contains("\"type\":\"end\"")));
+    assert!(records.iter().any(|r| matches!(r, Record::End { .. })));
 }

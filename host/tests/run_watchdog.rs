@@ -8,6 +8,7 @@ mod run_common;
 use std::time::{Duration, Instant};
 
 use avp_host::motion::{MotionMode, Seconds};
+use avp_host::run::log::Record;
 use avp_host::run::runner::policy_factory;
 use avp_host::run::{RunConfig, RunHandle, RunOptions};
 use avp_host::safety::{HoldReason, Sensor, WatchdogConfig};
@@ -100,11 +101,13 @@ fn assert_holds_still(h: &RunHandle) {
     assert_eq!(b.velocity.linear.norm(), 0.0);
 }
 
-fn log_has(log: &std::path::Path, needle: &str) -> bool {
-    std::fs::read_to_string(log)
+/// Whether the run log has a hold whose reason starts with `reason`.
+fn log_has_hold(log: &std::path::Path, reason: &str) -> bool {
+    avp_host::run::log::read(log)
         .unwrap()
-        .lines()
-        .any(|l| l.contains(needle))
+        .records
+        .iter()
+        .any(|r| matches!(r, Record::Hold { reason: why, .. } if why.starts_with(reason)))
 }
 
 /// Stops the run smoothly and returns its report.
@@ -193,7 +196,7 @@ fn killing_the_nuc_holds_within_one_watchdog_period() {
             ..
         }
     )));
-    assert!(log_has(&log, "\"reason\":\"robot state stale for"));
+    assert!(log_has_hold(&log, "robot state stale for"));
 }
 
 #[test]

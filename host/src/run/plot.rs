@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Quaternion, UnitQuaternion};
 use plotters::prelude::*;
 
-use super::log::{frame_grid, read as read_log, Record};
+use super::log::{frame_grid, read as read_log, LogError, Record};
 use crate::figure::{
     draw_err, event_lines, legend, line, marker_legend, padded_range, spans, spectrogram_panel,
     time_chart, Area, Chart, DrawError, Marker, ORANGE,
@@ -21,7 +21,10 @@ use crate::motion::rotation::tilt_from_vertical;
 /// Why the log could not be drawn.
 #[derive(Debug, thiserror::Error)]
 pub enum PlotError {
-    /// Reading the log or writing the figure.
+    /// The log could not be read, or a line of it is not a record.
+    #[error(transparent)]
+    Log(#[from] LogError),
+    /// Writing the figure.
     #[error("{path}: {message}")]
     Io {
         /// The file.
@@ -64,10 +67,14 @@ pub struct Series {
 
 /// Reads a run log.
 pub fn read(path: &Path) -> Result<Series, PlotError> {
-    let records = read_log(path).map_err(|e| PlotError::Io {
-        path: path.into(),
-        message: e.to_string(),
-    })?;
+    let contents = read_log(path)?;
+    if let Some(line) = contents.cut_off {
+        tracing::warn!(
+            "{}: line {line} cut off (the run was killed?): left out",
+            path.display()
+        );
+    }
+    let records = contents.records;
     let t0 = records.iter().find_map(Record::t).unwrap_or(0.0);
     let mut s = Series::default();
     let mut hold_since: Option<f64> = None;
@@ -290,9 +297,12 @@ mod tests {
     use super::*;
 
     fn frame_line(t: f64, seq: u32) -> String {
-        let mel = vec![120u8; avp_edge::N_MELS];
-        serde_json::json!({"type": "frame", "t": t + 0.004, "frame_t": t, "seq": seq, "mel": mel})
-            .to_string()
+        let mel = [120u8; avp_edge::N_MELS];
+        let mel = mel.map(|c| c.to_string()).join(",");
+        format!(
+            r#"{{"type":"frame","t":{},"frame_t":{t},"seq":{seq},"mel":[{mel}]}}"#,
+            t + 0.004
+        )
     }
 
     #[test]
@@ -303,15 +313,15 @@ mod tests {
         let down = r#""q":[1,0,0,0]"#;
         let tilted = r#""q":[0.965926,0,0.258819,0]"#;
         let mut lines = vec![
-            r#"{"type":"start","t":10.0}"#.to_string(),
-            format!(r#"{{"type":"setpoint","t":10.1,"p":[0.5,0,0.3],{down},"g":0.0,"measured":[0.5,0,0.3]}}"#),
-            r#"{"type":"chunk","t":10.15,"t_obs":10.1,"latency_s":0.05,"late":false,"accepted":true,"error":null}"#.into(),
-            r#"{"type":"chunk","t":10.18,"t_obs":10.12,"latency_s":0.06,"late":false,"accepted":false,"error":"action 3: not finite"}"#.into(),
+            r#"{"type":"start","t":10.0,"config":"robot.toml","audio":"edge","point_cloud":"replay","nuc":"172.16.0.2:47800","policy":null,"stream_rate_hz":1000.0}"#.to_string(),
+            format!(r#"{{"type":"setpoint","t":10.1,"p":[0.5,0,0.3],{down},"g":0.0,"v":[0,0,0],"mode":"Holding","measured":[0.5,0,0.3],"hold":null}}"#),
+            r#"{"type":"chunk","t":10.15,"id":1,"t_obs":10.1,"latency_s":0.05,"late":false,"accepted":true,"dropped_stale":0,"error":null,"actions":[[10.2,0.5,0,0.3,0]]}"#.into(),
+            r#"{"type":"chunk","t":10.18,"id":2,"t_obs":10.12,"latency_s":0.06,"late":false,"accepted":false,"dropped_stale":0,"error":"action 3: not finite","actions":[[10.22,null,0,0.3,0]]}"#.into(),
             r#"{"type":"hold","t":10.2,"reason":"audio stale for 210 ms"}"#.into(),
-            format!(r#"{{"type":"setpoint","t":10.3,"p":[0.51,0,0.3],{tilted},"g":0.1,"measured":null}}"#),
+            format!(r#"{{"type":"setpoint","t":10.3,"p":[0.51,0,0.3],{tilted},"g":0.1,"v":[0,0,0],"mode":"Tracking","measured":null,"hold":"audio stale for 210 ms"}}"#),
         ];
         lines.extend((0..30).map(|k| frame_line(10.0 + k as f64 * 0.01, k)));
-        lines.push(r#"{"type":"end","t":10.4}"#.into());
+        lines.push(r#"{"type":"end","t":10.4,"stats":"","smoother":"","error":null}"#.into());
         std::fs::write(&log, lines.join("\n")).unwrap();
         let s = read(&log).unwrap();
         let close = |a: f64, b: f64| (a - b).abs() < 1e-9;
@@ -350,8 +360,7 @@ mod tests {
     fn without_frames_there_is_no_spectrogram() {
         let dir = tempfile::tempdir().unwrap();
         let log = dir.path().join("run.jsonl");
-        let line =
-            r#"{"type":"setpoint","t":1.0,"p":[0.5,0,0.3],"q":[1,0,0,0],"g":0.0,"measured":null}"#;
+        let line = r#"{"type":"setpoint","t":1.0,"p":[0.5,0,0.3],"q":[1,0,0,0],"g":0.0,"v":[0,0,0],"mode":"Holding","measured":null,"hold":null}"#;
         std::fs::write(&log, line).unwrap();
         let file = plot(&log, dir.path()).unwrap();
         let text = std::fs::read_to_string(file).unwrap();
@@ -362,7 +371,52 @@ mod tests {
     fn a_log_without_setpoints_is_an_error() {
         let dir = tempfile::tempdir().unwrap();
         let log = dir.path().join("run.jsonl");
-        std::fs::write(&log, r#"{"type":"start","t":1.0}"#).unwrap();
+        std::fs::write(&log, r#"{"type":"resume","t":1.0}"#).unwrap();
         assert!(matches!(read(&log), Err(PlotError::Empty(_))));
+    }
+
+    #[test]
+    fn a_log_from_the_writer_is_drawn() {
+        let dir = tempfile::tempdir().unwrap();
+        let log = dir.path().join("run.jsonl");
+        super::super::log::tests::write_every_kind(&log);
+        let s = read(&log).unwrap();
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-9;
+        assert_eq!(s.commanded.len(), 2);
+        assert!(close(s.commanded[0].0, 0.1) && close(s.commanded[1].1[0], 0.51));
+        assert!(s.tilt[0].1.abs() < 1e-6, "pointing down is upright");
+        assert_eq!(s.measured.len(), 1);
+        assert_eq!(s.holds.len(), 1);
+        assert!(close(s.holds[0].0, 0.2) && close(s.holds[0].1, 0.4));
+        assert_eq!(s.chunks.len(), 2);
+        assert!(s.chunks[0].2 && !s.chunks[1].2);
+        assert!(close(s.chunks[0].1, 0.05));
+        assert_eq!(s.refused.len(), 1);
+        assert!(close(s.refused[0], 0.12));
+        assert_eq!(s.frames.len(), avp_edge::N_MELS);
+        assert!(plot(&log, &dir.path().join("fig")).is_ok());
+    }
+
+    #[test]
+    fn a_malformed_log_is_refused_with_its_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let log = dir.path().join("run.jsonl");
+        let line = r#"{"type":"setpoint","t":1.0,"p":[0.5,0,0.3],"q":[1,0,0,0],"g":0.0,"v":[0,0,0],"mode":"Holding","measured":null,"hold":null}"#;
+        std::fs::write(
+            &log,
+            format!(
+                "{line}
+{}
+",
+                line.replace("\"p\"", "\"position\"")
+            ),
+        )
+        .unwrap();
+        let e = read(&log).unwrap_err();
+        assert!(
+            matches!(e, PlotError::Log(LogError::Malformed { line: 2, .. })),
+            "{e}"
+        );
+        assert!(e.to_string().contains("missing field `p`"), "{e}");
     }
 }

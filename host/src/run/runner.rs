@@ -14,12 +14,11 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use avp_models::policy::Policy;
-use serde_json::json;
 
 use super::config::{ConfigError, RunConfig};
 use super::controller::{Controller, ControllerConfig, ControllerError, ControllerStats, Event};
 use super::inference::{ActionSource, InferenceWorker, WorkerError};
-use super::log::RunLog;
+use super::log::{Record, RunLog};
 use super::observation::{ObservationLayout, Sample};
 use super::record::{open_writer, Boundary, Recorder};
 use super::sources::{robot_sample, SourceError, SourceEvent, Sources};
@@ -360,16 +359,17 @@ impl Loop {
             .policy
             .as_ref()
             .map(|p| p.checkpoint.display().to_string());
-        let fields = json!({
-            "config": self.config.file,
-            "audio": audio,
-            "point_cloud": cloud,
-            "nuc": self.config.robot.nuc,
-            "policy": policy,
-            "stream_rate_hz": self.config.control.stream_rate_hz,
-        });
+        let start = Record::Start {
+            t: Seconds::now().0,
+            config: self.config.file.clone(),
+            audio,
+            point_cloud: cloud,
+            nuc: self.config.robot.nuc.clone(),
+            policy,
+            stream_rate_hz: self.config.control.stream_rate_hz,
+        };
         if let Some(log) = self.log.as_mut() {
-            log.write("start", Seconds::now(), fields);
+            log.record(start);
         }
     }
 
@@ -560,17 +560,14 @@ impl Loop {
         }
         if let Some(log) = self.log.as_mut() {
             let ms = |a: Option<Seconds>| a.map(|a| (a.0 * 1e3).round());
-            log.write(
-                "status",
-                now,
-                json!({
-                    "rate_hz": (rate * 10.0).round() / 10.0,
-                    "latency_ms": (stats.last_latency.0 * 1e3).round(),
-                    "ages_ms": [ms(ages[0]), ms(ages[1]), ms(ages[2])],
-                    "hold": hold.map(|h| h.to_string()),
-                    "line": text,
-                }),
-            );
+            log.record(Record::Status {
+                t: now.0,
+                rate_hz: rate.is_finite().then(|| (rate * 10.0).round() / 10.0),
+                latency_ms: (stats.last_latency.0 * 1e3).round(),
+                ages_ms: ages.map(ms),
+                hold: hold.map(|h| h.to_string()),
+                line: text,
+            });
             log.flush();
         }
     }
@@ -588,12 +585,12 @@ impl Loop {
         let stats = *self.controller.stats();
         let smoother = *self.controller.smoother_stats();
         if let Some(log) = self.log.as_mut() {
-            log.write(
-                "end",
-                end,
-                json!({"stats": format!("{stats:?}"), "smoother": format!("{smoother:?}"),
-                       "error": failure.as_ref().map(|e| e.to_string())}),
-            );
+            log.record(Record::End {
+                t: end.0,
+                stats: format!("{stats:?}"),
+                smoother: format!("{smoother:?}"),
+                error: failure.as_ref().map(|e| e.to_string()),
+            });
             log.flush();
         }
         if !self.quiet {
