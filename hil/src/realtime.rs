@@ -639,7 +639,12 @@ impl Session {
         drop(self.bench.take());
         drop(self.clouds.take());
         let received = std::mem::take(&mut *lock(&self.received));
-        let records = run_log::read(&files.log).map_err(|e| HilError::io(&files.log, e))?;
+        let contents =
+            run_log::read(&files.log).map_err(|e| HilError::Runtime(format!("run log: {e}")))?;
+        if let Some(line) = contents.cut_off {
+            tracing::warn!("{}: line {line} cut off: left out", files.log.display());
+        }
+        let records = contents.records;
         let log = RunLogSummary::new(&records);
         let offset = clock_offset_us(&received);
         let killed = kill.and(ran.killed_us);
@@ -917,7 +922,7 @@ impl RunLogSummary {
                         out.chunks.push((*t_obs, *t));
                     }
                 }
-                Record::Onset { t, frame_t } => out.onsets.push((*frame_t, *t)),
+                Record::Onset { t, frame_t, .. } => out.onsets.push((*frame_t, *t)),
                 Record::Hold { t, reason } => out.holds.push((*t, Some(reason.clone()))),
                 Record::Resume { t } => out.holds.push((*t, None)),
                 _ => {}
@@ -1071,6 +1076,51 @@ mod tests {
         // Still holding from 4 s at a kill at 4.2 s: held at once.
         let (after, why) = log.first_hold_after(4_200_000, offset).unwrap();
         assert_eq!((after, why.as_str()), (0.0, "stop"));
+    }
+
+    #[test]
+    fn the_summary_reads_what_the_run_log_writer_wrote() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("run.jsonl");
+        let mut log = run_log::RunLog::create(&path).unwrap();
+        let chunk = |t: f64, t_obs: f64, accepted: bool| Record::Chunk {
+            t,
+            id: 1,
+            t_obs,
+            latency_s: t - t_obs,
+            late: false,
+            accepted,
+            dropped_stale: 0,
+            error: (!accepted).then(|| "not finite".into()),
+            actions: vec![],
+        };
+        log.record(Record::Onset {
+            t: 6.012,
+            frame_t: 6.001,
+            seq: 600,
+            strength: Some(9.0),
+        });
+        log.record(chunk(6.03, 6.005, true));
+        log.record(chunk(6.08, 6.02, false));
+        log.record(chunk(6.1, 6.05, true));
+        log.record(Record::Hold {
+            t: 6.2,
+            reason: "stop".into(),
+        });
+        log.record(Record::Resume { t: 6.4 });
+        drop(log);
+        let contents = run_log::read(&path).unwrap();
+        assert_eq!(contents.cut_off, None);
+        let log = RunLogSummary::new(&contents.records);
+        let ms: Vec<f64> = log.latency_ms.iter().map(|l| l.round()).collect();
+        assert_eq!(ms, [25.0, 60.0, 50.0]);
+        assert_eq!(log.chunks, [(6.005, 6.03), (6.05, 6.1)], "accepted only");
+        assert_eq!(log.onsets, [(6.001, 6.012)]);
+        assert_eq!(log.holds, [(6.2, Some("stop".into())), (6.4, None)]);
+        // A click at 6.0 s: heard 12 ms later, answered by the first chunk observed after.
+        let c = log.click_latency(6_000_000, 0).unwrap();
+        assert!((c.to_host_ms - 12.0).abs() < 1e-6, "{c:?}");
+        assert!((c.to_setpoint_ms - 101.0).abs() < 1e-6, "{c:?}");
     }
 
     #[test]

@@ -116,7 +116,7 @@ mod tests {
     use crate::container::ContainerId;
     use crate::task::TaskKind;
     use crate::world::World;
-    use avp_host::run::log::FrameLine;
+    use avp_host::run::log::{FrameLine, RunLog};
 
     #[test]
     fn run_log_times_land_on_the_episode_clock() {
@@ -159,18 +159,31 @@ mod tests {
             },
             Record::Chunk {
                 t: 3.04,
+                id: 7,
                 t_obs: 3.01,
                 latency_s: 0.03,
                 late: false,
                 accepted: false,
+                dropped_stale: 0,
                 error: Some("not finite".into()),
+                actions: vec![[Some(3.11), None, None, None, None]],
             },
             Record::Hold {
                 t: 9.0,
                 reason: "stop".into(),
             },
         ]);
-        let trace = rec.finish(&records, offset);
+        // Through the run log's writer and reader, as the bench gets them.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("run.jsonl");
+        let mut log = RunLog::create(&path).unwrap();
+        for r in &records {
+            log.record(r.clone());
+        }
+        drop(log);
+        let read = avp_host::run::log::read(&path).unwrap();
+        assert_eq!((read.records.len(), read.cut_off), (records.len(), None));
+        let trace = rec.finish(&read.records, offset);
         assert_eq!(
             trace.frames.len(),
             111,
