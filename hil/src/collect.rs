@@ -11,7 +11,7 @@ use std::time::Instant;
 
 use avp_models::dataset::{Episode, EpisodeMeta, ReplayBuffer, ReplayBufferWriter, Step};
 use indicatif::{ProgressBar, ProgressStyle};
-use serde_json::json;
+use serde::{Deserialize, Serialize};
 
 use crate::container::ContainerId;
 use crate::controller::ControllerKind;
@@ -189,12 +189,8 @@ fn check_resumed(args: &CollectArgs, done: usize) -> Result<(), HilError> {
             )));
         }
     }
-    let side = sidecar_path(&partial, 0);
-    let noise = std::fs::read_to_string(&side)
-        .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-        .and_then(|v| v["noise"].as_f64())
-        .unwrap_or(0.0);
+    // A store without sidecars was collected without noise.
+    let noise = read_sidecar(&partial, 0)?.map_or(0.0, |s| s.noise);
     if noise != args.noise {
         return Err(HilError::BadInput(format!(
             "{}: was collected with --noise {noise}, not {}",
@@ -244,32 +240,110 @@ pub fn to_dataset_episode(r: &EpisodeResult, n_points: usize) -> Result<Episode,
     Ok(ep)
 }
 
-/// The simulator's record of an episode (kept beside the arrays under `hil/`).
-pub fn sidecar(index: usize, r: &EpisodeResult, noise: f64) -> serde_json::Value {
+/// The simulator's record of an episode, kept beside the arrays as `hil/episode_NNNNNN.json`
+/// ([`sidecar_path`]): written by `collect`, read back ([`read_sidecar`]) by `--resume` (its
+/// noise) and by `avp-hil render` (its trace).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Sidecar {
+    pub index: usize,
+    pub task: String,
+    pub container: String,
+    pub seed: u64,
+    pub controller: String,
+    /// The `--noise` it was collected with.
+    pub noise: f64,
+    pub metric: f64,
+    pub failed: bool,
+    pub timed_out: bool,
+    pub outcome: SidecarOutcome,
+    /// What [`Sidecar::trace`] is.
+    pub trace_name: TraceName,
+    /// The decisive state at each step.
+    pub trace: Vec<f64>,
+}
+
+/// The outcome's details (a JSON object of the task's fields).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum SidecarOutcome {
+    Pour {
+        air_column_m: f64,
+        spilled_m3: f64,
+        spilled: bool,
+        poured_m3: f64,
+    },
+    Cabinet {
+        d_slide_m: f64,
+        d_disp_m: f64,
+        theta_rot_rad: f64,
+        latched: bool,
+        max_opening_rad: f64,
+        score: f64,
+    },
+}
+
+/// The state a sidecar's trace follows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TraceName {
+    /// Pouring: the air column above the liquid (m).
+    AirColumnM,
+    /// Cabinet: the door's angle (rad).
+    DoorAngleRad,
+}
+
+/// The simulator's record of episode `index` of `r`.
+pub fn sidecar(index: usize, r: &EpisodeResult, noise: f64) -> Sidecar {
     let (trace_name, outcome) = match r.verdict.outcome {
         Outcome::Pour(p) => (
-            "air_column_m",
-            json!({"air_column_m": p.air_column_m, "spilled_m3": p.spilled_m3, "spilled": p.spilled, "poured_m3": p.poured_m3}),
+            TraceName::AirColumnM,
+            SidecarOutcome::Pour {
+                air_column_m: p.air_column_m,
+                spilled_m3: p.spilled_m3,
+                spilled: p.spilled,
+                poured_m3: p.poured_m3,
+            },
         ),
         Outcome::Cabinet(c) => (
-            "door_angle_rad",
-            json!({"d_slide_m": c.d_slide_m, "d_disp_m": c.d_disp_m, "theta_rot_rad": c.theta_rot_rad, "latched": c.latched, "max_opening_rad": c.max_opening_rad, "score": c.score}),
+            TraceName::DoorAngleRad,
+            SidecarOutcome::Cabinet {
+                d_slide_m: c.d_slide_m,
+                d_disp_m: c.d_disp_m,
+                theta_rot_rad: c.theta_rot_rad,
+                latched: c.latched,
+                max_opening_rad: c.max_opening_rad,
+                score: c.score,
+            },
         ),
     };
-    json!({
-        "index": index,
-        "task": r.spec.task.name(),
-        "container": container_name(r.spec.task, r.spec.container),
-        "seed": r.spec.seed,
-        "controller": r.controller.name(),
-        "noise": noise,
-        "metric": r.verdict.metric(),
-        "failed": r.verdict.failed(),
-        "timed_out": r.verdict.timed_out,
-        "outcome": outcome,
-        "trace_name": trace_name,
-        "trace": r.steps.iter().map(|s| s.trace).collect::<Vec<_>>(),
-    })
+    Sidecar {
+        index,
+        task: r.spec.task.name().into(),
+        container: container_name(r.spec.task, r.spec.container),
+        seed: r.spec.seed,
+        controller: r.controller.name().into(),
+        noise,
+        metric: r.verdict.metric(),
+        failed: r.verdict.failed(),
+        timed_out: r.verdict.timed_out,
+        outcome,
+        trace_name,
+        trace: r.steps.iter().map(|s| s.trace).collect(),
+    }
+}
+
+/// The sidecar of episode `index` in the store at `store`: None when it has none (a store
+/// from elsewhere), an error (exit 2) when the file is not a sidecar.
+pub fn read_sidecar(store: &Path, index: usize) -> Result<Option<Sidecar>, HilError> {
+    let path = sidecar_path(store, index);
+    let text = match std::fs::read_to_string(&path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(HilError::io(&path, e)),
+    };
+    serde_json::from_str(&text)
+        .map(Some)
+        .map_err(|e| HilError::BadInput(format!("{}: not an episode record: {e}", path.display())))
 }
 
 /// Path of the sidecar of episode `index` inside a store directory.
@@ -338,8 +412,9 @@ pub fn run(args: &CollectArgs) -> Result<CollectSummary, HilError> {
         };
         // Durable before the episode is published, so a finished episode has its sidecar.
         let side = sidecar_path(&partial, i);
-        avp_models::durable::write_atomic(&side, sidecar(i, &r, args.noise).to_string().as_bytes())
-            .map_err(|e| HilError::io(&side, e))?;
+        let text = serde_json::to_vec(&sidecar(i, &r, args.noise))
+            .map_err(|e| HilError::Runtime(format!("episode {i}: {e}")))?;
+        avp_models::durable::write_atomic(&side, &text).map_err(|e| HilError::io(&side, e))?;
         writer.append_episode(&ep, &meta)?;
         metrics.push(r.verdict.score());
         failures += r.verdict.failed() as usize;
@@ -358,4 +433,70 @@ pub fn run(args: &CollectArgs) -> Result<CollectSummary, HilError> {
         metric: Stats::of(&metrics),
         failures,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn side(index: usize, outcome: SidecarOutcome, trace_name: TraceName) -> Sidecar {
+        Sidecar {
+            index,
+            task: "cabinet".into(),
+            container: "cabinet".into(),
+            seed: 7,
+            controller: "expert".into(),
+            noise: 0.25,
+            metric: 1.5,
+            failed: false,
+            timed_out: false,
+            outcome,
+            trace_name,
+            trace: vec![0.0, 0.5, 1.0],
+        }
+    }
+
+    #[test]
+    fn sidecars_read_back_as_written_or_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir(dir.path().join("hil")).unwrap();
+        let pour = SidecarOutcome::Pour {
+            air_column_m: 0.02,
+            spilled_m3: 0.0,
+            spilled: false,
+            poured_m3: 1e-4,
+        };
+        let cabinet = SidecarOutcome::Cabinet {
+            d_slide_m: 0.0,
+            d_disp_m: 0.01,
+            theta_rot_rad: 0.0,
+            latched: true,
+            max_opening_rad: 1.2,
+            score: 0.3,
+        };
+        let written = [
+            side(0, pour, TraceName::AirColumnM),
+            side(1, cabinet, TraceName::DoorAngleRad),
+        ];
+        for s in &written {
+            let text = serde_json::to_string(s).unwrap();
+            assert!(text.contains(r#""trace_name":""#), "{text}");
+            std::fs::write(sidecar_path(dir.path(), s.index), text).unwrap();
+        }
+        for s in &written {
+            assert_eq!(read_sidecar(dir.path(), s.index).unwrap().as_ref(), Some(s));
+        }
+        assert_eq!(read_sidecar(dir.path(), 2).unwrap(), None, "no sidecar");
+        let text = std::fs::read_to_string(sidecar_path(dir.path(), 0)).unwrap();
+        std::fs::write(
+            sidecar_path(dir.path(), 3),
+            text.replace("\"noise\"", "\"noize\""),
+        )
+        .unwrap();
+        let e = read_sidecar(dir.path(), 3).unwrap_err();
+        assert!(
+            matches!(&e, HilError::BadInput(m) if m.contains("missing field `noise`")),
+            "{e}"
+        );
+    }
 }

@@ -24,7 +24,6 @@ use avp_host::motion::Seconds;
 use avp_models::checkpoint::{self, MANIFEST_FILE, WEIGHTS_FILE};
 use avp_models::policy::{parse_device, Policy};
 use avp_models::ModelError;
-use serde_json::json;
 
 use crate::container::ContainerId;
 use crate::controller::ControllerKind;
@@ -612,29 +611,66 @@ fn write_traces(dir: &Path, name: &str, eps: &[PolicyEpisode]) -> Result<(), Hil
     Ok(())
 }
 
+/// One line of `avp-hil eval --json OUT`, one per episode. `cargo xtask demo` reads `failed`
+/// and `error` back from the compact text (it builds with no serde); the test
+/// `an_eval_line_has_what_the_demo_reads` holds that text to it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct EvalLine<'a> {
+    pub controller: &'a str,
+    pub task: &'static str,
+    pub container: &'static str,
+    pub episode: usize,
+    pub seed: u64,
+    pub score: f64,
+    pub paper_metric: Option<f64>,
+    pub failed: bool,
+    pub timed_out: bool,
+    pub steps: usize,
+    pub chunks: usize,
+    pub inference_s: f64,
+    /// Why the run failed (`avp run` failing, a setpoint beyond a limit), or null.
+    pub error: Option<&'a str>,
+    /// Pouring only.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub spilled_ml: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub poured_ml: Option<f64>,
+}
+
+impl<'a> EvalLine<'a> {
+    /// The line of episode `episode`, `e`, of controller `controller`.
+    pub fn new(controller: &'a str, episode: usize, e: &'a PolicyEpisode) -> Self {
+        let pour = match e.verdict.outcome {
+            Outcome::Pour(p) => Some(p),
+            Outcome::Cabinet(_) => None,
+        };
+        Self {
+            controller,
+            task: e.spec.task.name(),
+            container: e.spec.container.numeral(),
+            episode,
+            seed: e.spec.seed,
+            score: e.verdict.score(),
+            paper_metric: e.verdict.paper_metric(),
+            failed: e.verdict.failed(),
+            timed_out: e.verdict.timed_out,
+            steps: e.n_steps,
+            chunks: e.stats.chunks,
+            inference_s: e.stats.inference_s,
+            error: e.stats.error.as_deref(),
+            spilled_ml: pour.map(|p| p.spilled_m3 * 1e6),
+            poured_ml: pour.map(|p| p.poured_m3 * 1e6),
+        }
+    }
+}
+
 fn push_json(out: &mut String, name: &str, eps: &[PolicyEpisode]) {
     for (i, e) in eps.iter().enumerate() {
-        let mut v = json!({
-            "controller": name,
-            "task": e.spec.task.name(),
-            "container": e.spec.container.numeral(),
-            "episode": i,
-            "seed": e.spec.seed,
-            "score": e.verdict.score(),
-            "paper_metric": e.verdict.paper_metric(),
-            "failed": e.verdict.failed(),
-            "timed_out": e.verdict.timed_out,
-            "steps": e.n_steps,
-            "chunks": e.stats.chunks,
-            "inference_s": e.stats.inference_s,
-            "error": e.stats.error,
-        });
-        if let Outcome::Pour(p) = e.verdict.outcome {
-            v["spilled_ml"] = json!(p.spilled_m3 * 1e6);
-            v["poured_ml"] = json!(p.poured_m3 * 1e6);
+        // Plain numbers, strings and options: serialising cannot fail.
+        if let Ok(line) = serde_json::to_string(&EvalLine::new(name, i, e)) {
+            out.push_str(&line);
+            out.push('\n');
         }
-        out.push_str(&v.to_string());
-        out.push('\n');
     }
 }
 
@@ -802,6 +838,41 @@ mod tests {
     use avp_models::{FusionKind, PolicyConfig};
 
     use super::fixtures::{expert_steps, pour_spec, tiny_checkpoint};
+
+    #[test]
+    fn an_eval_line_has_what_the_demo_reads() {
+        let outcome = crate::pouring::PourOutcome {
+            air_column_m: 0.01,
+            spilled_m3: 0.0,
+            spilled: false,
+            poured_m3: 2e-4,
+            initial_air_column_m: 0.08,
+            mouth_area_m2: 3e-3,
+        };
+        let mut ep = PolicyEpisode {
+            spec: pour_spec(4),
+            verdict: Verdict::new(Outcome::Pour(outcome), false),
+            n_steps: 90,
+            stats: PolicyStats::default(),
+            steps: vec![],
+            trace: None,
+        };
+        let mut text = String::new();
+        push_json(&mut text, "policy", std::slice::from_ref(&ep));
+        // The two fields `cargo xtask demo` looks for, as it looks for them.
+        assert!(
+            text.contains(r#""failed":false"#) && text.contains(r#""error":null"#),
+            "{text}"
+        );
+        assert!(
+            text.contains(r#""poured_ml":200"#) && text.ends_with("}\n"),
+            "{text}"
+        );
+        ep.stats.error = Some("avp run failed".into());
+        let mut text = String::new();
+        push_json(&mut text, "policy", &[ep]);
+        assert!(text.contains(r#""error":"avp run failed""#), "{text}");
+    }
 
     #[test]
     fn untrained_tiny_policy_runs_a_pouring_episode_and_exports_to_f16() {

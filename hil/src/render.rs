@@ -10,7 +10,7 @@ use avp_models::dataset::{Episode, ReplayBuffer};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use crate::collect::sidecar_path;
+use crate::collect::{read_sidecar, Sidecar, TraceName};
 use crate::error::HilError;
 use crate::world::{CONTROL_HZ, FRAMES_PER_STEP};
 
@@ -64,7 +64,7 @@ pub fn run(args: &RenderArgs) -> Result<Vec<PathBuf>, HilError> {
     let f = args.out.join("spectrogram.svg");
     spectrogram(&ep, &title, &f)?;
     files.push(f);
-    if let Some(side) = read_sidecar(&args.store, args.episode) {
+    if let Some(side) = read_sidecar(&args.store, args.episode)? {
         let f = args.out.join("task_state.svg");
         task_state(&side, &title, &f)?;
         files.push(f);
@@ -82,11 +82,6 @@ pub fn run(args: &RenderArgs) -> Result<Vec<PathBuf>, HilError> {
     point_cloud(&ep, step, &title, &f)?;
     files.push(f);
     Ok(files)
-}
-
-fn read_sidecar(store: &Path, episode: usize) -> Option<serde_json::Value> {
-    let text = std::fs::read_to_string(sidecar_path(store, episode)).ok()?;
-    serde_json::from_str(&text).ok()
 }
 
 fn spectrogram(ep: &Episode, title: &str, path: &Path) -> Result<(), HilError> {
@@ -163,15 +158,11 @@ fn onset_panel(
     Ok(())
 }
 
-fn task_state(side: &serde_json::Value, title: &str, path: &Path) -> Result<(), HilError> {
-    let name = side["trace_name"].as_str().unwrap_or("");
-    let trace: Vec<f64> = side["trace"]
-        .as_array()
-        .map(|a| a.iter().filter_map(|v| v.as_f64()).collect())
-        .unwrap_or_default();
-    let (label, scale) = match name {
-        "air_column_m" => ("air column (cm)", 100.0),
-        _ => ("door angle (deg)", 180.0 / std::f64::consts::PI),
+fn task_state(side: &Sidecar, title: &str, path: &Path) -> Result<(), HilError> {
+    let trace = &side.trace;
+    let (label, scale) = match side.trace_name {
+        TraceName::AirColumnM => ("air column (cm)", 100.0),
+        TraceName::DoorAngleRad => ("door angle (deg)", 180.0 / std::f64::consts::PI),
     };
     let ys: Vec<(f64, f64)> = trace
         .iter()
@@ -183,7 +174,7 @@ fn task_state(side: &serde_json::Value, title: &str, path: &Path) -> Result<(), 
     let y_min = ys.iter().map(|p| p.1).fold(0.0f64, f64::min);
     let root = SVGBackend::new(path, (1000, 450)).into_drawing_area();
     root.fill(&WHITE).map_err(draw_err)?;
-    let outcome = side["outcome"].to_string();
+    let outcome = serde_json::to_string(&side.outcome).unwrap_or_default();
     let mut chart = ChartBuilder::on(&root)
         .caption(format!("{title}\n{outcome}"), ("sans-serif", 14))
         .margin(12)

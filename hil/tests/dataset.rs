@@ -61,6 +61,17 @@ fn collected_store_reads_back() {
         meta.outcome
     );
     assert!(collect::sidecar_path(&out, 1).is_file());
+    // The sidecar reads back as the simulator's record of that episode.
+    let side = collect::read_sidecar(&out, 1).unwrap().unwrap();
+    assert_eq!((side.index, side.seed), (1, meta.seed));
+    assert_eq!(
+        (side.task.as_str(), side.container.as_str()),
+        ("pour", "cup_ii")
+    );
+    assert_eq!(side.metric, meta.outcome);
+    assert_eq!(side.trace_name, collect::TraceName::AirColumnM);
+    assert_eq!(side.trace.len(), t);
+    assert!(matches!(side.outcome, collect::SidecarOutcome::Pour { .. }));
     python_reads(&out, 2, t);
 }
 
