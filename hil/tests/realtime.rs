@@ -17,6 +17,7 @@ use avp_hil::container::ContainerId;
 use avp_hil::realtime::{self, Kill, RealtimeEpisode, RealtimeOptions};
 use avp_hil::task::TaskKind;
 use avp_hil::world::{EpisodeSpec, World};
+use avp_host::run::log::Record;
 use avp_host::safety::WatchdogConfig;
 
 /// One real-time episode at a time.
@@ -93,11 +94,13 @@ fn episode(max_s: f64, kill: Option<Kill>, qemu: bool) -> (RealtimeEpisode, temp
     (ep, dir)
 }
 
-fn log_has(ep: &RealtimeEpisode, needle: &str) -> bool {
-    std::fs::read_to_string(&ep.run_log)
+/// Whether the episode's run log has a hold whose reason starts with `reason`.
+fn log_has_hold(ep: &RealtimeEpisode, reason: &str) -> bool {
+    avp_host::run::log::read(&ep.run_log)
         .unwrap()
-        .lines()
-        .any(|l| l.contains(needle))
+        .records
+        .iter()
+        .any(|r| matches!(r, Record::Hold { reason: why, .. } if why.starts_with(reason)))
 }
 
 #[test]
@@ -175,7 +178,7 @@ fn killing_the_mcu_holds_within_one_watchdog_period() {
         after * 1e3
     );
     assert!(reason.starts_with("audio stale for"), "{reason}");
-    assert!(log_has(&ep, "\"reason\":\"audio stale for"));
+    assert!(log_has_hold(&ep, "audio stale for"));
     // The NUC is alive: it sees the arm brake to rest and stay there.
     let still = ep.still_s.expect("setpoints at rest after the kill");
     assert!(
