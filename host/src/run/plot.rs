@@ -404,12 +404,7 @@ mod tests {
         let line = r#"{"type":"setpoint","t":1.0,"p":[0.5,0,0.3],"q":[1,0,0,0],"g":0.0,"v":[0,0,0],"mode":"Holding","measured":null,"hold":null}"#;
         std::fs::write(
             &log,
-            format!(
-                "{line}
-{}
-",
-                line.replace("\"p\"", "\"position\"")
-            ),
+            format!("{line}\n{}\n", line.replace("\"p\"", "\"position\"")),
         )
         .unwrap();
         let e = read(&log).unwrap_err();
