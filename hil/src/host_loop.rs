@@ -91,8 +91,7 @@ fn config_for(
     world: &World,
     settings: &HostLoopSettings,
 ) -> Result<avp_host::run::ControllerConfig, HilError> {
-    let run = RunConfig::parse("", "eval.toml", std::path::Path::new("."))
-        .map_err(|e| HilError::Runtime(e.to_string()))?;
+    let run = RunConfig::default();
     let mut cfg = controller_config(
         &run,
         &policy.observation_shape(),

@@ -31,7 +31,7 @@ fn state(t: Seconds, pose: Pose) -> TimedState {
 /// whose measured pose is the last setpoint. Each inference answers `latency` after it was
 /// asked. Returns the controller after `seconds`.
 fn simulate(policy: &mut Policy, latency: Seconds, seconds: f64) -> Controller {
-    let config = RunConfig::parse("", "virtual.toml", std::path::Path::new(".")).unwrap();
+    let config = RunConfig::default();
     let shape = policy.observation_shape();
     let cfg = controller_config(&config, &shape, policy.config().n_action_exec);
     let start_pose = Pose::new(Vector3::from(run_common::START), UnitQuaternion::identity());

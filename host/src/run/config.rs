@@ -1,14 +1,18 @@
 //! The configuration file of `avp run` and `avp record` (TOML; every key is documented in
 //! `host/examples/robot.toml`).
 //!
-//! Parsing walks the TOML tree by hand rather than through serde so that every error names
-//! the key it is about (`point_cloud.replay.store: …`) and unknown keys (typos) are refused
-//! with their full name. Relative paths are resolved against the folder of the file.
+//! The file is read by serde into the private [`file`] structs (`deny_unknown_fields`, so a
+//! typo is refused with its full name), through `serde_path_to_error`, so that every error
+//! names the key it is about (`point_cloud.replay.store: …`); values are then checked (ranges,
+//! units, choices) into the typed sections below. Defaults have one owner: the `Default` impls
+//! of those sections ([`RunConfig::default`] is what an empty file gives). Relative paths are
+//! resolved against the folder of the file.
 
-use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use serde::de::Error as _;
+use serde::{Deserialize, Deserializer};
 
 use crate::motion::{AxisLimits, Limits, Seconds};
 use crate::point_cloud::WorkspaceBox;
@@ -228,25 +232,18 @@ impl RunConfig {
 
     /// Parses `text` (named `file` in messages; relative paths against `base`).
     pub fn parse(text: &str, file: &str, base: &Path) -> Result<Self, ConfigError> {
-        let table: toml::Table = text.parse().map_err(|e: toml::de::Error| ConfigError {
-            file: file.into(),
-            key: String::new(),
-            message: syntax_message(text, &e),
-        })?;
         let ctx = Ctx { file, base };
-        let root = Section::root(&ctx, &table);
-        let config = Self {
-            file: file.into(),
-            policy: root.opt_table("policy")?.map(|s| policy(&s)).transpose()?,
-            control: control(&root.table_or_empty("control")?)?,
-            audio: audio(&root.table_or_empty("audio")?)?,
-            point_cloud: point_cloud(&root.table_or_empty("point_cloud")?)?,
-            robot: robot(&root.table_or_empty("robot")?)?,
-            log: log(&root.table_or_empty("log")?)?,
-            record: root.opt_table("record")?.map(|s| record(&s)).transpose()?,
-        };
-        root.finish()?;
-        Ok(config)
+        let table: toml::Table = text
+            .parse()
+            .map_err(|e: toml::de::Error| ctx.err("", syntax_message(text, &e)))?;
+        let raw: file::File = serde_path_to_error::deserialize(table).map_err(|e| {
+            let key = match e.path().to_string() {
+                root if root == "." => String::new(),
+                key => key,
+            };
+            ctx.err(&key, serde_message(e.inner().message()))
+        })?;
+        raw.check(&ctx)
     }
 
     /// `[policy]`, or the error `avp run` gives without it.
@@ -328,421 +325,737 @@ fn syntax_message(text: &str, e: &toml::de::Error) -> String {
     }
 }
 
+/// serde's message as one line; an unknown field (a typo) points at the documented keys.
+fn serde_message(message: &str) -> String {
+    let line = message.lines().next().unwrap_or("invalid").trim();
+    match line.strip_prefix("unknown field `") {
+        Some(rest) => {
+            // "NAME`, expected one of `a`, `b`" (or "there are no fields"): the key is in the
+            // path already, so keep only what is expected.
+            let expected = rest.split_once("`, ").map_or("", |(_, e)| e);
+            format!("unknown key ({expected}; see host/examples/robot.toml)")
+        }
+        None => line.to_owned(),
+    }
+}
+
+/// The file being checked: its name for messages, its folder for relative paths.
 struct Ctx<'a> {
     file: &'a str,
     base: &'a Path,
 }
 
-/// One table of the file, remembering which keys were read so that the rest can be refused.
-struct Section<'a> {
-    ctx: &'a Ctx<'a>,
-    prefix: String,
-    table: &'a toml::Table,
-    used: std::cell::RefCell<BTreeSet<String>>,
-}
-
-static EMPTY: std::sync::OnceLock<toml::Table> = std::sync::OnceLock::new();
-
-impl<'a> Section<'a> {
-    fn root(ctx: &'a Ctx<'a>, table: &'a toml::Table) -> Self {
-        Self {
-            ctx,
-            prefix: String::new(),
-            table,
-            used: Default::default(),
-        }
-    }
-
-    fn key(&self, key: &str) -> String {
-        if self.prefix.is_empty() {
-            key.into()
-        } else {
-            format!("{}.{key}", self.prefix)
-        }
-    }
-
+impl Ctx<'_> {
     fn err(&self, key: &str, message: impl Into<String>) -> ConfigError {
         ConfigError {
-            file: self.ctx.file.into(),
-            key: self.key(key),
+            file: self.file.into(),
+            key: key.into(),
             message: message.into(),
         }
     }
 
-    fn get(&self, key: &str) -> Option<&'a toml::Value> {
-        self.used.borrow_mut().insert(key.into());
-        self.table.get(key)
+    fn path(&self, p: String) -> PathBuf {
+        let p = PathBuf::from(p);
+        if p.is_absolute() {
+            p
+        } else {
+            self.base.join(p)
+        }
+    }
+}
+
+impl Default for RunConfig {
+    /// What an empty file gives: no `[policy]`, no `[record]`, every other section at its
+    /// defaults.
+    fn default() -> Self {
+        Self {
+            file: "(defaults)".into(),
+            policy: None,
+            control: ControlSection::default(),
+            audio: AudioSection::default(),
+            point_cloud: CloudSection::default(),
+            robot: RobotSection::default(),
+            log: LogSection::default(),
+            record: None,
+        }
+    }
+}
+
+impl Default for ControlSection {
+    fn default() -> Self {
+        Self {
+            stream_rate_hz: 1000.0,
+            inference_budget: Seconds(0.1),
+            duration: None,
+            replan_every: 1,
+        }
+    }
+}
+
+impl Default for AudioSection {
+    fn default() -> Self {
+        Self {
+            source: AudioSource::Serial {
+                port: AUDIO_PORT.into(),
+            },
+            max_age: WatchdogConfig::default().audio,
+        }
+    }
+}
+
+impl Default for RealSenseSource {
+    fn default() -> Self {
+        Self {
+            serial: String::new(),
+            width: 1280,
+            height: 720,
+            fps: 30,
+        }
+    }
+}
+
+impl Default for CloudSection {
+    fn default() -> Self {
+        Self {
+            source: CloudSource::RealSense(RealSenseSource::default()),
+            max_age: WatchdogConfig::default().point_cloud,
+            crop: WorkspaceBox {
+                min: [0.15, -0.55, -0.02],
+                max: [0.90, 0.55, 0.75],
+            },
+            extrinsics: Isometry3::identity(),
+            n_points: 1024,
+        }
+    }
+}
+
+impl Default for RobotSection {
+    fn default() -> Self {
+        Self {
+            nuc: "172.16.0.2:47800".into(),
+            key_file: None,
+            max_age: WatchdogConfig::default().robot_state,
+            workspace: Workspace::default(),
+            limits: Limits::default(),
+        }
+    }
+}
+
+impl Default for LogSection {
+    fn default() -> Self {
+        Self {
+            file: None,
+            store: None,
+            setpoint_every: 10,
+            frames: false,
+            status: true,
+        }
+    }
+}
+
+/// Defaults of the keys of a table that is optional or one variant among several.
+const AUDIO_PORT: &str = "auto";
+const POLICY_DEVICE: &str = "cpu";
+const POLICY_THREADS: u64 = 2;
+const REPLAY_LOOPS: bool = true;
+const SIM_ADDRESS: &str = "127.0.0.1:47900";
+const RECORD_TASK: &str = "demo";
+
+/// The file as serde reads it: every key optional (the sections' defaults fill in), every
+/// table closed to unknown keys, every leaf a type whose error is one line.
+mod file {
+    use super::*;
+
+    /// A TOML value read through [`toml::Value`] and turned into `T`, or refused with `must`.
+    fn leaf<'de, D: Deserializer<'de>, T>(
+        d: D,
+        must: impl FnOnce() -> String,
+        pick: impl FnOnce(toml::Value) -> Option<T>,
+    ) -> Result<T, D::Error> {
+        pick(toml::Value::deserialize(d)?).ok_or_else(|| D::Error::custom(must()))
     }
 
-    fn opt_table(&self, key: &str) -> Result<Option<Section<'a>>, ConfigError> {
-        match self.get(key) {
-            None => Ok(None),
-            Some(toml::Value::Table(t)) => Ok(Some(Section {
-                ctx: self.ctx,
-                prefix: self.key(key),
-                table: t,
-                used: Default::default(),
-            })),
-            Some(_) => Err(self.err(key, "must be a table")),
+    /// A finite number (an integer is taken as one).
+    #[derive(Clone, Copy)]
+    pub(super) struct Number(pub f64);
+
+    fn number(v: &toml::Value) -> Option<f64> {
+        match v {
+            toml::Value::Float(f) if f.is_finite() => Some(*f),
+            toml::Value::Integer(i) => Some(*i as f64),
+            _ => None,
         }
     }
 
-    fn table_or_empty(&self, key: &str) -> Result<Section<'a>, ConfigError> {
-        Ok(self.opt_table(key)?.unwrap_or_else(|| Section {
-            ctx: self.ctx,
-            prefix: self.key(key),
-            table: EMPTY.get_or_init(toml::Table::new),
-            used: Default::default(),
-        }))
-    }
-
-    fn opt_str(&self, key: &str) -> Result<Option<&'a str>, ConfigError> {
-        match self.get(key) {
-            None => Ok(None),
-            Some(toml::Value::String(s)) => Ok(Some(s)),
-            Some(_) => Err(self.err(key, "must be a string")),
+    impl<'de> Deserialize<'de> for Number {
+        fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+            leaf(
+                d,
+                || "must be a finite number".into(),
+                |v| number(&v).map(Self),
+            )
         }
     }
 
-    fn str_or(&self, key: &str, default: &str) -> Result<String, ConfigError> {
-        Ok(self.opt_str(key)?.unwrap_or(default).to_owned())
-    }
+    /// `K` finite numbers.
+    #[derive(Clone, Copy)]
+    pub(super) struct Numbers<const K: usize>(pub [f64; K]);
 
-    fn opt_path(&self, key: &str) -> Result<Option<PathBuf>, ConfigError> {
-        Ok(self.opt_str(key)?.map(|p| {
-            let p = Path::new(p);
-            if p.is_absolute() {
-                p.to_path_buf()
-            } else {
-                self.ctx.base.join(p)
-            }
-        }))
-    }
-
-    fn required_path(&self, key: &str) -> Result<PathBuf, ConfigError> {
-        self.opt_path(key)?
-            .ok_or_else(|| self.err(key, "missing (required)"))
-    }
-
-    fn opt_f64(&self, key: &str) -> Result<Option<f64>, ConfigError> {
-        match self.get(key) {
-            None => Ok(None),
-            Some(toml::Value::Float(v)) if v.is_finite() => Ok(Some(*v)),
-            Some(toml::Value::Integer(v)) => Ok(Some(*v as f64)),
-            Some(_) => Err(self.err(key, "must be a finite number")),
+    impl<'de, const K: usize> Deserialize<'de> for Numbers<K> {
+        fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+            leaf(
+                d,
+                || format!("must be an array of {K} numbers"),
+                |v| {
+                    let values: Vec<f64> =
+                        v.as_array()?.iter().map(number).collect::<Option<_>>()?;
+                    values.try_into().ok().map(Self)
+                },
+            )
         }
     }
 
-    fn positive(&self, key: &str, default: f64) -> Result<f64, ConfigError> {
-        let v = self.opt_f64(key)?.unwrap_or(default);
-        if v > 0.0 {
+    /// A non-negative integer. TOML integers are signed 64-bit, so this is at most 2⁶³ − 1 (a
+    /// seed above that cannot be written: the bench keeps its seeds below, `noise_seed`).
+    #[derive(Clone, Copy)]
+    pub(super) struct Count(pub u64);
+
+    impl<'de> Deserialize<'de> for Count {
+        fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+            leaf(
+                d,
+                || "must be a non-negative integer".into(),
+                |v| v.as_integer().and_then(|i| u64::try_from(i).ok()).map(Self),
+            )
+        }
+    }
+
+    /// `true` or `false`.
+    #[derive(Clone, Copy)]
+    pub(super) struct Flag(pub bool);
+
+    impl<'de> Deserialize<'de> for Flag {
+        fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+            leaf(
+                d,
+                || "must be true or false".into(),
+                |v| v.as_bool().map(Self),
+            )
+        }
+    }
+
+    /// A string.
+    pub(super) struct Text(pub String);
+
+    impl<'de> Deserialize<'de> for Text {
+        fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+            leaf(
+                d,
+                || "must be a string".into(),
+                |v| match v {
+                    toml::Value::String(s) => Some(Self(s)),
+                    _ => None,
+                },
+            )
+        }
+    }
+
+    fn text(t: Option<Text>, default: &str) -> String {
+        t.map_or_else(|| default.to_owned(), |t| t.0)
+    }
+
+    fn positive(ctx: &Ctx, key: &str, v: Option<Number>, default: f64) -> Result<f64, ConfigError> {
+        match v.map_or(default, |n| n.0) {
+            v if v > 0.0 => Ok(v),
+            v => Err(ctx.err(key, format!("must be positive, got {v}"))),
+        }
+    }
+
+    fn within(
+        ctx: &Ctx,
+        key: &str,
+        v: u64,
+        range: std::ops::RangeInclusive<u64>,
+        unit: &str,
+    ) -> Result<u64, ConfigError> {
+        if range.contains(&v) {
             Ok(v)
         } else {
-            Err(self.err(key, format!("must be positive, got {v}")))
+            Err(ctx.err(
+                key,
+                format!(
+                    "must be within {}..={}{unit}, got {v}",
+                    range.start(),
+                    range.end()
+                ),
+            ))
         }
     }
 
-    fn int(&self, key: &str, default: u64) -> Result<u64, ConfigError> {
-        match self.get(key) {
-            None => Ok(default),
-            Some(toml::Value::Integer(v)) if *v >= 0 => Ok(*v as u64),
-            Some(_) => Err(self.err(key, "must be a non-negative integer")),
+    fn u32_of(ctx: &Ctx, key: &str, v: Option<Count>, default: u32) -> Result<u32, ConfigError> {
+        v.map_or(Ok(default), |c| {
+            u32::try_from(c.0)
+                .map_err(|_| ctx.err(key, format!("must be at most {}, got {}", u32::MAX, c.0)))
+        })
+    }
+
+    fn usize_of(ctx: &Ctx, key: &str, v: u64) -> Result<usize, ConfigError> {
+        usize::try_from(v).map_err(|_| ctx.err(key, format!("too large, got {v}")))
+    }
+
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields, expecting = "a table")]
+    pub(super) struct File {
+        policy: Option<Policy>,
+        #[serde(default)]
+        control: Control,
+        #[serde(default)]
+        audio: Audio,
+        #[serde(default)]
+        point_cloud: Cloud,
+        #[serde(default)]
+        robot: Robot,
+        #[serde(default)]
+        log: Log,
+        record: Option<Record>,
+    }
+
+    impl File {
+        pub(super) fn check(self, ctx: &Ctx) -> Result<RunConfig, ConfigError> {
+            Ok(RunConfig {
+                file: ctx.file.into(),
+                policy: self.policy.map(|p| p.check(ctx)).transpose()?,
+                control: self.control.check(ctx)?,
+                audio: self.audio.check(ctx)?,
+                point_cloud: self.point_cloud.check(ctx)?,
+                robot: self.robot.check(ctx)?,
+                log: self.log.check(ctx),
+                record: self.record.map(|r| r.check(ctx)).transpose()?,
+            })
         }
     }
 
-    fn bool(&self, key: &str, default: bool) -> Result<bool, ConfigError> {
-        match self.get(key) {
-            None => Ok(default),
-            Some(toml::Value::Boolean(b)) => Ok(*b),
-            Some(_) => Err(self.err(key, "must be true or false")),
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields, expecting = "a table")]
+    struct Policy {
+        checkpoint: Option<Text>,
+        device: Option<Text>,
+        threads: Option<Count>,
+        precision: Option<Text>,
+        seed: Option<Count>,
+    }
+
+    impl Policy {
+        fn check(self, ctx: &Ctx) -> Result<PolicySection, ConfigError> {
+            let checkpoint = self
+                .checkpoint
+                .ok_or_else(|| ctx.err("policy.checkpoint", "missing (required)"))?;
+            let threads = self.threads.map_or(POLICY_THREADS, |t| t.0).max(1);
+            Ok(PolicySection {
+                checkpoint: ctx.path(checkpoint.0),
+                device: text(self.device, POLICY_DEVICE),
+                threads: usize_of(ctx, "policy.threads", threads)?,
+                precision: self
+                    .precision
+                    .map(|name| {
+                        name.0.parse().map_err(|e: avp_models::ModelError| {
+                            ctx.err("policy.precision", e.to_string())
+                        })
+                    })
+                    .transpose()?,
+                seed: self.seed.map_or(0, |s| s.0),
+            })
         }
     }
 
-    fn floats<const K: usize>(
-        &self,
+    #[derive(Deserialize, Default)]
+    #[serde(deny_unknown_fields, expecting = "a table")]
+    struct Control {
+        stream_rate_hz: Option<Number>,
+        inference_budget_s: Option<Number>,
+        duration_s: Option<Number>,
+        replan_every: Option<Count>,
+    }
+
+    impl Control {
+        fn check(self, ctx: &Ctx) -> Result<ControlSection, ConfigError> {
+            let d = ControlSection::default();
+            let key = "control.stream_rate_hz";
+            let stream_rate_hz = positive(ctx, key, self.stream_rate_hz, d.stream_rate_hz)?;
+            if !(500.0..=10_000.0).contains(&stream_rate_hz) {
+                return Err(ctx.err(
+                    key,
+                    format!("must be within 500..=10000 Hz, got {stream_rate_hz}"),
+                ));
+            }
+            let key = "control.replan_every";
+            let replan_every = self.replan_every.map_or(d.replan_every as u64, |c| c.0);
+            let replan_every = within(ctx, key, replan_every, 1..=64, " control periods")?;
+            Ok(ControlSection {
+                stream_rate_hz,
+                replan_every: usize_of(ctx, key, replan_every)?,
+                inference_budget: Seconds(positive(
+                    ctx,
+                    "control.inference_budget_s",
+                    self.inference_budget_s,
+                    d.inference_budget.0,
+                )?),
+                duration: self
+                    .duration_s
+                    .map(|v| positive(ctx, "control.duration_s", Some(v), 0.0).map(Seconds))
+                    .transpose()?,
+            })
+        }
+    }
+
+    /// `[audio.replay]`, `[point_cloud.replay]`; read (and so checked) whichever source is
+    /// chosen, so a typo in an unused table is still reported.
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields, expecting = "a table")]
+    struct Replay {
+        store: Option<Text>,
+        episode: Option<Count>,
+        #[serde(rename = "loop")]
+        looping: Option<Flag>,
+    }
+
+    impl Replay {
+        fn check(self, ctx: &Ctx, key: &str) -> Result<ReplaySource, ConfigError> {
+            let store = self
+                .store
+                .ok_or_else(|| ctx.err(&format!("{key}.store"), "missing (required)"))?;
+            Ok(ReplaySource {
+                store: ctx.path(store.0),
+                episode: usize_of(
+                    ctx,
+                    &format!("{key}.episode"),
+                    self.episode.map_or(0, |e| e.0),
+                )?,
+                looping: self.looping.map_or(REPLAY_LOOPS, |l| l.0),
+            })
+        }
+    }
+
+    /// The replay table of the chosen replay source.
+    fn chosen(
+        ctx: &Ctx,
         key: &str,
-        default: [f64; K],
-    ) -> Result<[f64; K], ConfigError> {
-        let Some(value) = self.get(key) else {
-            return Ok(default);
-        };
-        let bad = || self.err(key, format!("must be an array of {K} numbers"));
-        let array = value.as_array().ok_or_else(bad)?;
-        if array.len() != K {
-            return Err(bad());
-        }
-        let mut out = [0.0; K];
-        for (o, v) in out.iter_mut().zip(array) {
-            *o = match v {
-                toml::Value::Float(f) if f.is_finite() => *f,
-                toml::Value::Integer(i) => *i as f64,
-                _ => return Err(bad()),
-            };
-        }
-        Ok(out)
+        table: Option<ReplaySource>,
+    ) -> Result<ReplaySource, ConfigError> {
+        table.ok_or_else(|| {
+            ctx.err(
+                key,
+                "missing: the chosen source needs this table (with `store`)",
+            )
+        })
     }
 
-    /// Refuses keys nobody read (typos), naming the first.
-    fn finish(&self) -> Result<(), ConfigError> {
-        let used = self.used.borrow();
-        match self.table.keys().find(|k| !used.contains(*k)) {
-            Some(k) => Err(self.err(k, "unknown key (see host/examples/robot.toml)")),
-            None => Ok(()),
-        }
+    #[derive(Deserialize, Default)]
+    #[serde(deny_unknown_fields, expecting = "a table")]
+    struct Audio {
+        source: Option<Text>,
+        port: Option<Text>,
+        device: Option<Text>,
+        replay: Option<Replay>,
+        max_age_s: Option<Number>,
     }
-}
 
-fn policy(s: &Section) -> Result<PolicySection, ConfigError> {
-    let out = PolicySection {
-        checkpoint: s.required_path("checkpoint")?,
-        device: s.str_or("device", "cpu")?,
-        threads: s.int("threads", 2)?.max(1) as usize,
-        precision: s
-            .opt_str("precision")?
-            .map(|name| {
-                name.parse()
-                    .map_err(|e: avp_models::ModelError| s.err("precision", e.to_string()))
-            })
-            .transpose()?,
-        seed: s.int("seed", 0)?,
-    };
-    s.finish()?;
-    Ok(out)
-}
-
-fn control(s: &Section) -> Result<ControlSection, ConfigError> {
-    let stream_rate_hz = s.positive("stream_rate_hz", 1000.0)?;
-    if !(500.0..=10_000.0).contains(&stream_rate_hz) {
-        return Err(s.err(
-            "stream_rate_hz",
-            format!("must be within 500..=10000 Hz, got {stream_rate_hz}"),
-        ));
-    }
-    let replan_every = s.int("replan_every", 1)?;
-    if !(1..=64).contains(&replan_every) {
-        return Err(s.err(
-            "replan_every",
-            format!("must be within 1..=64 control periods, got {replan_every}"),
-        ));
-    }
-    let out = ControlSection {
-        stream_rate_hz,
-        replan_every: replan_every as usize,
-        inference_budget: Seconds(s.positive("inference_budget_s", 0.1)?),
-        duration: s
-            .opt_f64("duration_s")?
-            .map(|d| {
-                if d > 0.0 {
-                    Ok(Seconds(d))
-                } else {
-                    Err(s.err("duration_s", format!("must be positive, got {d}")))
+    impl Audio {
+        fn check(self, ctx: &Ctx) -> Result<AudioSection, ConfigError> {
+            let d = AudioSection::default();
+            let replay = self
+                .replay
+                .map(|r| r.check(ctx, "audio.replay"))
+                .transpose()?;
+            let source = match self.source.as_ref().map_or("serial", |s| s.0.as_str()) {
+                "serial" => AudioSource::Serial {
+                    port: text(self.port, AUDIO_PORT),
+                },
+                "microphone" => AudioSource::Microphone {
+                    device: text(self.device, ""),
+                },
+                "replay" => AudioSource::Replay(chosen(ctx, "audio.replay", replay)?),
+                "none" => AudioSource::None,
+                other => {
+                    return Err(ctx.err(
+                        "audio.source",
+                        format!(
+                            "unknown audio source {other:?} (serial, microphone, replay, none)"
+                        ),
+                    ))
                 }
+            };
+            Ok(AudioSection {
+                source,
+                max_age: Seconds(positive(
+                    ctx,
+                    "audio.max_age_s",
+                    self.max_age_s,
+                    d.max_age.0,
+                )?),
             })
-            .transpose()?,
-    };
-    s.finish()?;
-    Ok(out)
-}
+        }
+    }
 
-/// The `key` table of a replay source, if present (checked whichever source is chosen, so a
-/// typo in an unused table is still reported).
-fn replay(s: &Section, key: &str) -> Result<Option<ReplaySource>, ConfigError> {
-    let Some(r) = s.opt_table(key)? else {
-        return Ok(None);
-    };
-    let out = ReplaySource {
-        store: r.required_path("store")?,
-        episode: r.int("episode", 0)? as usize,
-        looping: r.bool("loop", true)?,
-    };
-    r.finish()?;
-    Ok(Some(out))
-}
+    #[derive(Deserialize, Default)]
+    #[serde(deny_unknown_fields, expecting = "a table")]
+    struct RealSense {
+        serial: Option<Text>,
+        width: Option<Count>,
+        height: Option<Count>,
+        fps: Option<Count>,
+    }
 
-fn chosen<T>(s: &Section, key: &str, table: Option<T>) -> Result<T, ConfigError> {
-    table.ok_or_else(|| {
-        s.err(
-            key,
-            "missing: the chosen source needs this table (with `store`)",
-        )
-    })
-}
+    impl RealSense {
+        fn check(self, ctx: &Ctx) -> Result<RealSenseSource, ConfigError> {
+            let d = RealSenseSource::default();
+            Ok(RealSenseSource {
+                serial: text(self.serial, &d.serial),
+                width: u32_of(ctx, "point_cloud.realsense.width", self.width, d.width)?,
+                height: u32_of(ctx, "point_cloud.realsense.height", self.height, d.height)?,
+                fps: u32_of(ctx, "point_cloud.realsense.fps", self.fps, d.fps)?,
+            })
+        }
+    }
 
-fn audio(s: &Section) -> Result<AudioSection, ConfigError> {
-    let port = s.str_or("port", "auto")?;
-    let device = s.str_or("device", "")?;
-    let replay = replay(s, "replay")?;
-    let source = match s.str_or("source", "serial")?.as_str() {
-        "serial" => AudioSource::Serial { port },
-        "microphone" => AudioSource::Microphone { device },
-        "replay" => AudioSource::Replay(chosen(s, "replay", replay)?),
-        "none" => AudioSource::None,
-        other => {
-            return Err(s.err(
-                "source",
-                format!("unknown audio source {other:?} (serial, microphone, replay, none)"),
+    #[derive(Deserialize, Default)]
+    #[serde(deny_unknown_fields, expecting = "a table")]
+    struct Sim {
+        address: Option<Text>,
+        frame: Option<Text>,
+    }
+
+    impl Sim {
+        fn check(self, ctx: &Ctx) -> Result<CloudSource, ConfigError> {
+            let frame = match self.frame.as_ref().map_or("base", |f| f.0.as_str()) {
+                "base" => CloudFrame::Base,
+                "camera" => CloudFrame::Camera,
+                other => {
+                    return Err(ctx.err(
+                        "point_cloud.sim.frame",
+                        format!("must be \"base\" or \"camera\", got {other:?}"),
+                    ))
+                }
+            };
+            Ok(CloudSource::Sim {
+                address: text(self.address, SIM_ADDRESS),
+                frame,
+            })
+        }
+    }
+
+    #[derive(Deserialize, Default)]
+    #[serde(deny_unknown_fields, expecting = "a table")]
+    struct Cloud {
+        source: Option<Text>,
+        max_age_s: Option<Number>,
+        crop_min: Option<Numbers<3>>,
+        crop_max: Option<Numbers<3>>,
+        n_points: Option<Count>,
+        #[serde(default)]
+        extrinsics: Extrinsics,
+        #[serde(default)]
+        realsense: RealSense,
+        replay: Option<Replay>,
+        #[serde(default)]
+        sim: Sim,
+    }
+
+    impl Cloud {
+        fn check(self, ctx: &Ctx) -> Result<CloudSection, ConfigError> {
+            let d = CloudSection::default();
+            // Every source's table is checked, whichever is chosen.
+            let realsense = self.realsense.check(ctx)?;
+            let replay = self
+                .replay
+                .map(|r| r.check(ctx, "point_cloud.replay"))
+                .transpose()?;
+            let sim = self.sim.check(ctx)?;
+            let source = match self.source.as_ref().map_or("realsense", |s| s.0.as_str()) {
+                "realsense" => CloudSource::RealSense(realsense),
+                "replay" => CloudSource::Replay(chosen(ctx, "point_cloud.replay", replay)?),
+                "sim" => sim,
+                other => {
+                    return Err(ctx.err(
+                        "point_cloud.source",
+                        format!("unknown point-cloud source {other:?} (realsense, replay, sim)"),
+                    ))
+                }
+            };
+            let crop_min = self.crop_min.map_or(d.crop.min, |n| n.0.map(|v| v as f32));
+            let crop_max = self.crop_max.map_or(d.crop.max, |n| n.0.map(|v| v as f32));
+            if (0..3).any(|i| crop_min[i] >= crop_max[i]) {
+                return Err(ctx.err("point_cloud.crop_max", "must exceed crop_min on every axis"));
+            }
+            let n_points = match self.n_points.map_or(d.n_points as u64, |n| n.0) {
+                0 => return Err(ctx.err("point_cloud.n_points", "must be at least 1")),
+                n => usize_of(ctx, "point_cloud.n_points", n)?,
+            };
+            Ok(CloudSection {
+                source,
+                max_age: Seconds(positive(
+                    ctx,
+                    "point_cloud.max_age_s",
+                    self.max_age_s,
+                    d.max_age.0,
+                )?),
+                crop: WorkspaceBox {
+                    min: crop_min,
+                    max: crop_max,
+                },
+                extrinsics: self.extrinsics.check(ctx)?,
+                n_points,
+            })
+        }
+    }
+
+    #[derive(Deserialize, Default)]
+    #[serde(deny_unknown_fields, expecting = "a table")]
+    struct Extrinsics {
+        translation: Option<Numbers<3>>,
+        rotation_xyzw: Option<Numbers<4>>,
+    }
+
+    impl Extrinsics {
+        fn check(self, ctx: &Ctx) -> Result<Isometry3<f32>, ConfigError> {
+            let t = self.translation.map_or([0.0; 3], |n| n.0);
+            let [x, y, z, w] = self.rotation_xyzw.map_or([0.0, 0.0, 0.0, 1.0], |n| n.0);
+            let q = Quaternion::new(w, x, y, z);
+            if (q.norm() - 1.0).abs() > 1e-3 {
+                return Err(ctx.err(
+                    "point_cloud.extrinsics.rotation_xyzw",
+                    format!("must be a unit quaternion, norm is {:.4}", q.norm()),
+                ));
+            }
+            Ok(Isometry3::from_parts(
+                Translation3::new(t[0] as f32, t[1] as f32, t[2] as f32),
+                UnitQuaternion::from_quaternion(q).cast::<f32>(),
             ))
         }
-    };
-    let out = AudioSection {
-        source,
-        max_age: Seconds(s.positive("max_age_s", WatchdogConfig::default().audio.0)?),
-    };
-    s.finish()?;
-    Ok(out)
-}
-
-fn realsense(s: &Section) -> Result<RealSenseSource, ConfigError> {
-    let r = s.table_or_empty("realsense")?;
-    let src = RealSenseSource {
-        serial: r.str_or("serial", "")?,
-        width: r.int("width", 1280)? as u32,
-        height: r.int("height", 720)? as u32,
-        fps: r.int("fps", 30)? as u32,
-    };
-    r.finish()?;
-    Ok(src)
-}
-
-fn sim(s: &Section) -> Result<CloudSource, ConfigError> {
-    let r = s.table_or_empty("sim")?;
-    let frame = match r.str_or("frame", "base")?.as_str() {
-        "base" => CloudFrame::Base,
-        "camera" => CloudFrame::Camera,
-        other => {
-            return Err(r.err(
-                "frame",
-                format!("must be \"base\" or \"camera\", got {other:?}"),
-            ))
-        }
-    };
-    let src = CloudSource::Sim {
-        address: r.str_or("address", "127.0.0.1:47900")?,
-        frame,
-    };
-    r.finish()?;
-    Ok(src)
-}
-
-fn point_cloud(s: &Section) -> Result<CloudSection, ConfigError> {
-    let (rs, replay, sim) = (realsense(s)?, replay(s, "replay")?, sim(s)?);
-    let source = match s.str_or("source", "realsense")?.as_str() {
-        "realsense" => CloudSource::RealSense(rs),
-        "replay" => CloudSource::Replay(chosen(s, "replay", replay)?),
-        "sim" => sim,
-        other => {
-            return Err(s.err(
-                "source",
-                format!("unknown point-cloud source {other:?} (realsense, replay, sim)"),
-            ))
-        }
-    };
-    let crop_min = s.floats("crop_min", [0.15, -0.55, -0.02])?;
-    let crop_max = s.floats("crop_max", [0.90, 0.55, 0.75])?;
-    if (0..3).any(|i| crop_min[i] >= crop_max[i]) {
-        return Err(s.err("crop_max", "must exceed crop_min on every axis"));
     }
-    let out = CloudSection {
-        source,
-        max_age: Seconds(s.positive("max_age_s", WatchdogConfig::default().point_cloud.0)?),
-        crop: WorkspaceBox {
-            min: crop_min.map(|v| v as f32),
-            max: crop_max.map(|v| v as f32),
-        },
-        extrinsics: extrinsics(&s.table_or_empty("extrinsics")?)?,
-        n_points: match s.int("n_points", 1024)? {
-            0 => return Err(s.err("n_points", "must be at least 1")),
-            n => n as usize,
-        },
-    };
-    s.finish()?;
-    Ok(out)
-}
 
-fn extrinsics(s: &Section) -> Result<Isometry3<f32>, ConfigError> {
-    let t = s.floats("translation", [0.0; 3])?;
-    let [x, y, z, w] = s.floats("rotation_xyzw", [0.0, 0.0, 0.0, 1.0])?;
-    let q = Quaternion::new(w, x, y, z);
-    if (q.norm() - 1.0).abs() > 1e-3 {
-        return Err(s.err(
-            "rotation_xyzw",
-            format!("must be a unit quaternion, norm is {:.4}", q.norm()),
-        ));
+    #[derive(Deserialize, Default)]
+    #[serde(deny_unknown_fields, expecting = "a table")]
+    struct Robot {
+        nuc: Option<Text>,
+        key_file: Option<Text>,
+        max_age_s: Option<Number>,
+        workspace_min: Option<Numbers<3>>,
+        workspace_max: Option<Numbers<3>>,
+        #[serde(default)]
+        limits: AxisTable,
     }
-    s.finish()?;
-    Ok(Isometry3::from_parts(
-        Translation3::new(t[0] as f32, t[1] as f32, t[2] as f32),
-        UnitQuaternion::from_quaternion(q).cast::<f32>(),
-    ))
-}
 
-fn robot(s: &Section) -> Result<RobotSection, ConfigError> {
-    let ws = Workspace::default();
-    let min = s.floats("workspace_min", ws.min().into())?;
-    let max = s.floats("workspace_max", ws.max().into())?;
-    let workspace = Workspace::new(min, max).map_err(|e| s.err("workspace_max", e.to_string()))?;
-    let out = RobotSection {
-        nuc: s.str_or("nuc", "172.16.0.2:47800")?,
-        key_file: s.opt_path("key_file")?,
-        max_age: Seconds(s.positive("max_age_s", WatchdogConfig::default().robot_state.0)?),
-        workspace,
-        limits: limits(&s.table_or_empty("limits")?)?,
-    };
-    s.finish()?;
-    Ok(out)
-}
-
-fn limits(s: &Section) -> Result<Limits, ConfigError> {
-    let d = Limits::default();
-    let axis = |key: &str, d: AxisLimits| -> Result<AxisLimits, ConfigError> {
-        let [v, a, j] = s.floats(key, [d.velocity, d.acceleration, d.jerk])?;
-        Ok(AxisLimits::new(v, a, j))
-    };
-    let limits = Limits {
-        translation: axis("translation", d.translation)?,
-        rotation: axis("rotation", d.rotation)?,
-        gripper: axis("gripper", d.gripper)?,
-    };
-    if let Err(e) = limits.validate() {
-        let group = match e {
-            crate::motion::LimitsError::Invalid { group, .. }
-            | crate::motion::LimitsError::AbovePanda { group, .. } => group,
-        };
-        return Err(s.err(group, e.to_string()));
-    }
-    s.finish()?;
-    Ok(limits)
-}
-
-fn log(s: &Section) -> Result<LogSection, ConfigError> {
-    let out = LogSection {
-        file: s.opt_path("file")?,
-        store: s.opt_path("store")?,
-        setpoint_every: s.int("setpoint_every", 10)?.clamp(1, u64::from(u32::MAX)) as u32,
-        frames: s.bool("frames", false)?,
-        status: s.bool("status", true)?,
-    };
-    s.finish()?;
-    Ok(out)
-}
-
-fn record(s: &Section) -> Result<RecordSection, ConfigError> {
-    let out = RecordSection {
-        store: s.required_path("store")?,
-        task: s.str_or("task", "demo")?,
-        container: s.str_or("container", "")?,
-        append: s.bool("append", false)?,
-    };
-    if let Some(a) = s.opt_str("action")? {
-        if a != "next_pose" {
-            return Err(s.err(
-                "action",
-                format!("only \"next_pose\" (kinesthetic teaching) is supported, got {a:?}"),
-            ));
+    impl Robot {
+        fn check(self, ctx: &Ctx) -> Result<RobotSection, ConfigError> {
+            let d = RobotSection::default();
+            let min = self.workspace_min.map_or(d.workspace.min().into(), |n| n.0);
+            let max = self.workspace_max.map_or(d.workspace.max().into(), |n| n.0);
+            let workspace = Workspace::new(min, max)
+                .map_err(|e| ctx.err("robot.workspace_max", e.to_string()))?;
+            Ok(RobotSection {
+                nuc: text(self.nuc, &d.nuc),
+                key_file: self.key_file.map(|p| ctx.path(p.0)),
+                max_age: Seconds(positive(
+                    ctx,
+                    "robot.max_age_s",
+                    self.max_age_s,
+                    d.max_age.0,
+                )?),
+                workspace,
+                limits: self.limits.check(ctx, d.limits)?,
+            })
         }
     }
-    s.finish()?;
-    Ok(out)
+
+    /// `[robot.limits]`: per group, `[velocity, acceleration, jerk]`.
+    #[derive(Deserialize, Default)]
+    #[serde(deny_unknown_fields, expecting = "a table")]
+    struct AxisTable {
+        translation: Option<Numbers<3>>,
+        rotation: Option<Numbers<3>>,
+        gripper: Option<Numbers<3>>,
+    }
+
+    impl AxisTable {
+        fn check(self, ctx: &Ctx, d: Limits) -> Result<Limits, ConfigError> {
+            let axis = |v: Option<Numbers<3>>, d: AxisLimits| {
+                v.map_or(d, |Numbers([v, a, j])| AxisLimits::new(v, a, j))
+            };
+            let limits = Limits {
+                translation: axis(self.translation, d.translation),
+                rotation: axis(self.rotation, d.rotation),
+                gripper: axis(self.gripper, d.gripper),
+            };
+            limits.validate().map_err(|e| {
+                let group = match e {
+                    crate::motion::LimitsError::Invalid { group, .. }
+                    | crate::motion::LimitsError::AbovePanda { group, .. } => group,
+                };
+                ctx.err(&format!("robot.limits.{group}"), e.to_string())
+            })?;
+            Ok(limits)
+        }
+    }
+
+    #[derive(Deserialize, Default)]
+    #[serde(deny_unknown_fields, expecting = "a table")]
+    struct Log {
+        file: Option<Text>,
+        store: Option<Text>,
+        setpoint_every: Option<Count>,
+        frames: Option<Flag>,
+        status: Option<Flag>,
+    }
+
+    impl Log {
+        fn check(self, ctx: &Ctx) -> LogSection {
+            let d = LogSection::default();
+            LogSection {
+                file: self.file.map(|p| ctx.path(p.0)),
+                store: self.store.map(|p| ctx.path(p.0)),
+                // 0 logs every setpoint too; beyond u32 is "never" either way.
+                setpoint_every: self.setpoint_every.map_or(d.setpoint_every, |n| {
+                    n.0.clamp(1, u64::from(u32::MAX)) as u32
+                }),
+                frames: self.frames.map_or(d.frames, |f| f.0),
+                status: self.status.map_or(d.status, |f| f.0),
+            }
+        }
+    }
+
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields, expecting = "a table")]
+    struct Record {
+        store: Option<Text>,
+        task: Option<Text>,
+        container: Option<Text>,
+        append: Option<Flag>,
+        action: Option<Text>,
+    }
+
+    impl Record {
+        fn check(self, ctx: &Ctx) -> Result<RecordSection, ConfigError> {
+            let store = self
+                .store
+                .ok_or_else(|| ctx.err("record.store", "missing (required)"))?;
+            if let Some(a) = self.action.filter(|a| a.0 != "next_pose") {
+                return Err(ctx.err(
+                    "record.action",
+                    format!(
+                        "only \"next_pose\" (kinesthetic teaching) is supported, got {:?}",
+                        a.0
+                    ),
+                ));
+            }
+            Ok(RecordSection {
+                store: ctx.path(store.0),
+                task: text(self.task, RECORD_TASK),
+                container: text(self.container, ""),
+                append: self.append.map_or(false, |a| a.0),
+            })
+        }
+    }
 }
 
 #[cfg(test)]
@@ -802,6 +1115,73 @@ mod tests {
         assert_eq!(
             e.to_string(),
             "robot.toml: log.frames: must be true or false"
+        );
+    }
+
+    #[test]
+    fn an_empty_file_is_the_defaults() {
+        let c = parse("").unwrap();
+        assert_eq!(
+            c,
+            RunConfig {
+                file: "robot.toml".into(),
+                ..RunConfig::default()
+            }
+        );
+        assert_eq!(c.watchdog(), WatchdogConfig::default());
+    }
+
+    #[test]
+    fn seeds_take_every_non_negative_toml_integer() {
+        let seed = |v: &str| parse(&format!("[policy]\ncheckpoint = \"p\"\nseed = {v}\n"));
+        assert_eq!(
+            seed("9223372036854775807").unwrap().policy.unwrap().seed,
+            i64::MAX as u64
+        );
+        let e = seed("-1").unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "robot.toml: policy.seed: must be a non-negative integer"
+        );
+        // Beyond TOML's signed 64-bit integers: refused by the TOML parser, still one line.
+        let e = seed("9223372036854775808").unwrap_err();
+        assert!(e.message.starts_with("not valid TOML at line 3"), "{e}");
+    }
+
+    #[test]
+    fn unknown_keys_and_wrong_types_are_refused_by_their_full_name() {
+        let e = parse("[robot.limits]\nspeed = 1\n").unwrap_err();
+        assert_eq!(e.key, "robot.limits.speed");
+        assert!(e.message.starts_with("unknown key (expected one of `translation`, `rotation`, `gripper`; see host/examples/robot.toml)"), "{e}");
+        let e = parse("colour = 1\n").unwrap_err();
+        assert_eq!(e.key, "colour");
+        let e = parse("[point_cloud.realsense]\nwidth = \"wide\"\n").unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "robot.toml: point_cloud.realsense.width: must be a non-negative integer"
+        );
+        let e = parse("[point_cloud.realsense]\nwidth = 4294967296\n").unwrap_err();
+        assert_eq!(e.key, "point_cloud.realsense.width");
+        let e = parse("[robot]\nworkspace_min = [0, 0]\n").unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "robot.toml: robot.workspace_min: must be an array of 3 numbers"
+        );
+        let e = parse("[control]\nstream_rate_hz = nan\n").unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "robot.toml: control.stream_rate_hz: must be a finite number"
+        );
+        let e = parse("audio = 3\n").unwrap_err();
+        assert_eq!(e.key, "audio");
+        assert!(e.message.contains("expected a table"), "{e}");
+        // A typo in the table of a source not chosen is still a typo.
+        let e = parse("[audio.replay]\nstore = \"s\"\nepisdoe = 2\n").unwrap_err();
+        assert_eq!(e.key, "audio.replay.episdoe");
+        let e = parse("[policy]\ndevice = \"cpu\"\n").unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "robot.toml: policy.checkpoint: missing (required)"
         );
     }
 
