@@ -12,6 +12,8 @@
 //!   strictly increasing command numbers.
 //! - [`nuc_link`]: the host ↔ NUC messages over UDP; with the `auth` feature,
 //!   `nuc_link::auth`, their authenticated datagrams (HMAC-SHA256).
+//! - [`cloud_stream`]: the bench's point clouds to the host over TCP (length-prefixed frames,
+//!   decoded in place).
 //! - `host_time` (feature `std`): the host's clock, on which the wire's `t_host_us` stamps are.
 //!
 //! ```
@@ -33,6 +35,7 @@
 #![cfg_attr(not(feature = "std"), no_std)]
 #![warn(missing_docs)]
 
+pub mod cloud_stream;
 pub mod edge_link;
 pub mod framing;
 // Here rather than in the host so the bench's emulators stamp on the very clock the host logs

@@ -1,4 +1,4 @@
-//! Keeps the wire example in `protocol/README.md` identical to what the encoder produces.
+//! Keeps the wire examples in `protocol/README.md` identical to what the encoders produce.
 //!
 //! Regenerate the annotated blocks with
 //! `cargo test -p avp-protocol --test readme -- --ignored --nocapture`.
@@ -52,6 +52,22 @@ fn readme_body_example_is_the_cobs_decoded_wire() {
     assert_eq!(hex_block("body"), body);
     let (covered, crc) = body.split_at(body.len() - 4);
     assert_eq!(CRC32C.checksum(covered).to_le_bytes(), crc);
+}
+
+#[test]
+fn readme_cloud_stream_examples_are_what_the_encoder_produces() {
+    use avp_protocol::cloud_stream::{body_len, encode_header, encode_point, CloudBody, HELLO};
+    assert_eq!(hex_block("cloud-hello"), HELLO);
+    let points = [[0.5, -0.25, 1.0], [0.0, 0.1, 0.75]];
+    let mut frame = encode_header(1_000_000, points.len()).unwrap().to_vec();
+    for p in points {
+        frame.extend_from_slice(&encode_point(p));
+    }
+    assert_eq!(hex_block("cloud-frame"), frame);
+    let n = body_len(frame[..4].try_into().unwrap()).unwrap();
+    let body = CloudBody::decode(&frame[4..4 + n]).unwrap();
+    assert_eq!(body.t_mono_us, 1_000_000);
+    assert!(body.points().eq(points));
 }
 
 fn hex(bytes: &[u8]) -> String {

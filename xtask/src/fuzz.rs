@@ -1,5 +1,5 @@
-//! The fuzz smoke run of `cargo xtask test`: the protocol's decoders (edge link, NUC datagrams)
-//! under libFuzzer for a short while each, on the stable toolchain.
+//! The fuzz smoke run of `cargo xtask test`: the protocol's decoders (edge link, NUC datagrams,
+//! the point-cloud stream) under libFuzzer for a short while each, on the stable toolchain.
 //!
 //! cargo-fuzz's default AddressSanitizer needs `-Zsanitizer`, i.e. nightly; `--sanitizer none`
 //! keeps only the coverage instrumentation (`-Cpasses=sancov-module`, stable `-C` flags), and
@@ -12,8 +12,13 @@ use std::path::Path;
 use std::process::Command;
 
 /// Each target, and whether it has a committed seed corpus (`seeds/TARGET`): the edge-link
-/// decoders, and the authenticated NUC datagrams (postcard behind a valid MAC).
-const TARGETS: &[(&str, bool)] = &[("decoder", true), ("nuc_datagram", false)];
+/// decoders, the authenticated NUC datagrams (postcard behind a valid MAC), and the
+/// point-cloud stream (lengths, then bodies inside valid frames).
+const TARGETS: &[(&str, bool)] = &[
+    ("decoder", true),
+    ("nuc_datagram", false),
+    ("cloud_stream", true),
+];
 /// Long enough to get past the seeds into real mutation, short enough for every test run.
 const SECONDS: u32 = 30;
 

@@ -1,17 +1,9 @@
 //! The point-cloud stream from the bench's simulator (a separate process) to `avp run`:
 //! TCP on localhost, the bench serves, the host connects.
 //!
-//! # Wire format (all little endian)
-//!
-//! On connecting, the server sends the 8-byte hello `b"AVPCLD\x00\x01"` (name, then version 1).
-//! Then one frame per cloud:
-//!
-//! ```text
-//! u32  length   bytes after this field: 12 + 12·n
-//! u64  t_us     capture time, CLOCK_MONOTONIC µs (one clock for every process of the machine)
-//! u32  n        points (at most MAX_POINTS)
-//! n × (f32 x, f32 y, f32 z)   metres, in the frame the client's config declares
-//! ```
+//! The wire format (the hello, then length-prefixed frames of `t_us`, `n` and `n` points) is
+//! [`avp_protocol::cloud_stream`], specified in `protocol/README.md` section 12; this module
+//! is the sockets around it.
 //!
 //! Time crosses the process boundary as `CLOCK_MONOTONIC`, because each process's host time
 //! ([`avp_protocol::host_time`]) counts from its own start: [`monotonic_from_host`] and
@@ -25,14 +17,10 @@ use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::sync::Arc;
 use std::time::Duration;
 
+use avp_protocol::cloud_stream::{self as wire, CloudBody, CloudFrameError, HELLO};
 use avp_protocol::host_time;
 
-/// What the server says first.
-pub const HELLO: [u8; 8] = *b"AVPCLD\x00\x01";
-/// The largest cloud a frame may carry (a 1280×720 depth image, every pixel a point).
-pub const MAX_POINTS: u32 = 1280 * 720;
-/// The port `avp run` connects to by default.
-pub const DEFAULT_PORT: u16 = 47_900;
+pub use avp_protocol::cloud_stream::{DEFAULT_PORT, MAX_POINTS};
 
 /// One cloud on the wire, stamped in the sender's host time.
 #[derive(Debug, Clone, PartialEq)]
@@ -54,7 +42,7 @@ pub enum StreamError {
     BadHello([u8; 8]),
     /// A frame that cannot be right.
     #[error("cloud stream: malformed frame ({0})")]
-    Malformed(String),
+    Malformed(#[from] CloudFrameError),
 }
 
 /// `CLOCK_MONOTONIC` now, µs.
@@ -85,18 +73,19 @@ pub fn host_from_monotonic(t_mono_us: u64) -> u64 {
     (i128::from(t_mono_us) - host_offset_us()).max(0) as u64
 }
 
-/// Encodes one frame (the capture time already on the wire clock).
-pub fn encode_frame(t_mono_us: u64, points: &[[f32; 3]], out: &mut Vec<u8>) {
+/// Encodes one frame (the capture time already on the wire clock); a cloud of more than
+/// [`MAX_POINTS`] is refused (the client would refuse it).
+pub fn encode_frame(
+    t_mono_us: u64,
+    points: &[[f32; 3]],
+    out: &mut Vec<u8>,
+) -> Result<(), CloudFrameError> {
     out.clear();
-    let n = points.len() as u32;
-    out.extend_from_slice(&(12 + 12 * n).to_le_bytes());
-    out.extend_from_slice(&t_mono_us.to_le_bytes());
-    out.extend_from_slice(&n.to_le_bytes());
-    for p in points {
-        for v in p {
-            out.extend_from_slice(&v.to_le_bytes());
-        }
+    out.extend_from_slice(&wire::encode_header(t_mono_us, points.len())?);
+    for &p in points {
+        out.extend_from_slice(&wire::encode_point(p));
     }
+    Ok(())
 }
 
 /// One frame on the stream: its monotonic time in µs and its points.
@@ -104,31 +93,17 @@ pub type StreamFrame = (u64, Vec<[f32; 3]>);
 
 /// Reads one frame: `(t_mono_us, points)`; `Ok(None)` at a clean end of stream.
 pub fn read_frame(r: &mut impl Read) -> Result<Option<StreamFrame>, StreamError> {
-    let mut len = [0u8; 4];
+    let mut len = [0u8; wire::LENGTH_BYTES];
     match r.read_exact(&mut len) {
         Ok(()) => {}
         Err(e) if e.kind() == io::ErrorKind::UnexpectedEof => return Ok(None),
         Err(e) => return Err(e.into()),
     }
-    let len = u32::from_le_bytes(len);
-    if len < 12 || (len - 12) % 12 != 0 || (len - 12) / 12 > MAX_POINTS {
-        return Err(StreamError::Malformed(format!("length {len}")));
-    }
-    let mut body = vec![0u8; len as usize];
+    // Checked before allocating: a hostile length cannot ask for more than the largest cloud.
+    let mut body = vec![0u8; wire::body_len(len)?];
     r.read_exact(&mut body)?;
-    let t = u64::from_le_bytes(body[0..8].try_into().expect("8 bytes"));
-    let n = u32::from_le_bytes(body[8..12].try_into().expect("4 bytes"));
-    if 12 + 12 * u64::from(n) != u64::from(len) {
-        return Err(StreamError::Malformed(format!("{n} points in {len} bytes")));
-    }
-    let f = |i: usize| f32::from_le_bytes(body[i..i + 4].try_into().expect("4 bytes"));
-    let points = (0..n as usize)
-        .map(|k| {
-            let o = 12 + 12 * k;
-            [f(o), f(o + 4), f(o + 8)]
-        })
-        .collect();
-    Ok(Some((t, points)))
+    let body = CloudBody::decode(&body)?;
+    Ok(Some((body.t_mono_us, body.points().collect())))
 }
 
 /// What [`serve`] did.
@@ -167,11 +142,15 @@ pub fn serve(listener: TcpListener, rx: Receiver<StreamCloud>) -> io::Result<Ser
             report.dropped += 1;
             continue;
         };
-        encode_frame(
+        if let Err(e) = encode_frame(
             monotonic_from_host(newest.t_host_us),
             &newest.points,
             &mut buf,
-        );
+        ) {
+            tracing::warn!("cloud stream: {e}; cloud dropped");
+            report.dropped += 1;
+            continue;
+        }
         match stream.write_all(&buf) {
             Ok(()) => report.sent += 1,
             Err(_) => {
@@ -321,7 +300,7 @@ mod tests {
     fn frames_round_trip_and_bad_ones_are_refused() {
         let pts = vec![[0.1, -0.2, 0.3], [1.0, 2.0, 3.0]];
         let mut buf = Vec::new();
-        encode_frame(123_456, &pts, &mut buf);
+        encode_frame(123_456, &pts, &mut buf).unwrap();
         assert_eq!(buf.len(), 4 + 12 + 24);
         let (t, got) = read_frame(&mut &buf[..]).unwrap().unwrap();
         assert_eq!((t, got), (123_456, pts));
