@@ -1185,6 +1185,74 @@ mod tests {
         );
     }
 
+    /// Every answer to a mangled file is a config or one line naming the file: the example
+    /// with one value replaced by a value of any TOML type, or a line dropped or repeated.
+    #[test]
+    fn a_mangled_example_is_parsed_or_refused_in_one_line() {
+        use proptest::prelude::*;
+        use proptest::test_runner::{Config, TestRunner};
+        let lines: Vec<&str> = include_str!("../../examples/robot.toml").lines().collect();
+        let values = prop::sample::select(vec![
+            "0",
+            "-1",
+            "1",
+            "9223372036854775807",
+            "-9223372036854775808",
+            "4294967296",
+            "1e308",
+            "-0.0",
+            "nan",
+            "inf",
+            "\"\"",
+            "\"x\"",
+            "\"none\"",
+            "\"replay\"",
+            "\"sim\"",
+            "\"camera\"",
+            "true",
+            "[]",
+            "[1, 2]",
+            "[0, 0, 0]",
+            "[0, 0, 0, 0]",
+            "[1, \"a\", 2]",
+            "{ store = \"s\" }",
+            "1979-05-27",
+            "[[1]]",
+        ]);
+        let edit = (0..lines.len(), 0..3u8, values);
+        let mut runner = TestRunner::new(Config {
+            cases: 2000,
+            failure_persistence: None,
+            ..Config::default()
+        });
+        runner
+            .run(&prop::collection::vec(edit, 1..4), |edits| {
+                let mut text: Vec<String> = lines.iter().map(|l| l.to_string()).collect();
+                for (i, kind, value) in edits {
+                    let i = i % text.len();
+                    match kind {
+                        0 => {
+                            if let Some((key, _)) = text[i].split_once('=') {
+                                text[i] = format!("{key}= {value}");
+                            }
+                        }
+                        1 => drop(text.remove(i)),
+                        _ => text.insert(i, text[i].clone()),
+                    }
+                }
+                if let Err(e) = parse(&text.join("\n")) {
+                    let line = e.to_string();
+                    prop_assert!(
+                        !line.contains('\n') && line.starts_with("robot.toml: "),
+                        "{line:?}"
+                    );
+                    prop_assert!(!e.message.is_empty());
+                }
+                Ok(())
+            })
+            .unwrap();
+    }
+
     #[test]
     fn errors_name_the_key() {
         let e = parse("[point_cloud]\nsource = \"kinect\"\n").unwrap_err();
