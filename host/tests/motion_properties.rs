@@ -12,7 +12,7 @@ use avp_host::motion::{
 use motion_common::{check_step, down, home, Worst};
 use nalgebra::{UnitQuaternion, Vector3};
 use proptest::prelude::*;
-use proptest::test_runner::{Config, TestRunner};
+use proptest::test_runner::{Config, FileFailurePersistence, TestRunner};
 use std::f64::consts::PI;
 
 /// How a chunk's position is drawn.
@@ -253,9 +253,22 @@ fn smoothed_setpoints_respect_limits_for_adversarial_chunks() {
         .ok()
         .and_then(|c| c.parse().ok())
         .unwrap_or(48);
+    // Failures are saved to, and the committed seeds replayed first from,
+    // host/proptest-regressions/motion_properties.txt (tests run in the package folder). Each
+    // seed was found by this test against a deliberately broken governor
+    // (`ruckig_smoother::can_stop_inside`), shrunk by proptest, and passes on the real code:
+    // - `cc e77eb30a…`: da3275d's bug put back, braking checked only where it comes to rest
+    //   (and the closed-form bound ignoring an acceleration against the motion); from the
+    //   workspace corner the brake turns past the wall, the safety net snaps the gripper and
+    //   its jerk reaches 1.02–1.4× the limit. The broken loop below fails on it too.
+    // - `cc 1a23849e…`: an off-by-one mutation, the governor's per-axis loops running over
+    //   `0..N - 1` (the last axis, z or the gripper, never checked): gripper acceleration
+    //   8–14× its limit when the net snaps it.
     let mut runner = TestRunner::new(Config {
         cases,
-        failure_persistence: None,
+        failure_persistence: Some(Box::new(FileFailurePersistence::Direct(
+            "proptest-regressions/motion_properties.txt",
+        ))),
         ..Config::default()
     });
     let total = std::cell::Cell::new(0usize);
