@@ -1052,7 +1052,7 @@ mod file {
                 store: ctx.path(store.0),
                 task: text(self.task, RECORD_TASK),
                 container: text(self.container, ""),
-                append: self.append.map_or(false, |a| a.0),
+                append: self.append.is_some_and(|a| a.0),
             })
         }
     }
