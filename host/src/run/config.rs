@@ -1,7 +1,7 @@
 //! The configuration file of `avp run` and `avp record` (TOML; every key is documented in
 //! `host/examples/robot.toml`).
 //!
-//! The file is read by serde into the private [`file`] structs (`deny_unknown_fields`, so a
+//! The file is read by serde into the private `file` structs (`deny_unknown_fields`, so a
 //! typo is refused with its full name), through `serde_path_to_error`, so that every error
 //! names the key it is about (`point_cloud.replay.store: …`); values are then checked (ranges,
 //! units, choices) into the typed sections below. Defaults have one owner: the `Default` impls
