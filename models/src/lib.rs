@@ -8,6 +8,8 @@
 //! - [`dataset`]: Zarr v2 replay buffers (reader and crash-safe writer).
 //! - [`policy`]: the inference API ([`policy::Policy::load`], [`policy::Policy::act`]).
 //! - [`train`]: `avp train` (policy training, audio-encoder pre-training).
+//! - [`window`]: the N_o-step observation window, cut the same way in training, evaluation and
+//!   the host runtime.
 //! - [`bench`]: `avp bench policy`.
 //! - [`cuda`]: whether `--device cuda` can run here, and why not.
 //! - [`rng`]: SplitMix64, the one seeded generator of the workspace.
@@ -37,6 +39,7 @@ pub mod rng;
 pub mod state_encoder;
 pub mod train;
 pub mod unet;
+pub mod window;
 
 pub use config::{FusionKind, PolicyConfig, SpectralPooling};
 pub use error::{CheckpointError, ModelError, ObservationError};

@@ -5,7 +5,7 @@
 //! an episode and ends at most N_a − 1 steps after it, padded by repeating the episode's edge
 //! rows; the observation is the window's first N_o steps, the target its H actions. The audio
 //! window of a step is the T frames that end with that step's last wire frame (frames before the
-//! episode repeat its first frame).
+//! episode repeat its first frame): [`crate::window`] cuts it, as it does at run time.
 //!
 //! Each optimisation step draws its batch, diffusion steps and noise from a generator seeded by
 //! (seed, step), and checkpoints hold the raw weights, EMA weights and AdamW moments, so a resumed
@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 use tch::{nn, nn::Module, Device, Tensor};
 
 use crate::attention::Mlp2;
-use crate::audio_encoder::{AudioEncoder, DB_FLOOR, DB_STEP};
+use crate::audio_encoder::{dequantise_db, AudioEncoder, DB_FLOOR};
 use crate::checkpoint::{self, Manifest};
 use crate::config::{FusionKind, PolicyConfig};
 use crate::dataset::{ReplayBuffer, ACTION_DIM, FRAMES_PER_STEP, N_MELS, STATE_DIM};
@@ -29,10 +29,11 @@ use crate::error::{CheckpointError, ModelError};
 use crate::fast_unet::Precision;
 use crate::multi_tensor::{self, AdamWStep};
 use crate::normaliser::LimitsNormaliser;
-use crate::policy::Policy;
+use crate::policy::{Observation, ObservationShape, Policy};
 use crate::policy_net::{parameter_count, ObsTensors, PolicyNet};
 use crate::rng::SplitMix64;
 use crate::state_encoder::StateEncoder;
+use crate::window::{ObservationWindow, WindowStep};
 
 /// A replay buffer held in memory, ready for sampling.
 #[derive(Debug, Clone)]
@@ -95,6 +96,7 @@ impl TrainData {
 }
 
 /// Diffusion Policy's `SequenceSampler` index: (episode, window start relative to the episode).
+/// Each window's observation is cut by [`ObservationWindow`], as at run time.
 #[derive(Debug, Clone)]
 pub struct SequenceSampler {
     windows: Vec<(usize, isize)>,
@@ -137,19 +139,55 @@ impl SequenceSampler {
         ep.start + offset
     }
 
-    /// Append the normalised audio window (T × M) of dataset row `row` in `episode` to `out`.
-    fn push_audio(&self, data: &TrainData, episode: usize, row: usize, out: &mut Vec<f32>) {
-        let first = data.episodes[episode].start * FRAMES_PER_STEP;
-        let last = row * FRAMES_PER_STEP + FRAMES_PER_STEP - 1;
-        for j in 0..self.audio_frames {
-            let frame =
-                (last as isize - (self.audio_frames - 1 - j) as isize).max(first as isize) as usize;
-            let q = &data.audio_mel[frame * N_MELS..(frame + 1) * N_MELS];
-            // dB = floor + q·step, then the encoder's fixed affine to [-1, 1] (see audio_encoder).
-            out.extend(q.iter().map(|&q| {
-                ((DB_FLOOR + DB_STEP * q as f64 - DB_FLOOR / 2.0) / (-DB_FLOOR / 2.0)) as f32
-            }));
-        }
+    /// The observation window of `data`'s policy inputs.
+    fn window(&self, data: &TrainData, with_audio: bool) -> ObservationWindow {
+        ObservationWindow::new(ObservationShape {
+            n_obs: self.n_obs,
+            audio_frames: self.audio_frames,
+            n_mels: N_MELS,
+            n_points: data.n_points,
+            state_dim: STATE_DIM,
+            uses_audio: with_audio,
+        })
+    }
+
+    /// Appends the observation of window `(episode, start)` (its first N_o rows, audio in dB,
+    /// states in robot units) to `out`.
+    fn append_observation(
+        window: &ObservationWindow,
+        data: &TrainData,
+        (episode, start): (usize, isize),
+        out: &mut Observation,
+    ) {
+        let ep = &data.episodes[episode];
+        let newest = ep.start as isize + start + window.shape().n_obs as isize - 1;
+        let rows = window.steps(newest, ep.start..=ep.end.saturating_sub(1));
+        let cloud = data.n_points * 3;
+        let steps = rows.map(|r| WindowStep {
+            state: &data.state[r * STATE_DIM..(r + 1) * STATE_DIM],
+            point_cloud: &data.point_cloud[r * cloud..(r + 1) * cloud],
+            newest_frame: r * FRAMES_PER_STEP + FRAMES_PER_STEP - 1,
+        });
+        let frame_db = |f: usize| {
+            data.audio_mel[f * N_MELS..(f + 1) * N_MELS]
+                .iter()
+                .map(|&q| dequantise_db(q))
+        };
+        window.append(steps, ep.start * FRAMES_PER_STEP, frame_db, out);
+    }
+
+    /// The observation of window `pick` as the policy is handed one at run time
+    /// ([`crate::policy::Policy::act`]): audio in dB, states in robot units.
+    pub fn observation(&self, data: &TrainData, pick: usize, with_audio: bool) -> Observation {
+        let window = self.window(data, with_audio);
+        let mut out = Observation {
+            mel_db: Vec::new(),
+            point_cloud: Vec::new(),
+            state: Vec::new(),
+        };
+        let w = self.windows[pick % self.windows.len()];
+        Self::append_observation(&window, data, w, &mut out);
+        out
     }
 
     /// Assemble a batch of windows on the CPU: (observation tensors, normalised actions (B, H, A)).
@@ -163,33 +201,42 @@ impl SequenceSampler {
     ) -> (ObsTensors, Tensor) {
         let b = picks.len() as i64;
         let (n_obs, h) = (self.n_obs, self.horizon);
-        let mut points = Vec::with_capacity(picks.len() * n_obs * data.n_points * 3);
-        let mut state = Vec::with_capacity(picks.len() * n_obs * STATE_DIM);
-        let mut mel = Vec::new();
+        let window = self.window(data, with_audio);
+        let shape = *window.shape();
+        let mut obs = Observation {
+            mel_db: Vec::with_capacity(if with_audio {
+                picks.len() * shape.mel_len()
+            } else {
+                0
+            }),
+            point_cloud: Vec::with_capacity(picks.len() * shape.points_len()),
+            state: Vec::with_capacity(picks.len() * shape.state_len()),
+        };
         let mut action = Vec::with_capacity(picks.len() * h * ACTION_DIM);
         for &pick in picks {
             let (e, start) = self.windows[pick % self.windows.len()];
-            for k in 0..n_obs {
-                let r = Self::row(data, e, start, k);
-                points.extend_from_slice(
-                    &data.point_cloud[r * data.n_points * 3..(r + 1) * data.n_points * 3],
-                );
-                state.extend_from_slice(&data.state[r * STATE_DIM..(r + 1) * STATE_DIM]);
-                if with_audio {
-                    self.push_audio(data, e, r, &mut mel);
-                }
-            }
+            Self::append_observation(&window, data, (e, start), &mut obs);
             for k in 0..h {
                 let r = Self::row(data, e, start, k);
                 action.extend_from_slice(&data.action[r * ACTION_DIM..(r + 1) * ACTION_DIM]);
             }
         }
+        let Observation {
+            mut mel_db,
+            point_cloud: points,
+            mut state,
+        } = obs;
         state_norm.normalise_slice(&mut state);
+        // The encoder's fixed affine to [-1, 1] (see audio_encoder), in f64: the dB values are
+        // exact, so this is the wire value's own.
+        for v in &mut mel_db {
+            *v = ((f64::from(*v) - DB_FLOOR / 2.0) / (-DB_FLOOR / 2.0)) as f32;
+        }
         action_norm.normalise_slice(&mut action);
         let n = n_obs as i64;
         let obs = ObsTensors {
             mel: with_audio.then(|| {
-                Tensor::from_slice(&mel).view([b, n, self.audio_frames as i64, N_MELS as i64])
+                Tensor::from_slice(&mel_db).view([b, n, self.audio_frames as i64, N_MELS as i64])
             }),
             points: Tensor::from_slice(&points).view([b, n, data.n_points as i64, 3]),
             state: Tensor::from_slice(&state).view([b, n, STATE_DIM as i64]),
