@@ -10,26 +10,33 @@
 //!   are not invented: the window then reaches a little further back. When fewer than T frames
 //!   are held (the first second of a run), the window is padded at its start by repeating its
 //!   oldest frame, as Diffusion Policy pads the start of an episode by repeating the first
-//!   observation; when no frame at all is ≤ `s` but one is ≤ `t`, the whole window is that
-//!   oldest frame.
-//! - **point cloud**: the newest cloud at or before `s` (else the oldest held, if it is at or
-//!   before `t`).
-//! - **robot state**: the newest state at or before `s` (same fallback), as the 10-D layout of
-//!   the root ARCHITECTURE.md ("Contracts"): position, the first two columns of the rotation
-//!   matrix, closure.
+//!   observation.
+//! - **point cloud**: the newest cloud at or before `s`.
+//! - **robot state**: the newest state at or before `s`, as the 10-D layout of the root
+//!   ARCHITECTURE.md ("Contracts"): position, the first two columns of the rotation matrix,
+//!   closure.
+//!
+//! A step whose time the history cannot serve yet (no frame, cloud or state at or before it:
+//! the first 100 ms of a run, or of the audio after a restart) repeats the first step that it
+//! can, as training repeats an episode's first step for the steps before it.
 //!
 //! Audio frames of one DSP epoch only ([`crate::edge_link::FrameRecord::dsp_epoch`]): a frame
 //! of another epoch than those held (the edge's `Hello` changed how frames are computed or
 //! read) restarts the audio history, as [`History::restart_audio`] does, so no window mixes
 //! frames read two ways. The first windows after a restart are padded as at a run's start.
+//!
+//! Only the choice of each step's samples by host time is the host's own: the observation is
+//! cut from them by [`avp_models::window::ObservationWindow`], as training and the bench cut
+//! theirs.
 
 use std::collections::VecDeque;
 
-use avp_models::policy::Observation;
+use avp_models::policy::{Observation, ObservationShape};
+use avp_models::window::{ObservationWindow, WindowStep};
 use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
 
 use crate::edge_link::TimedFrame;
-use crate::motion::{to_action, Action, Pose, Seconds, CONTROL_PERIOD};
+use crate::motion::{to_action, Action, Pose, Seconds, ACTION_DIM, CONTROL_PERIOD};
 
 /// A preprocessed point cloud: N points, robot base frame, metres.
 #[derive(Debug, Clone, PartialEq)]
@@ -114,6 +121,18 @@ impl ObservationLayout {
             uses_audio: shape.uses_audio,
             step: CONTROL_PERIOD,
         }
+    }
+
+    /// The window that cuts the observation (the one training and the bench use).
+    pub fn window(&self) -> ObservationWindow {
+        ObservationWindow::new(ObservationShape {
+            n_obs: self.n_obs,
+            audio_frames: self.audio_frames,
+            n_mels: self.n_mels,
+            n_points: self.n_points,
+            state_dim: ACTION_DIM,
+            uses_audio: self.uses_audio,
+        })
     }
 
     /// The host times of the N_o steps of an observation at `t`, oldest first.
@@ -236,33 +255,23 @@ impl History {
         self.audio.range(start..end.max(start)).collect()
     }
 
+    /// The position in the audio history of the newest frame at or before `s` (else of the
+    /// oldest, if at or before `fallback_until`).
+    fn newest_frame_at(&self, s: Seconds, fallback_until: Seconds) -> Option<usize> {
+        at_or_before_index(
+            &self.audio,
+            |f| f.t_host_us,
+            s.as_us(),
+            fallback_until.as_us(),
+        )
+    }
+
     /// The frames of the audio window for step time `s` (see the module doc), oldest first,
     /// exactly T of them; `fallback_until` is the newest step's time.
     pub fn audio_window(&self, s: Seconds, fallback_until: Seconds) -> Option<Vec<&TimedFrame>> {
-        let n = self.layout.audio_frames;
-        let end = self.audio.partition_point(|f| f.t_host_us <= s.as_us());
-        let held: Vec<&TimedFrame> = self.audio.range(end.saturating_sub(n)..end).collect();
-        let oldest = match held.first() {
-            Some(f) => *f,
-            None => self
-                .audio
-                .front()
-                .filter(|f| f.t_host_us <= fallback_until.as_us())?,
-        };
-        let mut window = vec![oldest; n - held.len()];
-        window.extend(held);
-        Some(window)
-    }
-
-    /// The window's mel values, T × M dB.
-    pub fn audio_window_db(&self, s: Seconds, fallback_until: Seconds) -> Option<Vec<f32>> {
-        let m = self.layout.n_mels;
-        let window = self.audio_window(s, fallback_until)?;
-        let mut out = Vec::with_capacity(window.len() * m);
-        for f in window {
-            out.extend(f.frame.mel_db.iter().take(m));
-        }
-        Some(out)
+        let newest = self.newest_frame_at(s, fallback_until)?;
+        let frames = self.layout.window().frames(newest, 0);
+        Some(frames.map(|i| &self.audio[i]).collect())
     }
 
     /// The newest cloud at or before `s` (else the oldest, if at or before `fallback_until`).
@@ -275,32 +284,45 @@ impl History {
         at_or_before(&self.states, s, fallback_until, |c| c.t)
     }
 
-    /// The observation for time `t` (see the module doc).
+    /// The observation for time `t` (see the module doc), cut by the policy's
+    /// [`ObservationWindow`] from the samples each step time selects.
     pub fn observation(&self, t: Seconds) -> Result<Observation, NotReady> {
         let l = &self.layout;
-        let mut obs = Observation {
-            mel_db: Vec::with_capacity(if l.uses_audio {
-                l.n_obs * l.audio_frames * l.n_mels
+        let window = l.window();
+        let times = l.step_times(t);
+        let newest = l.n_obs.saturating_sub(1);
+        let first = times.iter().position(|&s| self.serves(s)).unwrap_or(newest);
+        let mut steps = Vec::with_capacity(l.n_obs);
+        for s in window.steps(newest as isize, first..=newest).map(|i| times[i]) {
+            let newest_frame = if l.uses_audio {
+                self.newest_frame_at(s, t).ok_or(NotReady::Audio)?
             } else {
                 0
-            }),
-            point_cloud: Vec::with_capacity(l.n_obs * l.n_points * 3),
-            state: Vec::with_capacity(l.n_obs * 10),
-        };
-        for s in l.step_times(t) {
-            if l.uses_audio {
-                obs.mel_db
-                    .extend(self.audio_window_db(s, t).ok_or(NotReady::Audio)?);
-            }
+            };
             let cloud = self.cloud_at(s, t).ok_or(NotReady::PointCloud)?;
             if cloud.points.len() != l.n_points {
                 return Err(NotReady::CloudSize);
             }
-            obs.point_cloud.extend(cloud.points.iter().flatten());
             let state = self.state_at(s, t).ok_or(NotReady::RobotState)?;
-            obs.state.extend(state.vector());
+            steps.push((state.vector(), cloud, newest_frame));
         }
-        Ok(obs)
+        let steps = steps.iter().map(|(state, cloud, newest_frame)| WindowStep {
+            state,
+            point_cloud: cloud.points.as_flattened(),
+            newest_frame: *newest_frame,
+        });
+        Ok(window.observation(steps, 0, |i| self.audio[i].frame.mel_db))
+    }
+
+    /// Whether every sensor the policy reads has a sample at or before `s`, to the microsecond
+    /// of the wire's stamps (a step time `t − 0.1 s` may fall a rounding error short of a
+    /// sample stamped at it).
+    fn serves(&self, s: Seconds) -> bool {
+        let s = s.as_us();
+        let audio = !self.layout.uses_audio || self.audio.front().is_some_and(|f| f.t_host_us <= s);
+        audio
+            && self.clouds.front().is_some_and(|c| c.t.as_us() <= s)
+            && self.states.front().is_some_and(|x| x.t.as_us() <= s)
     }
 }
 
@@ -325,10 +347,20 @@ fn at_or_before<T>(
     fallback_until: Seconds,
     t: impl Fn(&T) -> Seconds,
 ) -> Option<&T> {
-    let end = q.partition_point(|x| t(x).0 <= s.0);
-    match end {
-        0 => q.front().filter(|x| t(x).0 <= fallback_until.0),
-        n => q.get(n - 1),
+    at_or_before_index(q, |x| t(x).0, s.0, fallback_until.0).and_then(|i| q.get(i))
+}
+
+/// The position of the newest item whose `key` is at or before `s`, else of the oldest if it is
+/// at or before `fallback_until`.
+fn at_or_before_index<T, K: PartialOrd>(
+    q: &VecDeque<T>,
+    key: impl Fn(&T) -> K,
+    s: K,
+    fallback_until: K,
+) -> Option<usize> {
+    match q.partition_point(|x| key(x) <= s) {
+        0 => q.front().filter(|x| key(x) <= fallback_until).map(|_| 0),
+        n => Some(n - 1),
     }
 }
 
@@ -411,6 +443,30 @@ mod tests {
             assert!(w.iter().all(|f| f.frame.dsp_epoch == 1), "step {s}");
             assert_eq!(w[0].frame.seq, 120);
         }
+    }
+
+    #[test]
+    fn a_step_before_the_history_repeats_the_first_step() {
+        let mut h = History::new(layout());
+        // Frames from 0.91 s, clouds and states from 0.95 s: the step at 0.9 s has none.
+        for seq in 0..10 {
+            h.push(Sample::Audio(frame(seq, 910_000 + u64::from(seq) * 10_000)));
+        }
+        for (t, v) in [(0.95, 1.0), (1.0, 2.0)] {
+            h.push(Sample::Cloud(TimedCloud {
+                t: Seconds(t),
+                points: vec![[v; 3]; 2],
+            }));
+        }
+        h.push(Sample::Robot(state(0.95, 0.4)));
+        h.push(Sample::Robot(state(1.0, 0.5)));
+        let obs = h.observation(Seconds(1.0)).unwrap();
+        let half = obs.mel_db.len() / 2;
+        assert_eq!(obs.mel_db[..half], obs.mel_db[half..]);
+        assert_eq!(obs.mel_db[half - 1], 9.0, "the window ends with the newest frame");
+        assert_eq!(obs.mel_db[0], 0.0, "padded with the oldest");
+        assert_eq!(obs.point_cloud, [2.0; 12]);
+        assert_eq!((obs.state[0], obs.state[10]), (0.5, 0.5));
     }
 
     #[test]
