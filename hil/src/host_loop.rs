@@ -8,7 +8,8 @@
 //! Inference requests are answered `latency` of virtual time after they are made, so the
 //! stale-action logic, the 10 Hz receding horizon, Ruckig smoothing and every safety check run
 //! as deployed, while the episode stays deterministic for a seed and runs faster than real
-//! time. [`crate::episode_end`] decides when an episode is over.
+//! time. It is [`crate::episode`]'s closed loop with the host as its [`Setting`]: the episode
+//! ends, settles and is scored as in every loop.
 
 use std::time::Instant;
 
@@ -24,12 +25,12 @@ use avp_host::safety::Workspace;
 use avp_models::policy::Policy;
 use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
 
-use crate::episode::{max_duration_s, SETTLE_S};
-use crate::episode_end::{DoneRule, EpisodeEnd};
+use crate::episode::{run_closed_loop, Command, Ending, Setting};
 use crate::episode_trace::EpisodeTrace;
 use crate::error::HilError;
 use crate::policy_controller::PolicyStats;
 use crate::pose::Pose;
+use crate::score::Verdict;
 use crate::world::{World, PHYSICS_HZ, TICKS_PER_STEP};
 
 /// Camera period (ms): ~30 Hz, as the D455 streams.
@@ -44,10 +45,8 @@ pub struct HostLoopSettings {
     pub latency: Seconds,
     /// Seed of the diffusion noise (chunk k uses `seed + k`).
     pub seed: u64,
-    /// When the episode ends (besides the task's time limit).
-    pub done_rule: DoneRule,
-    /// Stop after this many seconds of episode time, if sooner than the task's limit.
-    pub max_s: Option<f64>,
+    /// When the episode ends.
+    pub ending: Ending,
     /// Keep the episode's [`EpisodeTrace`] (for its picture).
     pub trace: bool,
     /// Control periods between inference requests (`[control] replan_every` of `avp run`).
@@ -57,6 +56,8 @@ pub struct HostLoopSettings {
 /// What one episode did, beyond its outcome.
 #[derive(Debug, Clone, PartialEq)]
 pub struct HostLoopEpisode {
+    /// The outcome after settling.
+    pub verdict: Verdict,
     /// Episode time simulated (s), settling excluded.
     pub duration_s: f64,
     /// The time limit ended the episode before its done rule did.
@@ -115,7 +116,7 @@ fn sim_pose(sp: &Setpoint) -> Pose {
 }
 
 /// The measured state as the NUC reports it (a healthy arm, tracking).
-fn robot_state(t: Seconds, measured: &Pose) -> TimedState {
+pub fn robot_state(t: Seconds, measured: &Pose) -> TimedState {
     TimedState {
         t,
         pose: host_pose(measured),
@@ -126,7 +127,7 @@ fn robot_state(t: Seconds, measured: &Pose) -> TimedState {
 }
 
 /// A front-end frame as the host's edge session decodes it, stamped with host time `t_us`.
-fn audio_sample(f: &Features, t_us: u64) -> Sample {
+pub fn audio_sample(f: &Features, t_us: u64) -> Sample {
     Sample::Audio(TimedFrame {
         t_host_us: t_us,
         t_rx_us: t_us,
@@ -146,14 +147,86 @@ fn micros(t: Seconds) -> u64 {
     (t.0 * 1e6).round().max(0.0) as u64
 }
 
+/// An inference answer due at a virtual time: (due, request id, chunk).
+type Pending = (Seconds, u64, Result<avp_models::ActionChunk, String>);
+
+/// The host's controller as the closed loop's [`Setting`]: each 1 ms tick it is fed what the
+/// sensors deliver, its inference requests are answered `latency` later, and its setpoint is
+/// the command.
+struct HostSetting<'p> {
+    policy: &'p mut Policy,
+    ctrl: Controller,
+    latency: Seconds,
+    pending: Option<Pending>,
+    stats: PolicyStats,
+    setpoints: u64,
+    trace: Option<EpisodeTrace>,
+}
+
+/// Host time of episode tick `tick`.
+fn tick_time(tick: u64) -> Seconds {
+    Seconds(T0_S + tick as f64 * (1.0 / PHYSICS_HZ as f64))
+}
+
+impl Setting for HostSetting<'_> {
+    fn command_ticks(&self) -> u32 {
+        1
+    }
+
+    fn command(&mut self, world: &mut World, tick: u64) -> Command {
+        let t = tick_time(tick);
+        observe_world(&mut self.ctrl, world, t, tick, self.trace.as_mut());
+        if let Some(req) = self.ctrl.plan(t) {
+            let began = Instant::now();
+            let chunk = ActionSource::act(self.policy, &req.observation, req.seed);
+            self.stats.inference_s += began.elapsed().as_secs_f64();
+            self.stats.chunks += 1;
+            if let Err(e) = &chunk {
+                self.stats.error.get_or_insert_with(|| e.clone());
+            }
+            self.pending = Some((t + self.latency, req.id, chunk));
+        }
+        if self
+            .pending
+            .as_ref()
+            .is_some_and(|(at, _, _)| at.0 <= t.0 + 1e-9)
+        {
+            if let Some((_, id, chunk)) = self.pending.take() {
+                self.ctrl.deliver(t, id, chunk.as_ref().map_err(|e| e.clone()));
+            }
+        }
+        let sp = self.ctrl.step(t);
+        self.setpoints += 1;
+        let target = sim_pose(&sp);
+        Command {
+            target,
+            executed: target,
+        }
+    }
+
+    fn ran(&mut self, world: &mut World, tick: u64, command: &Command) {
+        if !tick.is_multiple_of(u64::from(TICKS_PER_STEP)) {
+            return;
+        }
+        if let Some(tr) = self.trace.as_mut() {
+            let measured = world.measured_state();
+            tr.step(
+                tick_time(tick).0 - T0_S,
+                &command.target,
+                &measured,
+                &world.privileged(),
+            );
+            record_events(tr, self.ctrl.drain_events());
+        }
+    }
+}
+
 /// Runs one episode of `policy` on `world` through the host's controller.
 pub fn run_episode(
     policy: &mut Policy,
     world: &mut World,
     settings: &HostLoopSettings,
 ) -> Result<HostLoopEpisode, HilError> {
-    let dt = 1.0 / PHYSICS_HZ as f64;
-    let limit = max_duration_s(world.spec().task).min(settings.max_s.unwrap_or(f64::INFINITY));
     let t0 = Seconds(T0_S);
     let start = world.measured_state();
     let mut ctrl = Controller::new(
@@ -168,62 +241,30 @@ pub fn run_episode(
     for (k, f) in primed.iter().enumerate() {
         ctrl.observe(audio_sample(f, micros(t0) - (n - 1 - k as u64) * 10_000));
     }
-    let mut end = EpisodeEnd::new(settings.done_rule);
     let mut trace = settings.trace.then(|| EpisodeTrace::new(&world.spec()));
     if let Some(tr) = trace.as_mut() {
         tr.frames_t0_s = -((n.saturating_sub(1)) as f64) * 0.01;
         tr.frames.extend(primed.iter().map(|f| f.mel_q.to_vec()));
     }
-    let mut pending: Option<(Seconds, u64, Result<avp_models::ActionChunk, String>)> = None;
-    let mut stats = PolicyStats::default();
-    let mut setpoints = 0u64;
-    let mut tick = 0u64;
-    while (tick as f64) * dt < limit && !end.done() {
-        let t = Seconds(T0_S + tick as f64 * dt);
-        observe_world(&mut ctrl, world, t, tick, trace.as_mut());
-        if let Some(req) = ctrl.plan(t) {
-            let began = Instant::now();
-            let chunk = ActionSource::act(policy, &req.observation, req.seed);
-            stats.inference_s += began.elapsed().as_secs_f64();
-            stats.chunks += 1;
-            if let Err(e) = &chunk {
-                stats.error.get_or_insert_with(|| e.clone());
-            }
-            pending = Some((t + settings.latency, req.id, chunk));
-        }
-        if pending
-            .as_ref()
-            .is_some_and(|(at, _, _)| at.0 <= t.0 + 1e-9)
-        {
-            if let Some((_, id, chunk)) = pending.take() {
-                ctrl.deliver(t, id, chunk.as_ref().map_err(|e| e.clone()));
-            }
-        }
-        let sp = ctrl.step(t);
-        setpoints += 1;
-        let target = sim_pose(&sp);
-        world.set_target(target);
-        world.step(dt);
-        if tick.is_multiple_of(u64::from(TICKS_PER_STEP)) {
-            end.watch(&target);
-            if let Some(tr) = trace.as_mut() {
-                let measured = world.measured_state();
-                tr.step(t.0 - T0_S, &target, &measured, &world.privileged());
-                record_events(tr, ctrl.drain_events());
-            }
-        }
-        tick += 1;
-    }
-    let duration_s = tick as f64 * dt;
-    world.step(SETTLE_S);
-    Ok(HostLoopEpisode {
-        duration_s,
-        timed_out: !end.done(),
-        controller: *ctrl.stats(),
-        policy: stats,
-        setpoints,
-        hold: ctrl.hold_reason().map(|h| h.to_string()),
+    let mut host = HostSetting {
+        policy,
+        ctrl,
+        latency: settings.latency,
+        pending: None,
+        stats: PolicyStats::default(),
+        setpoints: 0,
         trace,
+    };
+    let end = run_closed_loop(world, &mut host, settings.ending);
+    Ok(HostLoopEpisode {
+        verdict: end.verdict,
+        duration_s: end.ticks as f64 * (1.0 / PHYSICS_HZ as f64),
+        timed_out: end.timed_out,
+        controller: *host.ctrl.stats(),
+        policy: host.stats,
+        setpoints: host.setpoints,
+        hold: host.ctrl.hold_reason().map(|h| h.to_string()),
+        trace: host.trace,
     })
 }
 
@@ -283,8 +324,10 @@ mod tests {
         HostLoopSettings {
             latency: Seconds(latency_s),
             seed: 9,
-            done_rule: DoneRule::TimeLimit,
-            max_s: Some(2.0),
+            ending: Ending {
+                rule: crate::episode_end::DoneRule::TimeLimit,
+                max_s: Some(2.0),
+            },
             trace: false,
             replan_every: 1,
         }

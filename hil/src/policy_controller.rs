@@ -3,30 +3,32 @@
 //!
 //! Each control step it keeps the observation (the 10-D measured state, the point cloud and the
 //! ten wire frames of the step) and, every `replan_every` steps or when its plan runs out, asks
-//! the policy for a chunk from the last N_o steps, oldest first: the state and cloud of each step,
-//! and for each step the audio window of the T wire frames that end with that step's last frame,
-//! dequantised to dB ([`avp_models::audio_encoder::dequantise_db`]). Until the episode has N_o
-//! steps (T frames) its first step (frame) is repeated, exactly as training pads its windows
-//! (`avp_models::train::SequenceSampler`). The chunk's executed actions, from index N_o − 1 (the
-//! newest observation's step), are the targets of this and the next steps, 100 ms apart
-//! (receding horizon: at most N_a of them before the next chunk).
+//! the policy for a chunk from the last N_o steps, cut from that history by
+//! [`avp_models::window::ObservationWindow`] exactly as training cuts its windows
+//! (`avp_models::train::SequenceSampler`): each step's audio is the T wire frames that end with
+//! that step's last frame, dequantised to dB ([`avp_models::audio_encoder::dequantise_db`]), and
+//! until the episode has N_o steps (T frames) its first step (frame) is repeated. The chunk's
+//! executed actions, from index N_o − 1 (the newest observation's step), are the targets of this
+//! and the next steps, 100 ms apart (receding horizon: at most N_a of them before the next
+//! chunk).
 //!
 //! How it differs from the host's controller (`avp run`, and `avp-hil eval`'s host loop built on
 //! it): it sets the world's end-effector target directly at 10 Hz — no Ruckig smoothing, no
 //! workspace governor or safety supervisor, no edge or NUC wire — and the world waits for the
 //! policy, so inference time costs nothing in simulated time. It is a building block for quick
-//! experiments, not the deployment path.
+//! experiments, not the deployment path ([`crate::episode::Direct`] runs it).
 //!
-//! The policy never says it is done: [`crate::episode_end`] decides.
+//! The policy never says it is done: the loop's [`crate::episode::Episode`] decides by
+//! [`crate::episode_end`]'s rule. The controller ends an episode only when the policy fails.
 
 use std::time::Instant;
 
 use avp_models::audio_encoder::dequantise_db;
-use avp_models::policy::{Observation as PolicyObservation, ObservationShape, Policy};
+use avp_models::policy::{Observation as PolicyObservation, Policy};
+use avp_models::window::{ObservationWindow, WindowStep};
 use avp_models::ModelError;
 
 use crate::controller::Controller;
-use crate::episode_end::{DoneRule, EpisodeEnd};
 use crate::pose::{Pose, POSE_DIM};
 use crate::task::Privileged;
 use crate::world::{Observation, FRAMES_PER_STEP};
@@ -38,10 +40,6 @@ pub struct PolicySettings {
     pub replan_every: usize,
     /// Seed of the diffusion noise; chunk k of the episode uses a seed derived from it.
     pub seed: u64,
-    /// When the episode ends.
-    pub done_rule: DoneRule,
-    /// Stop after this many control steps (besides the task's own time limit).
-    pub max_steps: Option<usize>,
 }
 
 /// What the controller did in an episode.
@@ -64,7 +62,7 @@ struct Step {
 /// A learned policy driving the simulated robot (see the module documentation).
 pub struct PolicyController<'p> {
     policy: &'p Policy,
-    shape: ObservationShape,
+    window: ObservationWindow,
     settings: PolicySettings,
     steps: Vec<Step>,
     /// Every wire frame of the episode, oldest first.
@@ -73,7 +71,7 @@ pub struct PolicyController<'p> {
     plan: Vec<[f32; POSE_DIM]>,
     since_plan: usize,
     last_target: Option<Pose>,
-    end: EpisodeEnd,
+    /// The policy failed: the controller holds its last target.
     done: bool,
     stats: PolicyStats,
 }
@@ -99,7 +97,7 @@ impl<'p> PolicyController<'p> {
         }
         Ok(Self {
             policy,
-            shape,
+            window: ObservationWindow::new(shape),
             settings: PolicySettings {
                 replan_every: settings.replan_every.clamp(1, c.n_action_exec.max(1)),
                 ..settings
@@ -109,7 +107,6 @@ impl<'p> PolicyController<'p> {
             plan: Vec::new(),
             since_plan: 0,
             last_target: None,
-            end: EpisodeEnd::new(settings.done_rule),
             done: false,
             stats: PolicyStats::default(),
         })
@@ -131,28 +128,19 @@ impl<'p> PolicyController<'p> {
 
     /// The policy's observation for the newest step of the history (None before the first).
     pub fn policy_observation(&self) -> Option<PolicyObservation> {
-        let s = self.shape;
         let newest = self.steps.len().checked_sub(1)?;
-        let mut obs = PolicyObservation {
-            mel_db: Vec::with_capacity(if s.uses_audio { s.mel_len() } else { 0 }),
-            point_cloud: Vec::with_capacity(s.points_len()),
-            state: Vec::with_capacity(s.state_len()),
-        };
-        for k in 0..s.n_obs {
-            let j = (newest + k + 1).saturating_sub(s.n_obs);
+        let steps = self.window.steps(newest as isize, 0..=newest).map(|j| {
             let step = &self.steps[j];
-            obs.state.extend_from_slice(&step.state);
-            obs.point_cloud.extend_from_slice(&step.cloud);
-            if s.uses_audio {
-                let last = (j + 1) * FRAMES_PER_STEP - 1;
-                for f in 0..s.audio_frames {
-                    let frame = (last + f + 1).saturating_sub(s.audio_frames);
-                    obs.mel_db
-                        .extend(self.frames[frame].iter().map(|&q| dequantise_db(q)));
-                }
+            WindowStep {
+                state: &step.state,
+                point_cloud: &step.cloud,
+                newest_frame: (j + 1) * FRAMES_PER_STEP - 1,
             }
-        }
-        Some(obs)
+        });
+        Some(
+            self.window
+                .observation(steps, 0, |f| self.frames[f].map(dequantise_db)),
+        )
     }
 
     /// Samples a chunk and makes its executed actions the plan.
@@ -175,12 +163,6 @@ impl<'p> PolicyController<'p> {
         self.since_plan = 0;
         Ok(())
     }
-
-    /// Updates the done rule with the new target.
-    fn watch(&mut self, target: &Pose) {
-        self.done |= self.end.watch(target);
-        self.last_target = Some(*target);
-    }
 }
 
 impl Controller for PolicyController<'_> {
@@ -196,7 +178,7 @@ impl Controller for PolicyController<'_> {
         if self.done {
             return hold;
         }
-        let expected = self.shape.n_points;
+        let expected = self.window.shape().n_points;
         if obs.point_cloud.len() != expected {
             self.stats.error = Some(format!(
                 "the simulator's clouds have {} points, the policy takes {expected}",
@@ -219,14 +201,7 @@ impl Controller for PolicyController<'_> {
         };
         self.since_plan += 1;
         let target = Pose::from_vec10(&action);
-        self.watch(&target);
-        if self
-            .settings
-            .max_steps
-            .is_some_and(|m| self.steps.len() >= m)
-        {
-            self.done = true;
-        }
+        self.last_target = Some(target);
         target
     }
 

@@ -5,8 +5,9 @@
 //! ([`crate::host_loop`], `--loop host`, the default), or through the direct experimental path
 //! below (`--loop direct`).
 //!
-//! Each episode runs a [`PolicyController`] on a fresh [`World`] through
-//! [`crate::episode::run_loop`]; episode `i` of a run seeded `S` uses the same seed as
+//! Both are [`crate::episode`]'s closed loop (the same time limit, end rule, settling and
+//! verdict), with the host's controller or a [`PolicyController`] as its setting, on a fresh
+//! [`World`] per episode; episode `i` of a run seeded `S` uses the same seed as
 //! `avp-hil collect`/`diagnose` with `--seed S`, so a policy, the expert and the diagnostic
 //! controllers are compared on the same episodes (and a training store collected with seed `S`
 //! is evaluated on exactly its own episodes: use another seed for held-out ones).
@@ -29,8 +30,7 @@ use serde_json::json;
 use crate::container::ContainerId;
 use crate::controller::ControllerKind;
 use crate::diagnose::{self, parse_containers, Row, Stats};
-use crate::episode::{noise_seed, run_loop, StepRecord};
-use crate::episode_end::DoneRule;
+use crate::episode::{noise_seed, run_loop, Ending, StepRecord};
 use crate::episode_trace::EpisodeTrace;
 use crate::error::HilError;
 use crate::host_loop::{self, HostLoopSettings};
@@ -69,24 +69,24 @@ pub fn settings_for(spec: &EpisodeSpec, replan_every: usize) -> PolicySettings {
     PolicySettings {
         replan_every,
         seed: noise_seed(spec),
-        done_rule: DoneRule::for_task(spec.task),
-        max_steps: None,
     }
 }
 
-/// Runs `policy` for one episode (clouds of the policy's N points); `record` keeps every step.
+/// Runs `policy` for one episode (clouds of the policy's N points) in the direct loop, ending
+/// as `ending` says; `record` keeps every step.
 pub fn run_policy_episode(
     policy: &Policy,
     spec: EpisodeSpec,
     settings: PolicySettings,
+    ending: Ending,
     record: bool,
 ) -> Result<PolicyEpisode, ModelError> {
     let mut controller = PolicyController::new(policy, settings)?;
     let mut world = World::new(spec, policy.config().n_points);
-    let ran = run_loop(&mut world, &mut controller, record, None);
+    let ran = run_loop(&mut world, &mut controller, ending, record, None);
     Ok(PolicyEpisode {
         spec,
-        verdict: Verdict::new(world.outcome(), ran.timed_out),
+        verdict: ran.verdict,
         n_steps: ran.n_steps,
         stats: controller.stats().clone(),
         steps: ran.steps,
@@ -121,8 +121,7 @@ pub fn run_host_episode(
     let settings = HostLoopSettings {
         latency,
         seed: settings_for(&spec, 1).seed,
-        done_rule: DoneRule::for_task(spec.task),
-        max_s: None,
+        ending: Ending::for_task(spec.task),
         trace,
         replan_every,
     };
@@ -145,7 +144,7 @@ pub fn run_host_episode(
     }
     Ok(PolicyEpisode {
         spec,
-        verdict: Verdict::new(world.outcome(), ep.timed_out),
+        verdict: ep.verdict,
         n_steps: (ep.duration_s * f64::from(crate::world::CONTROL_HZ)).round() as usize,
         stats,
         steps: Vec::new(),
@@ -195,8 +194,14 @@ pub fn evaluate(
         let mut policy = policy;
         let result = match mode {
             LoopMode::Direct { replan_every } => {
-                run_policy_episode(&policy, spec, settings_for(&spec, replan_every), false)
-                    .map_err(model_error)
+                run_policy_episode(
+                    &policy,
+                    spec,
+                    settings_for(&spec, replan_every),
+                    Ending::for_task(spec.task),
+                    false,
+                )
+                .map_err(model_error)
             }
             LoopMode::Host {
                 latency,
@@ -797,11 +802,9 @@ pub mod fixtures {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use avp_models::audio_encoder::normalise_db;
-    use avp_models::train::{SequenceSampler, TrainData};
-    use avp_models::{FusionKind, PolicyConfig};
+    use avp_models::FusionKind;
 
-    use super::fixtures::{expert_steps, pour_spec, tiny_checkpoint};
+    use super::fixtures::{pour_spec, tiny_checkpoint};
 
     #[test]
     fn untrained_tiny_policy_runs_a_pouring_episode_and_exports_to_f16() {
@@ -811,9 +814,12 @@ mod tests {
         tiny_checkpoint(&ckpt, FusionKind::Hierarchical);
         let policy = load_policy(&ckpt, "cpu").unwrap();
         let spec = pour_spec(11);
-        let mut settings = settings_for(&spec, 2);
-        settings.max_steps = Some(12);
-        let ep = run_policy_episode(&policy, spec, settings, true).unwrap();
+        let settings = settings_for(&spec, 2);
+        let ending = Ending {
+            max_s: Some(1.2),
+            ..Ending::for_task(spec.task)
+        };
+        let ep = run_policy_episode(&policy, spec, settings, ending, true).unwrap();
         assert_eq!(ep.n_steps, 12);
         assert_eq!(ep.stats.chunks, 6, "re-plans every 2 steps");
         assert!(ep.stats.error.is_none(), "{:?}", ep.stats.error);
@@ -827,7 +833,7 @@ mod tests {
             }
         }
         // The same episode again is the same episode (seeded noise).
-        let again = run_policy_episode(&policy, spec, settings, true).unwrap();
+        let again = run_policy_episode(&policy, spec, settings, ending, true).unwrap();
         assert_eq!(
             again.steps.last().unwrap().action,
             ep.steps.last().unwrap().action
@@ -865,57 +871,5 @@ mod tests {
         let rows = rows.unwrap();
         assert_eq!(rows.len(), 1);
         assert!(table(&rows).contains("| i | half |"));
-    }
-
-    /// The controller's observation window equals what training samples for the same step.
-    #[test]
-    fn observation_history_matches_the_training_sampler() {
-        let cfg = PolicyConfig::tiny();
-        let dir = tempfile::tempdir().unwrap();
-        tiny_checkpoint(dir.path(), FusionKind::Hierarchical);
-        let policy = load_policy(dir.path(), "cpu").unwrap();
-        let n = 12;
-        let (obs, actions) = expert_steps(pour_spec(21), cfg.n_points, n);
-        let data = TrainData {
-            n_points: cfg.n_points,
-            point_cloud: obs
-                .iter()
-                .flat_map(|o| o.point_cloud.iter().flatten().copied())
-                .collect(),
-            state: obs.iter().flat_map(|o| o.state).collect(),
-            action: actions.iter().flatten().copied().collect(),
-            audio_mel: obs
-                .iter()
-                .flat_map(|o| o.audio.mel_q.iter().flatten().copied())
-                .collect(),
-            episodes: std::iter::once(0..n).collect(),
-            fingerprint: String::new(),
-            path: String::new(),
-        };
-        let sampler = SequenceSampler::new(&data, &cfg);
-        let m = policy.manifest();
-        let mut ctl = PolicyController::new(&policy, settings_for(&pour_spec(21), 1)).unwrap();
-        // Window `k` starts at step k − (N_o − 1): its newest observation is step k.
-        for (k, o) in obs.iter().enumerate().take(sampler.len()) {
-            ctl.push(o);
-            let mine = ctl.policy_observation().unwrap();
-            let (want, _) =
-                sampler.batch(&data, &[k], &m.state_normaliser, &m.action_normaliser, true);
-            let mel = normalise_db(&tch::Tensor::from_slice(&mine.mel_db));
-            let want_mel = want.mel.unwrap().flatten(0, -1);
-            assert!(
-                mel.allclose(&want_mel, 1e-6, 1e-6, false),
-                "audio window of step {k}"
-            );
-            let pts = tch::Tensor::from_slice(&mine.point_cloud);
-            assert!(pts.equal(&want.points.flatten(0, -1)), "clouds of step {k}");
-            let st = m
-                .state_normaliser
-                .normalise(&tch::Tensor::from_slice(&mine.state).view([1, 2, 10]));
-            assert!(
-                st.allclose(&want.state, 1e-6, 1e-6, false),
-                "states of step {k}"
-            );
-        }
     }
 }

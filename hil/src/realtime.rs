@@ -7,8 +7,11 @@
 //!
 //! One place advances simulated time: the loop of [`run_episode`] steps the [`World`] in 1 ms
 //! ticks paced by the wall clock, forwards the new audio samples to the MCU, renders a cloud
-//! every [`CLOUD_PERIOD_S`] and watches the measured pose for the task's [`DoneRule`]. The NUC
-//! thread only sets the arm's target and reads its measured state; it never steps the world.
+//! every [`CLOUD_PERIOD_S`] and watches the commanded pose (the setpoint the NUC applied last)
+//! at 10 Hz for the task's [`crate::episode_end::DoneRule`]. The NUC thread only sets the arm's
+//! target and reads its measured state; it never steps the world. This loop is its own — the
+//! wall clock paces it and `avp run` is another process — but an episode ends, settles and is
+//! scored as in the virtual-time loops ([`crate::episode::Episode`]).
 //!
 //! The episode clock starts when the NUC applies its first setpoint (`avp run` is up and has
 //! every sensor); until then the world runs with the arm at rest so the sensors stream. Every
@@ -37,8 +40,7 @@ use avp_protocol::host_time;
 use avp_protocol::nuc_link::{ErrorFlags, Setpoint};
 use nalgebra::Vector3;
 
-use crate::episode::{max_duration_s, noise_seed, SETTLE_S};
-use crate::episode_end::{DoneRule, EpisodeEnd};
+use crate::episode::{noise_seed, Ending, Episode};
 use crate::episode_trace::EpisodeTrace;
 use crate::error::HilError;
 use crate::pose::Pose;
@@ -127,7 +129,7 @@ impl Kill {
 /// What a realtime episode did.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RealtimeEpisode {
-    /// The task's outcome (after [`SETTLE_S`] of settling), and whether the time limit ended
+    /// The task's outcome (after [`crate::episode::SETTLE_S`] of settling), and whether the time limit ended
     /// the episode before its done rule did.
     pub verdict: Verdict,
     /// Episode time from the first setpoint to the stop (s).
@@ -187,6 +189,13 @@ pub fn run_episode(
     opts: &RealtimeOptions,
 ) -> Result<RealtimeEpisode, HilError> {
     let limit_s = episode_limit(spec.task, opts)?;
+    let episode = Episode::new(
+        spec.task,
+        Ending {
+            max_s: Some(limit_s),
+            ..Ending::for_task(spec.task)
+        },
+    );
     let avp = match &opts.avp_bin {
         Some(p) if p.is_file() => p.clone(),
         Some(p) => {
@@ -209,7 +218,7 @@ pub fn run_episode(
     let config = session.config_text(spec, policy_dir, limit_s, &files);
     std::fs::write(&files.config, config).map_err(|e| HilError::io(&files.config, e))?;
     let mut child = spawn_avp(&avp, &files)?;
-    let outcome = session.drive(&mut child, limit_s, opts, &files);
+    let outcome = session.drive(&mut child, episode, opts, &files);
     let status = stop_avp(&mut child, &mut session);
     let run = outcome?;
     let status = status?;
@@ -240,17 +249,18 @@ pub fn random_policy(dir: &Path, around: &Pose, seed: i64) -> Result<PathBuf, Hi
     Ok(out)
 }
 
-/// The episode's time limit: `max_s` if given (positive, finite), else the task's.
+/// The episode's time limit: `max_s` if given (positive, finite) and sooner, else the task's.
 fn episode_limit(task: TaskKind, opts: &RealtimeOptions) -> Result<f64, HilError> {
-    let limit = match opts.max_s {
-        Some(s) if !(s.is_finite() && s > 0.0) => {
-            return Err(HilError::BadInput(format!(
-                "the episode time limit must be a positive number of seconds, got {s}"
-            )))
-        }
-        Some(s) => s.min(max_duration_s(task)),
-        None => max_duration_s(task),
+    if let Some(s) = opts.max_s.filter(|s| !(s.is_finite() && *s > 0.0)) {
+        return Err(HilError::BadInput(format!(
+            "the episode time limit must be a positive number of seconds, got {s}"
+        )));
+    }
+    let ending = Ending {
+        max_s: opts.max_s,
+        ..Ending::for_task(task)
     };
+    let limit = Episode::new(task, ending).limit_s();
     if let Some(kill) = opts.watchdog_kill {
         let at = kill.at_s();
         if !(at.is_finite() && at > 0.0 && at < limit) {
@@ -362,8 +372,8 @@ struct Ran {
     /// Our host time of the click's first sample (µs).
     click_us: Option<u64>,
     clouds: usize,
-    /// The task's done rule ended the episode (not the time limit).
-    done: bool,
+    /// The episode as it ended (by its done rule, or not).
+    episode: Episode,
 }
 
 /// Every part of the bench, and the world they share.
@@ -490,12 +500,12 @@ impl Session {
     }
 
     /// Runs the world in real time until the episode is over: until `avp run` has started,
-    /// then for `limit_s` or until the task's done rule fires, killing a part on the way if
+    /// then until `episode` is out of time or its done rule fires, killing a part on the way if
     /// asked. Errors if `avp run` never starts or exits by itself with a failure.
     fn drive(
         &mut self,
         child: &mut Child,
-        limit_s: f64,
+        mut episode: Episode,
         opts: &RealtimeOptions,
         files: &RunFiles,
     ) -> Result<Ran, HilError> {
@@ -518,22 +528,19 @@ impl Session {
         self.click_tick = opts
             .click_at_s
             .map(|s| t0 + (s * f64::from(PHYSICS_HZ)).round() as u64);
-        let mut end = EpisodeEnd::new(DoneRule::for_task(lock(&self.world).spec().task));
         let mut killed_us = None;
         let mut clouds = 0;
         let mut next_watch = t0 + u64::from(TICKS_PER_STEP);
-        let mut done = false;
         self.watch(0.0);
         loop {
             clouds += self.pace();
             let t = (self.clock.ticks - t0) as f64 / f64::from(PHYSICS_HZ);
-            if t >= limit_s {
+            if episode.out_of_time(t) {
                 break;
             }
             if self.clock.ticks >= next_watch {
                 next_watch += u64::from(TICKS_PER_STEP);
-                if end.watch(&self.watch(t)) {
-                    done = true;
+                if episode.watch(&self.watch(t)) {
                     break;
                 }
             }
@@ -556,7 +563,7 @@ impl Session {
             killed_us,
             click_us: self.click_us,
             clouds,
-            done,
+            episode,
         })
     }
 
@@ -602,14 +609,15 @@ impl Session {
         sent
     }
 
-    /// The measured pose at episode time `t` (s), for the done rule; traced if asked.
+    /// The commanded pose at episode time `t` (s), for the done rule; traced if asked.
     fn watch(&mut self, t: f64) -> Pose {
         let mut world = lock(&self.world);
-        let measured = world.measured_state();
+        let commanded = world.target();
         if let Some(tr) = self.trace.as_mut() {
-            tr.sample(t, &world.target(), &measured, &world.privileged());
+            let measured = world.measured_state();
+            tr.sample(t, &commanded, &measured, &world.privileged());
         }
-        measured
+        commanded
     }
 
     fn setpoint_count(&self) -> usize {
@@ -657,9 +665,8 @@ impl Session {
             .and_then(|(c, o)| log.click_latency(c, o));
         let jitter_ms = jitter_ms(&received, &ran);
         let mut world = lock(&self.world);
-        world.step(SETTLE_S);
         Ok(RealtimeEpisode {
-            verdict: Verdict::new(world.outcome(), !ran.done),
+            verdict: ran.episode.finish(&mut world, false),
             duration_s,
             setpoints: received.len(),
             limit_violations: limit_violations(&received, &self.limits, &self.workspace),
