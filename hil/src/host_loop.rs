@@ -192,7 +192,8 @@ impl Setting for HostSetting<'_> {
             .is_some_and(|(at, _, _)| at.0 <= t.0 + 1e-9)
         {
             if let Some((_, id, chunk)) = self.pending.take() {
-                self.ctrl.deliver(t, id, chunk.as_ref().map_err(|e| e.clone()));
+                self.ctrl
+                    .deliver(t, id, chunk.as_ref().map_err(|e| e.clone()));
             }
         }
         let sp = self.ctrl.step(t);

@@ -193,16 +193,14 @@ pub fn evaluate(
         };
         let mut policy = policy;
         let result = match mode {
-            LoopMode::Direct { replan_every } => {
-                run_policy_episode(
-                    &policy,
-                    spec,
-                    settings_for(&spec, replan_every),
-                    Ending::for_task(spec.task),
-                    false,
-                )
-                .map_err(model_error)
-            }
+            LoopMode::Direct { replan_every } => run_policy_episode(
+                &policy,
+                spec,
+                settings_for(&spec, replan_every),
+                Ending::for_task(spec.task),
+                false,
+            )
+            .map_err(model_error),
             LoopMode::Host {
                 latency,
                 replan_every,

@@ -38,7 +38,11 @@ fn record(n: usize, n_points: usize) -> Vec<Recorded> {
             let measured = world.measured_state();
             let point_cloud = world.point_cloud();
             let frames = world.take_frames();
-            assert_eq!(frames.len(), FRAMES_PER_STEP, "step {k}: a full step of frames");
+            assert_eq!(
+                frames.len(),
+                FRAMES_PER_STEP,
+                "step {k}: a full step of frames"
+            );
             let mut audio = StepAudio::default();
             for (slot, f) in frames.iter().enumerate() {
                 audio.mel_q[slot] = f.mel_q;
@@ -113,11 +117,9 @@ fn same(a: &PolicyObservation, b: &PolicyObservation, what: &str) {
         ("state", &a.state, &b.state),
     ] {
         assert_eq!(x.len(), y.len(), "{what}: {field} lengths");
-        let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
         if let Some(i) = (0..x.len()).find(|&i| x[i].to_bits() != y[i].to_bits()) {
             panic!("{what}: {field}[{i}] is {} and {}", x[i], y[i]);
         }
-        assert_eq!(bits(x), bits(y));
     }
 }
 

@@ -293,7 +293,10 @@ impl History {
         let newest = l.n_obs.saturating_sub(1);
         let first = times.iter().position(|&s| self.serves(s)).unwrap_or(newest);
         let mut steps = Vec::with_capacity(l.n_obs);
-        for s in window.steps(newest as isize, first..=newest).map(|i| times[i]) {
+        for s in window
+            .steps(newest as isize, first..=newest)
+            .map(|i| times[i])
+        {
             let newest_frame = if l.uses_audio {
                 self.newest_frame_at(s, t).ok_or(NotReady::Audio)?
             } else {
@@ -463,7 +466,11 @@ mod tests {
         let obs = h.observation(Seconds(1.0)).unwrap();
         let half = obs.mel_db.len() / 2;
         assert_eq!(obs.mel_db[..half], obs.mel_db[half..]);
-        assert_eq!(obs.mel_db[half - 1], 9.0, "the window ends with the newest frame");
+        assert_eq!(
+            obs.mel_db[half - 1],
+            9.0,
+            "the window ends with the newest frame"
+        );
         assert_eq!(obs.mel_db[0], 0.0, "padded with the oldest");
         assert_eq!(obs.point_cloud, [2.0; 12]);
         assert_eq!((obs.state[0], obs.state[10]), (0.5, 0.5));
