@@ -1,5 +1,5 @@
 //! When a learned policy's episode is over. A policy never says it is done, so the bench
-//! decides from the commanded (or measured) end-effector pose at the 10 Hz control rate
+//! decides from the commanded end-effector pose at the 10 Hz control rate, in every loop
 //! ([`DoneRule`]). The pose is still while it stays within [`STILL_M`] of the mean position
 //! since it came to rest, and within [`STILL_RAD`] of the rotation it came to rest in: a ball,
 //! not a per-step bound, since a diffusion policy's resting targets jitter by several
