@@ -7,7 +7,7 @@
 
 use avp_models::policy::Policy;
 
-use crate::episode::StepRecord;
+use crate::episode::{Ending, StepRecord};
 use crate::error::HilError;
 use crate::policy_actor::{PolicyActor, PolicySettings};
 use crate::policy_eval::{model_error, run_policy_episode};
@@ -28,8 +28,9 @@ pub fn rollout(
     policy: &Policy,
     spec: EpisodeSpec,
     settings: PolicySettings,
+    ending: Ending,
 ) -> Result<(Vec<Vec<f64>>, f64), HilError> {
-    let episode = run_policy_episode(policy, spec, settings, true).map_err(model_error)?;
+    let episode = run_policy_episode(policy, spec, settings, ending, true).map_err(model_error)?;
     let z = latents(policy, settings, &episode.steps)?;
     Ok((z, outcome_of(&episode.verdict)))
 }

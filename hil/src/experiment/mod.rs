@@ -21,9 +21,10 @@ use avp_models::train::{self, TrainOptions};
 use avp_models::{FusionKind, PolicyConfig};
 use serde::{Deserialize, Serialize};
 
+use crate::actor::ScriptedActor;
 use crate::collect::{self, CollectArgs};
 use crate::container::ContainerId;
-use crate::actor::ScriptedActor;
+use crate::episode::Ending;
 use crate::error::HilError;
 use crate::mutual_information::{self, Samples};
 use crate::parallel::{default_threads, episode_seed};
@@ -474,11 +475,11 @@ fn mutual_information(
     let (mut zs, mut ys) = (Vec::new(), Vec::new());
     for i in 0..budget.mi_episodes {
         let spec = held_out(task, ContainerId::I, i);
-        let mut settings = settings_for(&spec, 1);
-        settings.max_steps = budget
-            .max_episode_s
-            .map(|s| (s * f64::from(crate::world::CONTROL_HZ)) as usize);
-        let (z, y) = latents::rollout(&policy, spec, settings)?;
+        let ending = Ending {
+            max_s: budget.max_episode_s,
+            ..Ending::for_task(task)
+        };
+        let (z, y) = latents::rollout(&policy, spec, settings_for(&spec, 1), ending)?;
         ys.extend(std::iter::repeat_n(y, z.len()));
         zs.extend(z);
     }
