@@ -1,6 +1,6 @@
-//! Generates the front end's constant tables (Hann window, sparse Slaney mel filterbank) into
-//! `$OUT_DIR/tables.rs`, so that they are computed once in f64 on the build host, rounded to f32
-//! and live in flash. The build host computes them for every target, which keeps x86_64 and
+//! Generates the front end's constant tables (Hann window, sparse Slaney mel filterbank, band
+//! centres) into `$OUT_DIR/tables.rs`, so that they are computed once in f64 on the build host,
+//! rounded to f32 and live in flash. The build host computes them for every target, which keeps x86_64 and
 //! thumbv7em builds bit-identical.
 //!
 //! The filterbank follows `librosa.filters.mel(sr=16000, n_fft=512, n_mels=64, fmin=0,
@@ -16,44 +16,15 @@ const SAMPLE_RATE_HZ: f64 = 16_000.0;
 const FRAME_LEN: usize = 512;
 const N_BINS: usize = FRAME_LEN / 2 + 1;
 const N_MELS: usize = 64;
-const F_MAX_HZ: f64 = 8_000.0;
 
-/// Slaney's auditory-toolbox mel scale (librosa `hz_to_mel(htk=False)`).
-fn hz_to_mel(hz: f64) -> f64 {
-    let f_sp = 200.0 / 3.0;
-    let min_log_hz = 1000.0;
-    let min_log_mel = min_log_hz / f_sp;
-    let logstep = 6.4f64.ln() / 27.0;
-    if hz >= min_log_hz {
-        min_log_mel + (hz / min_log_hz).ln() / logstep
-    } else {
-        hz / f_sp
-    }
-}
+// The one definition of the mel scale, shared with the library (`mel_scale`).
+#[path = "src/mel_scale.rs"]
+#[allow(dead_code)]
+mod mel_scale;
 
-/// Inverse of [`hz_to_mel`] (librosa `mel_to_hz(htk=False)`).
-fn mel_to_hz(mel: f64) -> f64 {
-    let f_sp = 200.0 / 3.0;
-    let min_log_hz = 1000.0;
-    let min_log_mel = min_log_hz / f_sp;
-    let logstep = 6.4f64.ln() / 27.0;
-    if mel >= min_log_mel {
-        min_log_hz * (logstep * (mel - min_log_mel)).exp()
-    } else {
-        f_sp * mel
-    }
-}
-
-/// Band edge frequencies: `n_mels + 2` points evenly spaced in mel (numpy `linspace` order of
-/// operations: `i * step + start`, last point set to `stop`).
+/// Band edge frequencies: `N_MELS + 2` points evenly spaced in mel.
 fn mel_edges_hz() -> Vec<f64> {
-    let n = N_MELS + 2;
-    let (lo, hi) = (hz_to_mel(0.0), hz_to_mel(F_MAX_HZ));
-    let step = (hi - lo) / (n - 1) as f64;
-    (0..n)
-        .map(|i| if i == n - 1 { hi } else { i as f64 * step + lo })
-        .map(mel_to_hz)
-        .collect()
+    mel_scale::mel_edges_hz(N_MELS).collect()
 }
 
 /// One band: its first non-zero FFT bin and its f32 weights.
@@ -145,9 +116,22 @@ fn main() {
         .unwrap();
         offset += w.len();
     }
+    out.push_str("];\n\n");
+
+    writeln!(
+        out,
+        "/// Centre frequency (Hz) of each mel band: the peak of its triangle (f64, from build.rs)."
+    )
+    .unwrap();
+    writeln!(out, "pub static MEL_CENTRES_HZ: [f64; {N_MELS}] = [").unwrap();
+    for hz in &edges[1..=N_MELS] {
+        // `{:?}` prints the shortest string that parses back to the same f64.
+        writeln!(out, "    {hz:?},").unwrap();
+    }
     out.push_str("];\n");
 
     let path = PathBuf::from(env::var_os("OUT_DIR").unwrap()).join("tables.rs");
     fs::write(path, out).unwrap();
     println!("cargo:rerun-if-changed=build.rs");
+    println!("cargo:rerun-if-changed=src/mel_scale.rs");
 }

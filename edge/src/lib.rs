@@ -38,12 +38,26 @@
 pub mod firmware;
 pub mod frontend;
 pub mod mel;
+#[cfg(any(feature = "std", test))]
+pub mod mel_scale;
 pub mod onset;
 pub mod profile;
-pub mod quant;
 mod tables;
 
+/// The wire's 8-bit mel and 16-bit onset-strength codes; their definition is the protocol's
+/// (`avp_protocol::quant`), which every decoder shares.
+pub use avp_protocol::quant;
 pub use frontend::{Features, FrontEnd};
+pub use tables::MEL_CENTRES_HZ;
+
+/// Centre frequency (Hz) of mel band `k` ([`MEL_CENTRES_HZ`]); past the last band, the last.
+pub fn mel_band_centre_hz(k: usize) -> f64 {
+    MEL_CENTRES_HZ
+        .get(k)
+        .or(MEL_CENTRES_HZ.last())
+        .copied()
+        .unwrap_or(0.0)
+}
 
 /// Sample rate of the PCM input, in Hz.
 pub const SAMPLE_RATE_HZ: u32 = 16_000;

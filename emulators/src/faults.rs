@@ -15,6 +15,7 @@
 //! in ppm; `seed=7`.
 
 use avp_protocol::edge_link::{EdgeMsg, EdgeMsgDecoder};
+use avp_protocol::rng::SplitMix64;
 use std::collections::BTreeSet;
 use std::time::Duration;
 
@@ -176,34 +177,10 @@ pub struct FaultReport {
     pub reboot_times_us: Vec<u64>,
 }
 
-/// A small deterministic generator (SplitMix64): fault patterns repeat for a seed.
-#[derive(Debug, Clone)]
-pub struct Rng(u64);
-
-impl Rng {
-    /// Seeded generator.
-    pub fn new(seed: u64) -> Self {
-        Self(seed ^ 0x9E37_79B9_7F4A_7C15)
-    }
-
-    /// Next 64 random bits.
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in [0, 1).
-    pub fn unit(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-
-    /// True with probability `p`.
-    pub fn chance(&mut self, p: f64) -> bool {
-        p > 0.0 && self.unit() < p
-    }
+/// The injector's generator: the workspace's SplitMix64, its counter started at
+/// `seed ^ GAMMA`, so a seed gives the same fault pattern as before it was shared.
+fn fault_rng(seed: u64) -> SplitMix64 {
+    SplitMix64::new(seed ^ SplitMix64::GAMMA)
 }
 
 /// A piece of the stream to the host: one frame as sent (maybe damaged), or garbage.
@@ -229,7 +206,7 @@ pub enum LinkPhase {
 /// The injector: frame-aware byte damage plus the periodic link phases.
 pub struct FaultInjector {
     spec: FaultSpec,
-    rng: Rng,
+    rng: SplitMix64,
     report: FaultReport,
     frame: Vec<u8>,
     /// The next frame follows garbage with no delimiter after it: it will not decode.
@@ -244,7 +221,7 @@ impl FaultInjector {
     pub fn new(spec: FaultSpec) -> Self {
         let next_garbage_us = spec.garbage.map_or(u64::MAX, |(p, _)| p.as_micros() as u64);
         Self {
-            rng: Rng::new(spec.seed),
+            rng: fault_rng(spec.seed),
             spec,
             report: FaultReport::default(),
             frame: Vec::new(),
@@ -405,6 +382,15 @@ impl FaultInjector {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The injector's copy of SplitMix64 counted from `seed ^ GAMMA`, one step ahead of the
+    /// reference stream: seed 0 gives the reference's second output first.
+    #[test]
+    fn fault_stream_is_the_shared_generator_seeded_as_before() {
+        let mut r = fault_rng(0);
+        assert_eq!(r.next_u64(), 0x6E78_9E6A_A1B9_65F4);
+        assert_eq!(r.next_u64(), 0x06C4_5D18_8009_454F);
+    }
 
     #[test]
     fn rename_and_reboot_parse_and_bad_values_are_refused() {

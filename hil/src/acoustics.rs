@@ -6,8 +6,9 @@ use std::f32::consts::TAU;
 
 use crate::rng::SimRng;
 
-// The edge's mel scale lives with the host, which labels spectrograms with it too.
-pub use avp_host::mel_scale::{hz_to_mel, mel_band_centre_hz, mel_to_hz};
+// The edge's mel scale (its one definition is `avp_edge::mel_scale`).
+pub use avp_edge::mel_band_centre_hz;
+pub use avp_edge::mel_scale::{hz_to_mel, mel_to_hz};
 
 /// Audio sample rate (Hz), the edge front end's.
 pub const SAMPLE_RATE: f32 = avp_edge::SAMPLE_RATE_HZ as f32;

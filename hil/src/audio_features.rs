@@ -85,7 +85,7 @@ pub fn resonance(
     } else {
         0.0
     };
-    let top = hz_to_mel(8000.0);
+    let top = hz_to_mel(avp_edge::mel_scale::F_MAX_HZ);
     let mel = top * (best as f64 + frac + 1.0) / (N_MELS as f64 + 1.0);
     Some((mel_to_hz(mel), p))
 }

@@ -4,7 +4,7 @@
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc;
 
-use avp_models::rng::{mix, SplitMix64};
+use avp_protocol::rng::{mix, SplitMix64};
 
 /// Number of worker threads to use by default: the machine's cores.
 pub fn default_threads() -> usize {

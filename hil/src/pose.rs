@@ -1,11 +1,11 @@
-//! The 10-D state/action layout (the root ARCHITECTURE.md, "Contracts"): end-effector position
-//! (3, m), rotation as the first two columns of the rotation matrix (6), closure of the gripper
-//! or hand in [0, 1].
+//! The bench's pose with closure, in the 10-D state/action layout (the root ARCHITECTURE.md,
+//! "Contracts"), whose one definition is `avp_protocol::layout`: end-effector position (3, m),
+//! rotation as the first two columns of the rotation matrix (6), closure in [0, 1].
 
 use nalgebra::{UnitQuaternion, Vector3};
 
 /// Width of a state or action vector.
-pub const POSE_DIM: usize = 10;
+pub const POSE_DIM: usize = avp_protocol::layout::STATE_DIM;
 
 /// An end-effector pose with a closure: what a state holds and what an action commands.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -30,36 +30,18 @@ impl Pose {
 
     /// The 10-D vector (f32, as stored).
     pub fn to_vec10(&self) -> [f32; POSE_DIM] {
-        let m = self.rotation.to_rotation_matrix();
-        let m = m.matrix();
-        let p = self.position;
-        [
-            p.x as f32,
-            p.y as f32,
-            p.z as f32,
-            m[(0, 0)] as f32,
-            m[(1, 0)] as f32,
-            m[(2, 0)] as f32,
-            m[(0, 1)] as f32,
-            m[(1, 1)] as f32,
-            m[(2, 1)] as f32,
-            self.closure as f32,
-        ]
+        avp_protocol::layout::vec10(&self.position, &self.rotation, self.closure)
     }
 
     /// Reads a 10-D vector; the two rotation columns are orthonormalised (Gram–Schmidt, first
     /// column kept), so a policy's slightly non-orthogonal output still gives a rotation.
     /// Degenerate columns give the identity rotation; closure is clamped to [0, 1].
     pub fn from_vec10(v: &[f32; POSE_DIM]) -> Self {
-        let f = |i: usize| v[i] as f64;
-        let position = Vector3::new(f(0), f(1), f(2));
-        let a = Vector3::new(f(3), f(4), f(5));
-        let b = Vector3::new(f(6), f(7), f(8));
-        let rotation = six_d_to_rotation(a, b);
+        let (position, a, b, closure) = avp_protocol::layout::split_vec10(v);
         Self {
             position,
-            rotation,
-            closure: f(9).clamp(0.0, 1.0),
+            rotation: six_d_to_rotation(a, b),
+            closure: closure.clamp(0.0, 1.0),
         }
     }
 }
@@ -67,8 +49,7 @@ impl Pose {
 /// Rotation from its first two columns (Gram–Schmidt, the host's conversion); the simulated
 /// world takes degenerate columns as the identity where the host's safety layer refuses them.
 pub fn six_d_to_rotation(a: Vector3<f64>, b: Vector3<f64>) -> UnitQuaternion<f64> {
-    avp_host::motion::rotation::six_d_to_rotation(a, b)
-        .unwrap_or_else(|_| UnitQuaternion::identity())
+    avp_protocol::layout::six_d_to_rotation(a, b).unwrap_or_else(|_| UnitQuaternion::identity())
 }
 
 /// The gripper pointing straight down (tool z = −base z), fingers along base y.

@@ -4,7 +4,7 @@
 //! Independent streams (robot noise, camera noise, audio) are forked from one seed with
 //! [`SimRng::fork`], so drawing more numbers in one stream never shifts another.
 
-use avp_models::rng::SplitMix64;
+use avp_protocol::rng::SplitMix64;
 
 /// xoshiro256** with Box–Muller normals.
 #[derive(Debug, Clone)]

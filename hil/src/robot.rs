@@ -1,5 +1,5 @@
 //! The simulated Panda end effector: follows commanded setpoints through a critically damped
-//! second-order tracking model clipped to the Panda's Cartesian limits, optionally held by a
+//! second-order tracking model clipped to the Panda's Cartesian limits (`avp_protocol::panda`), optionally held by a
 //! contact (the cabinet handle), and reports a noisy measured state.
 
 use nalgebra::{UnitQuaternion, Vector3};
@@ -25,13 +25,14 @@ pub struct Limits {
 }
 
 impl Limits {
-    /// The Panda: 1.7 m/s, 13 m/s², 2.5 rad/s, 25 rad/s²; gripper 1.25 closures per second.
+    /// The Panda (`avp_protocol::panda`): 1.7 m/s, 13 m/s², 2.5 rad/s, 25 rad/s²; gripper 1.25
+    /// closures per second.
     pub const PANDA: Limits = Limits {
-        v_max: 1.7,
-        a_max: 13.0,
-        w_max: 2.5,
-        alpha_max: 25.0,
-        closure_rate: 1.25,
+        v_max: avp_protocol::panda::MAX_LINEAR_VELOCITY,
+        a_max: avp_protocol::panda::MAX_LINEAR_ACCELERATION,
+        w_max: avp_protocol::panda::MAX_ANGULAR_VELOCITY,
+        alpha_max: avp_protocol::panda::MAX_ANGULAR_ACCELERATION,
+        closure_rate: avp_protocol::panda::MAX_CLOSURE_RATE,
         omega: 14.0,
     };
 }

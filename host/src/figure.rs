@@ -110,7 +110,7 @@ pub fn spectrogram_panel<'a>(
         .y_label_formatter(&|b| {
             format!(
                 "{:.0}",
-                crate::mel_scale::mel_band_centre_hz((*b as usize).min(n_mels - 1))
+                avp_edge::mel_band_centre_hz((*b as usize).min(n_mels - 1))
             )
         })
         .draw()

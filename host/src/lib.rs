@@ -6,7 +6,6 @@ pub mod cli;
 pub mod commands;
 pub mod edge_link;
 pub mod figure;
-pub mod mel_scale;
 pub mod microphone;
 pub mod motion;
 pub mod point_cloud;

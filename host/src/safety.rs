@@ -180,8 +180,7 @@ pub fn validate_action(
     if let Some((component, &value)) = action.iter().enumerate().find(|(_, v)| !v.is_finite()) {
         return Err(ActionError::NonFinite { component, value });
     }
-    let f = |i: usize| f64::from(action[i]);
-    let position = Vector3::new(f(0), f(1), f(2));
+    let (position, c1, c2, closure) = avp_protocol::layout::split_vec10(action);
     let excess = workspace.excess(&position);
     if excess > bounds.position_margin {
         return Err(ActionError::PositionOutOfRange {
@@ -189,10 +188,6 @@ pub fn validate_action(
             excess,
         });
     }
-    let (c1, c2) = (
-        Vector3::new(f(3), f(4), f(5)),
-        Vector3::new(f(6), f(7), f(8)),
-    );
     for (column, c) in [(1u8, c1), (2, c2)] {
         let norm = c.norm();
         if !(bounds.column_norm.0..=bounds.column_norm.1).contains(&norm) {
@@ -204,7 +199,6 @@ pub fn validate_action(
         return Err(SixDError::Parallel { sine }.into());
     }
     let orientation: UnitQuaternion<f64> = six_d_to_rotation(c1, c2)?;
-    let closure = f(9);
     if !(bounds.closure.0..=bounds.closure.1).contains(&closure) {
         return Err(ActionError::ClosureOutOfRange { value: closure });
     }

@@ -13,15 +13,13 @@ use tch::{nn, nn::Module, Tensor};
 use crate::config::{PolicyConfig, SpectralPooling};
 use crate::layers;
 
-/// The dB floor of the wire format: q = 0 means −96 dB, each step is 0.5 dB.
-pub const DB_FLOOR: f64 = -96.0;
-/// dB per quantisation step of the wire format.
-pub const DB_STEP: f64 = 0.5;
+/// The dB floor of the wire format (`avp_protocol::quant::FLOOR_DB`): code 0.
+pub const DB_FLOOR: f64 = avp_protocol::quant::FLOOR_DB as f64;
+/// dB per quantisation step of the wire format (`avp_protocol::quant::STEP_DB`).
+pub const DB_STEP: f64 = avp_protocol::quant::STEP_DB as f64;
 
 /// Quantised wire value → dB (what the host receives; [`crate::policy::Observation`] takes dB).
-pub fn dequantise_db(q: u8) -> f32 {
-    (DB_FLOOR + DB_STEP * q as f64) as f32
-}
+pub use avp_protocol::quant::dequantise as dequantise_db;
 
 /// dB → the encoder's input scale: a fixed affine map that sends [−96, 0] dB to [−1, 1]
 /// (fixed, not learnt from data, so no statistics are needed for audio).

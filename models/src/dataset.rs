@@ -95,10 +95,10 @@ pub use layout::{
     MAX_ARRAY_BYTES, MAX_CHUNK_BYTES, MAX_EPISODES, MAX_METADATA_BYTES, MAX_POINTS, MAX_STEPS,
 };
 
-/// Robot state and action width: position 3, 6-D rotation, gripper.
-pub const STATE_DIM: usize = 10;
+/// Robot state and action width: position 3, 6-D rotation, gripper (`avp_protocol::layout`).
+pub const STATE_DIM: usize = avp_protocol::layout::STATE_DIM;
 /// Action width (same layout as the state).
-pub const ACTION_DIM: usize = 10;
+pub const ACTION_DIM: usize = avp_protocol::layout::STATE_DIM;
 /// Wire frames (10 ms hops) received during one 100 ms control step.
 pub const FRAMES_PER_STEP: usize = 10;
 /// Mel bands per wire frame.

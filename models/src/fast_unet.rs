@@ -130,18 +130,12 @@ impl Engine {
     }
 }
 
-/// Whether this CPU has AMX-BF16 or AVX512-BF16 (without them bf16 GEMMs are emulated and slow).
+/// Whether this CPU has native bf16 matrix instructions (without them bf16 GEMMs are emulated
+/// and slow). Detected like every kernel choice, by `is_x86_feature_detected!` (the native
+/// kernels' `Isa`): AVX512-BF16. AMX-BF16 is not detectable on stable Rust, but every CPU with
+/// it (Sapphire Rapids on) also has AVX512-BF16, so the answer is the same.
 pub fn cpu_has_bf16_matmul() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::fs::read_to_string("/proc/cpuinfo")
-            .map(|s| s.contains(" amx_bf16") || s.contains(" avx512_bf16"))
-            .unwrap_or(false)
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+    crate::native::NativeUnet::has_bf16_dot()
 }
 
 /// A stride-1 convolution with "same" padding, in one of two layouts:

@@ -10,7 +10,8 @@
 //! - [`train`]: `avp train` (policy training, audio-encoder pre-training).
 //! - [`bench`]: `avp bench policy`.
 //! - [`cuda`]: whether `--device cuda` can run here, and why not.
-//! - [`rng`]: SplitMix64, the one seeded generator of the workspace.
+//! - [`rng`]: SplitMix64, the one seeded generator of the workspace (defined in
+//!   `avp_protocol::rng`, re-exported here).
 //! - [`fixtures`]: untrained tiny checkpoints for tests and smoke runs.
 pub mod attention;
 pub mod audio_encoder;
@@ -33,7 +34,7 @@ pub mod normaliser;
 pub mod point_encoder;
 pub mod policy;
 pub mod policy_net;
-pub mod rng;
+pub use avp_protocol::rng;
 pub mod state_encoder;
 pub mod train;
 pub mod unet;

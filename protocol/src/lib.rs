@@ -14,6 +14,13 @@
 //!   `nuc_link::auth`, their authenticated datagrams (HMAC-SHA256).
 //! - `host_time` (feature `std`): the host's clock, on which the wire's `t_host_us` stamps are.
 //!
+//! And the numbers every side must agree on, each defined here once:
+//! - [`layout`]: the 10-D state/action layout (widths, index ranges; with feature `pose` the
+//!   6-D rotation conversion);
+//! - [`quant`]: the wire's 8-bit log-Mel and 16-bit onset-strength codes;
+//! - [`panda`]: the Franka Panda's Cartesian limits;
+//! - [`rng`]: SplitMix64, the workspace's one seeded generator.
+//!
 //! ```
 //! use avp_protocol::edge_link::{EdgeMsg, EdgeMsgDecoder, FeatureFrame, MAX_WIRE_FRAME};
 //! use avp_protocol::{encode, N_MELS};
@@ -39,7 +46,11 @@ pub mod framing;
 // with, without depending on the host.
 #[cfg(feature = "std")]
 pub mod host_time;
+pub mod layout;
 pub mod nuc_link;
+pub mod panda;
+pub mod quant;
+pub mod rng;
 pub mod seq;
 
 mod fixed_bytes;

@@ -55,15 +55,15 @@ pub const RESUME_MAX_DISTANCE_M: f32 = 0.01;
 /// The rotational counterpart of [`RESUME_MAX_DISTANCE_M`] (rad).
 pub const RESUME_MAX_ANGLE_RAD: f32 = 0.05;
 
-/// The Panda's Cartesian translational velocity limit (m/s, Franka's "Robot and interface
-/// specifications"): a setpoint whose step from the last applied one is faster is refused.
-pub const PANDA_MAX_LINEAR_VELOCITY: f32 = 1.7;
+/// The Panda's Cartesian translational velocity limit (m/s, [`crate::panda`]): a setpoint
+/// whose step from the last applied one is faster is refused.
+pub const PANDA_MAX_LINEAR_VELOCITY: f32 = crate::panda::MAX_LINEAR_VELOCITY as f32;
 /// The Panda's Cartesian rotational velocity limit (rad/s).
-pub const PANDA_MAX_ANGULAR_VELOCITY: f32 = 2.5;
+pub const PANDA_MAX_ANGULAR_VELOCITY: f32 = crate::panda::MAX_ANGULAR_VELOCITY as f32;
 /// The Panda's Cartesian translational acceleration limit (m/s²).
-pub const PANDA_MAX_LINEAR_ACCELERATION: f32 = 13.0;
+pub const PANDA_MAX_LINEAR_ACCELERATION: f32 = crate::panda::MAX_LINEAR_ACCELERATION as f32;
 /// The Panda's Cartesian rotational acceleration limit (rad/s²).
-pub const PANDA_MAX_ANGULAR_ACCELERATION: f32 = 25.0;
+pub const PANDA_MAX_ANGULAR_ACCELERATION: f32 = crate::panda::MAX_ANGULAR_ACCELERATION as f32;
 /// The shortest time step (s) the step check divides by: libfranka's 1 kHz period. Setpoints
 /// that arrive bunched (network jitter) are judged as if 1 ms apart.
 pub const STEP_MIN_DT_S: f32 = 0.001;

@@ -181,6 +181,68 @@ fn python_codec_embeds_the_readme_example() {
     assert_eq!(flat, w.replace(' ', ""));
 }
 
+/// The number a Python module assigns to `name` at top level (`NAME = 1.7`, `NAME = [..]`).
+fn py_numbers(source: &str, name: &str) -> Vec<f64> {
+    let line = source
+        .lines()
+        .find(|l| l.starts_with(&format!("{name} = ")))
+        .unwrap_or_else(|| panic!("{name} is not assigned at top level"));
+    let value = line[name.len() + 3..].split('#').next().unwrap().trim();
+    value
+        .trim_matches(|c| c == '[' || c == ']')
+        .split(',')
+        .map(|v| v.trim().parse::<f64>().unwrap_or_else(|e| panic!("{name}: {v}: {e}")))
+        .collect()
+}
+
+/// Python cannot share Rust's constants, so the bridge and its codec hold copies: each must
+/// equal the Rust it stands for (the Panda's limits of `avp_protocol::panda`, the NUC's
+/// thresholds of `nuc_link`), or the real NUC and the emulated one judge setpoints differently.
+#[test]
+fn python_bridge_numbers_equal_the_rust_ones() {
+    let codec = include_str!("../../nuc/avp_nuc_codec.py");
+    let bridge = include_str!("../../nuc/avp_nuc_bridge.py");
+    let f = |v: f32| vec![f64::from(v)];
+    let rust: Vec<(&str, &str, Vec<f64>)> = vec![
+        (codec, "PROTOCOL_VERSION", vec![f64::from(NUC_LINK_VERSION)]),
+        (codec, "TAG_LEN", vec![TAG_LEN as f64]),
+        (codec, "NONCE_LEN", vec![NONCE_LEN as f64]),
+        (codec, "PANDA_MAX_LINEAR_VELOCITY", vec![avp_protocol::panda::MAX_LINEAR_VELOCITY]),
+        (codec, "PANDA_MAX_ANGULAR_VELOCITY", vec![avp_protocol::panda::MAX_ANGULAR_VELOCITY]),
+        (
+            codec,
+            "PANDA_MAX_LINEAR_ACCELERATION",
+            vec![avp_protocol::panda::MAX_LINEAR_ACCELERATION],
+        ),
+        (
+            codec,
+            "PANDA_MAX_ANGULAR_ACCELERATION",
+            vec![avp_protocol::panda::MAX_ANGULAR_ACCELERATION],
+        ),
+        (codec, "STEP_MIN_DT_S", f(STEP_MIN_DT_S)),
+        (codec, "DEFAULT_WORKSPACE_MIN", DEFAULT_WORKSPACE_MIN.map(f64::from).to_vec()),
+        (codec, "DEFAULT_WORKSPACE_MAX", DEFAULT_WORKSPACE_MAX.map(f64::from).to_vec()),
+        (bridge, "WATCHDOG_S", vec![f64::from(NUC_WATCHDOG_MS) / 1000.0]),
+        (bridge, "STATE_RATE_HZ", vec![f64::from(STATE_RATE_HZ)]),
+        (bridge, "RESUME_MAX_DISTANCE_M", f(RESUME_MAX_DISTANCE_M)),
+        (bridge, "RESUME_MAX_ANGLE_RAD", f(RESUME_MAX_ANGLE_RAD)),
+    ];
+    for (source, name, want) in rust {
+        let got = py_numbers(source, name);
+        assert_eq!(got.len(), want.len(), "{name}");
+        for (g, w) in got.iter().zip(&want) {
+            // The Rust wire constants are f32: equal to the Python float at f32 precision.
+            assert!(
+                (*g as f32) == (*w as f32),
+                "{name}: Python {g}, Rust {w}"
+            );
+        }
+    }
+    // The wire's f32 copies of the limits are the f64 definitions, rounded once.
+    assert_eq!(PANDA_MAX_LINEAR_VELOCITY, 1.7f32);
+    assert_eq!(PANDA_MAX_ANGULAR_ACCELERATION, 25.0f32);
+}
+
 #[test]
 #[ignore = "prints the README blocks"]
 fn print_readme_nuc_example() {

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use avp_models::dataset::{Episode, EpisodeMeta, ReplayBuffer};
 
-pub use avp_models::rng::SplitMix64;
+pub use avp_protocol::rng::SplitMix64;
 
 /// Kills per writer: `AVP_KILL_POINTS` (a soak, e.g. 200), else `default`.
 pub fn kill_points(default: usize) -> usize {

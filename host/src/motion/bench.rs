@@ -13,7 +13,7 @@
 use std::fmt;
 use std::time::Instant;
 
-use avp_models::rng::SplitMix64;
+use avp_protocol::rng::SplitMix64;
 use nalgebra::{UnitQuaternion, Vector3};
 
 use super::raw::RawExecutor;

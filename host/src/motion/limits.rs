@@ -85,11 +85,27 @@ pub struct Limits {
 }
 
 /// The Franka Emika Panda's Cartesian limits (datasheet, Euclidean norms) and a gripper bound
-/// derived from the Franka Hand (about 0.1 m/s over an 8 cm stroke, so ~1.25 closures/s).
-pub const PANDA_MAX: Limits = Limits {
-    translation: AxisLimits::new(1.7, 13.0, 6500.0),
-    rotation: AxisLimits::new(2.5, 25.0, 12_500.0),
-    gripper: AxisLimits::new(1.25, 12.5, 1250.0),
+/// derived from the Franka Hand (about 0.1 m/s over an 8 cm stroke, so ~1.25 closures/s); the
+/// numbers' one definition is `avp_protocol::panda`.
+pub const PANDA_MAX: Limits = {
+    use avp_protocol::panda as p;
+    Limits {
+        translation: AxisLimits::new(
+            p::MAX_LINEAR_VELOCITY,
+            p::MAX_LINEAR_ACCELERATION,
+            p::MAX_LINEAR_JERK,
+        ),
+        rotation: AxisLimits::new(
+            p::MAX_ANGULAR_VELOCITY,
+            p::MAX_ANGULAR_ACCELERATION,
+            p::MAX_ANGULAR_JERK,
+        ),
+        gripper: AxisLimits::new(
+            p::MAX_CLOSURE_RATE,
+            p::MAX_CLOSURE_ACCELERATION,
+            p::MAX_CLOSURE_JERK,
+        ),
+    }
 };
 
 impl Default for Limits {
@@ -176,6 +192,13 @@ mod tests {
         ));
         l.translation.velocity = f64::NAN;
         assert!(matches!(l.validate(), Err(LimitsError::Invalid { .. })));
+    }
+
+    #[test]
+    fn panda_max_is_the_datasheet() {
+        assert_eq!(PANDA_MAX.translation, AxisLimits::new(1.7, 13.0, 6500.0));
+        assert_eq!(PANDA_MAX.rotation, AxisLimits::new(2.5, 25.0, 12_500.0));
+        assert_eq!(PANDA_MAX.gripper, AxisLimits::new(1.25, 12.5, 1250.0));
     }
 
     #[test]

@@ -56,8 +56,9 @@ pub use ruckig_smoother::{
     ChunkReport, MotionMode, Smoother, SmootherConfig, SmootherError, SmootherStats,
 };
 
-/// Width of a state or action vector: position (3), 6-D rotation (6), closure (1).
-pub const ACTION_DIM: usize = 10;
+/// Width of a state or action vector: position (3), 6-D rotation (6), closure (1); the
+/// layout's one definition is `avp_protocol::layout`.
+pub const ACTION_DIM: usize = avp_protocol::layout::STATE_DIM;
 /// One policy action in the 10-D layout (the root ARCHITECTURE.md, "Contracts").
 pub type Action = [f32; ACTION_DIM];
 /// Actions of a chunk that are executed (N_a).
@@ -197,18 +198,5 @@ impl TimedActions {
 
 /// The 10-D vector of a pose and closure (the layout of states and actions).
 pub fn to_action(pose: &Pose, closure: f64) -> Action {
-    let r = rotation::rotation_to_six_d(&pose.orientation);
-    let p = pose.position;
-    [
-        p.x as f32,
-        p.y as f32,
-        p.z as f32,
-        r[0] as f32,
-        r[1] as f32,
-        r[2] as f32,
-        r[3] as f32,
-        r[4] as f32,
-        r[5] as f32,
-        closure as f32,
-    ]
+    avp_protocol::layout::vec10(&pose.position, &pose.orientation, closure)
 }

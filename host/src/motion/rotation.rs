@@ -1,5 +1,5 @@
-//! Rotations for the smoother: the 6-D action representation, SO(3) logarithm with a
-//! direction hint at ±π, and the left Jacobian that maps rotation-vector rates to angular
+//! Rotations for the smoother: the 6-D action representation (re-exported from
+//! `avp_protocol::layout`, its one definition), SO(3) logarithm with a direction hint at ±π, and the left Jacobian that maps rotation-vector rates to angular
 //! velocity.
 //!
 //! Convention: a rotation vector `φ` perturbs a reference `R_a` in the **base frame**,
@@ -7,86 +7,13 @@
 //! left Jacobian of SO(3). Perturbing in the base frame (not the tool frame) keeps the axes of
 //! the per-axis limits fixed in the base frame while the reference moves.
 
-use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
 /// Below this angle (rad) the Jacobians use their Taylor series.
 const SMALL_ANGLE: f64 = 1e-4;
 
-/// Why a 6-D rotation has no rotation matrix.
-#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
-pub enum SixDError {
-    /// A component is NaN or infinite.
-    #[error("6-D rotation has a non-finite component")]
-    NonFinite,
-    /// A column is (nearly) zero.
-    #[error("6-D rotation column {column} has norm {norm:.3e}")]
-    ZeroColumn {
-        /// 1 or 2.
-        column: u8,
-        /// Its Euclidean norm.
-        norm: f64,
-    },
-    /// The two columns are (nearly) parallel: `sine` is the sine of the angle between them.
-    #[error("6-D rotation columns are nearly parallel (sin = {sine:.3e})")]
-    Parallel {
-        /// Sine of the angle between the columns.
-        sine: f64,
-    },
-}
-
-/// Rotation from the first two columns of its matrix, by Gram–Schmidt (Zhou et al. 2019):
-/// `c1 = a/|a|`, `c2 = (b − (c1·b) c1)/|…|`, `c3 = c1 × c2`.
-///
-/// Policy outputs are only approximately orthonormal, so this keeps `a`'s direction and fixes
-/// the rest. Columns shorter than `1e-6` or within `1e-6` rad of parallel are an error rather
-/// than an arbitrary rotation: a degenerate action must be refused, not executed.
-pub fn six_d_to_rotation(
-    a: Vector3<f64>,
-    b: Vector3<f64>,
-) -> Result<UnitQuaternion<f64>, SixDError> {
-    if !a.iter().chain(b.iter()).all(|v| v.is_finite()) {
-        return Err(SixDError::NonFinite);
-    }
-    let (na, nb) = (a.norm(), b.norm());
-    if na < 1e-6 {
-        return Err(SixDError::ZeroColumn {
-            column: 1,
-            norm: na,
-        });
-    }
-    if nb < 1e-6 {
-        return Err(SixDError::ZeroColumn {
-            column: 2,
-            norm: nb,
-        });
-    }
-    let c1 = a / na;
-    let ortho = b - c1 * c1.dot(&b);
-    let sine = ortho.norm() / nb;
-    if sine < 1e-6 {
-        return Err(SixDError::Parallel { sine });
-    }
-    let c2 = ortho / ortho.norm();
-    let c3 = c1.cross(&c2);
-    let m = Matrix3::from_columns(&[c1, c2, c3]);
-    Ok(UnitQuaternion::from_rotation_matrix(
-        &Rotation3::from_matrix_unchecked(m),
-    ))
-}
-
-/// The 6-D representation of a rotation: its matrix's first two columns, column-major.
-pub fn rotation_to_six_d(q: &UnitQuaternion<f64>) -> [f64; 6] {
-    let m = q.to_rotation_matrix();
-    let m = m.matrix();
-    [
-        m[(0, 0)],
-        m[(1, 0)],
-        m[(2, 0)],
-        m[(0, 1)],
-        m[(1, 1)],
-        m[(2, 1)],
-    ]
-}
+// The 6-D representation is the 10-D layout's; its one definition is the protocol's.
+pub use avp_protocol::layout::{rotation_to_six_d, six_d_to_rotation, SixDError};
 
 /// `exp(φ)`: the rotation by `|φ|` about `φ/|φ|`.
 pub fn exp(phi: &Vector3<f64>) -> UnitQuaternion<f64> {
@@ -175,18 +102,6 @@ mod tests {
     }
 
     #[test]
-    fn six_d_round_trip_and_orthonormalises() {
-        let q = UnitQuaternion::from_euler_angles(0.3, -1.2, 2.9);
-        let v = rotation_to_six_d(&q);
-        let back = six_d_to_rotation(
-            Vector3::new(v[0], v[1], v[2]) * 3.0,
-            Vector3::new(v[3], v[4], v[5]) + Vector3::new(v[0], v[1], v[2]) * 0.2,
-        )
-        .unwrap();
-        assert!(back.angle_to(&q) < 1e-12);
-    }
-
-    #[test]
     fn tilt_is_the_tool_axis_from_straight_down() {
         let down = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), PI);
         assert!(tilt_from_vertical(&down).abs() < 1e-9);
@@ -195,23 +110,6 @@ mod tests {
         // Turning about the vertical changes nothing.
         let spun = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 1.3) * turned;
         assert!((tilt_from_vertical(&spun) - 0.7).abs() < 1e-9);
-    }
-
-    #[test]
-    fn degenerate_six_d_is_an_error() {
-        let x = Vector3::x();
-        assert!(matches!(
-            six_d_to_rotation(x, x * 2.0),
-            Err(SixDError::Parallel { .. })
-        ));
-        assert!(matches!(
-            six_d_to_rotation(Vector3::zeros(), x),
-            Err(SixDError::ZeroColumn { column: 1, .. })
-        ));
-        assert_eq!(
-            six_d_to_rotation(Vector3::new(f64::NAN, 0.0, 0.0), x),
-            Err(SixDError::NonFinite)
-        );
     }
 
     #[test]

@@ -699,6 +699,11 @@ impl NativeUnet {
         Isa::detect().vector()
     }
 
+    /// Whether this CPU has bf16 dot products (AVX512-BF16).
+    pub fn has_bf16_dot() -> bool {
+        Isa::detect().avx512_bf16
+    }
+
     /// Whether this CPU runs [`Precision::Int8`] (AVX2 and FMA).
     pub fn has_int8_weights() -> bool {
         Isa::detect().avx2_fma

@@ -1,4 +1,7 @@
-//! 8-bit log-Mel quantisation and 16-bit onset-strength encoding for the wire.
+//! 8-bit log-Mel quantisation and 16-bit onset-strength encoding for the wire, their one
+//! definition: the edge encodes with it (`avp_edge::quant` is this module), the host, the bench
+//! and the models decode with it. The edge's [`crate::edge_link::DspConfig`] sends these
+//! numbers in its hello, so a host dequantises what a different build sends.
 //!
 //! Mel values: `q = round((dB − FLOOR_DB) / STEP_DB)` clamped to 0..=255, so the codes span
 //! [`FLOOR_DB`] = −96 dB (code 0) to [`CEIL_DB`] = +31.5 dB (code 255) in 0.5 dB steps.

@@ -1,6 +1,8 @@
 //! SplitMix64, the workspace's one seeded generator: the diffusion noise and training batches
-//! here, the simulator's seeds and episode seeds in `avp-hil`, the motion bench's noise in
-//! `avp-host`, and the tests' random inputs all draw from it.
+//! in `avp-models`, the simulator's seeds and episode seeds in `avp-hil`, the link fault
+//! injector in `avp-emulators`, the motion bench's noise in `avp-host`, and the tests' random
+//! inputs all draw from it. Here, below all of them, because the emulators cannot depend on the
+//! libtorch-linked models; no_std ([`SplitMix64::normals`] needs `std`).
 //!
 //! Independent of libtorch's global generator and of the device, so the same seed gives the same
 //! action chunk on CPU and on CUDA, and the same episode on every machine and dependency version.
@@ -23,7 +25,7 @@ impl SplitMix64 {
     pub const GAMMA: u64 = 0x9E37_79B9_7F4A_7C15;
 
     /// A generator whose counter starts at `seed`.
-    pub fn new(seed: u64) -> Self {
+    pub const fn new(seed: u64) -> Self {
         Self(seed)
     }
 
@@ -43,12 +45,18 @@ impl SplitMix64 {
         (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
     }
 
+    /// True with probability `p` (never for `p` ≤ 0 or NaN).
+    pub fn chance(&mut self, p: f64) -> bool {
+        p > 0.0 && self.unit() < p
+    }
+
     /// Uniform integer in 0..n (n > 0).
     pub fn below(&mut self, n: usize) -> usize {
         (self.uniform() * n as f64).min(n as f64 - 1.0) as usize
     }
 
     /// `n` standard normal samples (Box–Muller, both of each pair).
+    #[cfg(feature = "std")]
     pub fn normals(&mut self, n: usize) -> Vec<f32> {
         let mut out = Vec::with_capacity(n + 1);
         while out.len() < n {
