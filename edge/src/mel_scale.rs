@@ -69,6 +69,9 @@ mod tests {
             assert!((hz - want).abs() < 1e-9 * want, "{k}: {hz} vs {want}");
         }
         assert!(crate::mel_band_centre_hz(0) > 0.0 && crate::mel_band_centre_hz(63) < F_MAX_HZ);
-        assert_eq!(crate::mel_band_centre_hz(1000), crate::MEL_CENTRES_HZ[n - 1]);
+        assert_eq!(
+            crate::mel_band_centre_hz(1000),
+            crate::MEL_CENTRES_HZ[n - 1]
+        );
     }
 }

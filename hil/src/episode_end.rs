@@ -92,7 +92,7 @@ impl EpisodeEnd {
         let near = |(first, sum): &(Pose, Vector3<f64>)| {
             !holding
                 && (pose.position - sum / n).norm() < STILL_M
-                && pose.rotation.angle_to(&first.rotation) < STILL_RAD
+                && pose.orientation.angle_to(&first.orientation) < STILL_RAD
         };
         match &mut self.rest {
             Some(rest) if near(rest) => {
@@ -105,7 +105,7 @@ impl EpisodeEnd {
             }
         }
         self.last = Some(*pose);
-        let tilt = tilt_of(&pose.rotation);
+        let tilt = tilt_of(&pose.orientation);
         match self.rule {
             DoneRule::Pour => {
                 self.poured |= tilt > POURED_TILT;

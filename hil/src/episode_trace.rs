@@ -76,8 +76,8 @@ impl EpisodeTrace {
         self.steps.push(TraceStep {
             t_s,
             decisive,
-            tilt_commanded: tilt_of(&commanded.rotation),
-            tilt_measured: tilt_of(&measured.rotation),
+            tilt_commanded: tilt_of(&commanded.orientation),
+            tilt_measured: tilt_of(&measured.orientation),
             flow_or_latched,
             position_commanded: commanded.position.into(),
             closure_commanded: commanded.closure,

@@ -14,7 +14,7 @@ use std::time::Instant;
 
 use avp_edge::Features;
 use avp_host::edge_link::{FrameRecord, TimedFrame};
-use avp_host::motion::{Pose as HostPose, Seconds, Setpoint};
+use avp_host::motion::Seconds;
 use avp_host::run::inference::ActionSource;
 use avp_host::run::{
     controller_config, Controller, ControllerStats, Event, RunConfig, Sample, TimedCloud,
@@ -106,20 +106,11 @@ fn config_for(
     Ok(cfg)
 }
 
-fn host_pose(p: &Pose) -> HostPose {
-    HostPose::new(p.position, p.rotation)
-}
-
-fn sim_pose(sp: &Setpoint) -> Pose {
-    Pose::new(sp.pose.position, sp.pose.orientation, sp.gripper)
-}
-
 /// The measured state as the NUC reports it (a healthy arm, tracking).
 fn robot_state(t: Seconds, measured: &Pose) -> TimedState {
     TimedState {
         t,
-        pose: host_pose(measured),
-        closure: measured.closure,
+        pose: *measured,
         errors: ErrorFlags::NONE,
         mode: ControllerMode::Tracking,
     }
@@ -201,7 +192,7 @@ pub fn run_episode(
         }
         let sp = ctrl.step(t);
         setpoints += 1;
-        let target = sim_pose(&sp);
+        let target = sp.pose;
         world.set_target(target);
         world.step(dt);
         if tick.is_multiple_of(u64::from(TICKS_PER_STEP)) {

@@ -100,7 +100,7 @@ impl Injector {
         let tilt = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), self.tilt);
         Pose {
             position: clean.position + self.offset,
-            rotation: tilt * clean.rotation,
+            orientation: tilt * clean.orientation,
             closure: clean.closure,
         }
     }
@@ -137,7 +137,7 @@ mod tests {
                 continue;
             }
             dx.push(p.position.x - clean.position.x);
-            dtilt.push(tilt_of(&p.rotation) - tilt_of(&clean.rotation));
+            dtilt.push(tilt_of(&p.orientation) - tilt_of(&clean.orientation));
             assert_eq!(p.closure, clean.closure);
         }
         let sd = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();

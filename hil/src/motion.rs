@@ -23,7 +23,10 @@ pub fn smoothstep(x: f64) -> f64 {
 /// The lip position and tilt of a measured pouring state.
 pub fn lip_and_tilt(state: &[f32; 10]) -> (Vector3<f64>, f64) {
     let p = Pose::from_vec10(state);
-    (p.position + lip_offset(&p.rotation), tilt_of(&p.rotation))
+    (
+        p.position + lip_offset(&p.orientation),
+        tilt_of(&p.orientation),
+    )
 }
 
 /// What vision tells about the target container: centre, rim height, outer rim radius.

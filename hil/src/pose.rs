@@ -7,46 +7,11 @@ use nalgebra::{UnitQuaternion, Vector3};
 /// Width of a state or action vector.
 pub const POSE_DIM: usize = avp_protocol::layout::STATE_DIM;
 
-/// An end-effector pose with a closure: what a state holds and what an action commands.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Pose {
-    /// Position in the robot base frame (m).
-    pub position: Vector3<f64>,
-    /// Orientation of the end effector in the base frame.
-    pub rotation: UnitQuaternion<f64>,
-    /// Gripper or hand closure, 0 open … 1 closed.
-    pub closure: f64,
-}
+/// An end-effector pose with a closure: what a state holds and what an action commands; the
+/// workspace's one `Pose` (`avp_protocol::layout`), the host's too.
+pub use avp_protocol::layout::Pose;
 
-impl Pose {
-    /// A pose from its parts.
-    pub fn new(position: Vector3<f64>, rotation: UnitQuaternion<f64>, closure: f64) -> Self {
-        Self {
-            position,
-            rotation,
-            closure,
-        }
-    }
-
-    /// The 10-D vector (f32, as stored).
-    pub fn to_vec10(&self) -> [f32; POSE_DIM] {
-        avp_protocol::layout::vec10(&self.position, &self.rotation, self.closure)
-    }
-
-    /// Reads a 10-D vector; the two rotation columns are orthonormalised (Gram–Schmidt, first
-    /// column kept), so a policy's slightly non-orthogonal output still gives a rotation.
-    /// Degenerate columns give the identity rotation; closure is clamped to [0, 1].
-    pub fn from_vec10(v: &[f32; POSE_DIM]) -> Self {
-        let (position, a, b, closure) = avp_protocol::layout::split_vec10(v);
-        Self {
-            position,
-            rotation: six_d_to_rotation(a, b),
-            closure: closure.clamp(0.0, 1.0),
-        }
-    }
-}
-
-/// Rotation from its first two columns (Gram–Schmidt, the host's conversion); the simulated
+/// Rotation from its first two columns (Gram–Schmidt, `avp_protocol::layout`); the simulated
 /// world takes degenerate columns as the identity where the host's safety layer refuses them.
 pub fn six_d_to_rotation(a: Vector3<f64>, b: Vector3<f64>) -> UnitQuaternion<f64> {
     avp_protocol::layout::six_d_to_rotation(a, b).unwrap_or_else(|_| UnitQuaternion::identity())
@@ -67,9 +32,13 @@ mod tests {
         let p = Pose::new(Vector3::new(0.5, -0.1, 0.3), q, 0.7);
         let back = Pose::from_vec10(&p.to_vec10());
         assert!((back.position - p.position).norm() < 1e-6);
-        assert!(back.rotation.angle_to(&q) < 1e-5);
+        assert!(back.orientation.angle_to(&q) < 1e-5);
         assert!((back.closure - 0.7).abs() < 1e-6);
         let bad = Pose::from_vec10(&[0.0; 10]);
-        assert_eq!(bad.rotation, UnitQuaternion::identity());
+        assert_eq!(bad.orientation, UnitQuaternion::identity());
+        assert_eq!(
+            six_d_to_rotation(Vector3::x(), Vector3::x()),
+            UnitQuaternion::identity()
+        );
     }
 }

@@ -322,9 +322,9 @@ impl Task for Pouring {
 
     fn tick(&mut self, robot: &mut Robot, dt: f64) {
         let pose = robot.pose();
-        self.tilt = tilt_of(&pose.rotation);
+        self.tilt = tilt_of(&pose.orientation);
         // The lowest rim point is the lip only while the cup tilts towards −y, as it does here.
-        let lip = pose.position + lip_offset(&pose.rotation);
+        let lip = pose.position + lip_offset(&pose.orientation);
         self.excess = self.source_volume - hold_volume(self.tilt);
         self.flow_out = weir_flow(self.excess, self.flow_coeff).min(self.source_volume / dt);
         let out = self.flow_out * dt;
@@ -351,7 +351,7 @@ impl Task for Pouring {
             wall: WALL,
         });
         let pose = robot.pose();
-        let axis = source_axis(&pose.rotation);
+        let axis = source_axis(&pose.orientation);
         let bottom = pose.position - axis * source::GRIP;
         shapes.push(Shape::Solid {
             base: bottom,
@@ -362,11 +362,11 @@ impl Task for Pouring {
         });
         // The hand: a block gripping the cup from the +y side.
         let hand_center =
-            pose.position + pose.rotation * Vector3::new(0.0, -(source::RADIUS + 0.03), 0.0);
+            pose.position + pose.orientation * Vector3::new(0.0, -(source::RADIUS + 0.03), 0.0);
         shapes.push(Shape::Box {
             center: hand_center,
             half: Vector3::new(0.04, 0.03, 0.05),
-            rotation: pose.rotation,
+            rotation: pose.orientation,
         });
     }
 
@@ -563,8 +563,8 @@ mod tests {
     #[test]
     fn pose_round_trip() {
         let p = pose_for_lip(Vector3::new(0.55, 0.02, 0.17), 0.8);
-        assert!((tilt_of(&p.rotation) - 0.8).abs() < 1e-12);
-        let lip = p.position + lip_offset(&p.rotation);
+        assert!((tilt_of(&p.orientation) - 0.8).abs() < 1e-12);
+        let lip = p.position + lip_offset(&p.orientation);
         assert!((lip - Vector3::new(0.55, 0.02, 0.17)).norm() < 1e-12);
     }
 }

@@ -323,7 +323,7 @@ impl RobotModel for WorldArm {
         let p = lock(&self.world).measured_state();
         ModelState {
             position: p.position,
-            orientation: p.rotation,
+            orientation: p.orientation,
             joint_positions: READY_Q,
             gripper: p.closure,
             errors: ErrorFlags::NONE,

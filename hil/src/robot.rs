@@ -82,7 +82,7 @@ impl Robot {
             noise: StateNoise::PANDA,
             position: start.position,
             velocity: Vector3::zeros(),
-            rotation: start.rotation,
+            rotation: start.orientation,
             angular_velocity: Vector3::zeros(),
             closure: start.closure,
             target: start,
@@ -94,7 +94,7 @@ impl Robot {
     /// The setpoint to track (clamped closure; non-finite setpoints are ignored).
     pub fn set_target(&mut self, target: Pose) {
         let finite = target.position.iter().all(|v| v.is_finite())
-            && target.rotation.coords.iter().all(|v| v.is_finite())
+            && target.orientation.coords.iter().all(|v| v.is_finite())
             && target.closure.is_finite();
         if finite {
             self.target = Pose {
@@ -120,7 +120,7 @@ impl Robot {
         self.velocity = clamp_norm(self.velocity + acc * dt, l.v_max);
         self.position += self.velocity * dt;
 
-        let err = (self.target.rotation * self.rotation.inverse()).scaled_axis();
+        let err = (self.target.orientation * self.rotation.inverse()).scaled_axis();
         let alpha = clamp_norm(kp * err - kd * self.angular_velocity, l.alpha_max);
         self.angular_velocity = clamp_norm(self.angular_velocity + alpha * dt, l.w_max);
         self.rotation =
@@ -164,7 +164,7 @@ impl Robot {
         let closure = (p.closure + r.normal() * n.closure).clamp(0.0, 1.0);
         Pose::new(
             p.position + dp,
-            UnitQuaternion::from_scaled_axis(dr) * p.rotation,
+            UnitQuaternion::from_scaled_axis(dr) * p.orientation,
             closure,
         )
     }

@@ -7,7 +7,7 @@ use std::thread::sleep;
 use std::time::{Duration, Instant};
 
 use avp_emulators::nuc::{EmulatedNuc, FirstOrderRobot, LinkFaults, NucConfig};
-use avp_host::motion::{to_action, Pose, Seconds, Smoother, SmootherConfig, TimedActions};
+use avp_host::motion::{Pose, Seconds, Smoother, SmootherConfig, TimedActions};
 use avp_host::robot_link::{Psk, RobotLink};
 use avp_protocol::nuc_link::{ControllerMode, ErrorFlags, Refusal};
 use nalgebra::{UnitQuaternion, Vector3};
@@ -20,6 +20,7 @@ fn home() -> Pose {
     Pose::new(
         Vector3::new(0.5, 0.0, 0.3),
         UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
+        0.0,
     )
 }
 
@@ -49,8 +50,8 @@ struct Streamed {
 fn stream(link: &mut RobotLink, goal: Vector3<f64>, secs: f64) -> Streamed {
     let start = Instant::now();
     let t0 = Seconds(0.0);
-    let mut s = Smoother::new(SmootherConfig::default(), t0, home(), 0.0).unwrap();
-    let a = to_action(&Pose::new(goal, home().orientation), 0.5);
+    let mut s = Smoother::new(SmootherConfig::default(), t0, home()).unwrap();
+    let a = Pose::new(goal, home().orientation, 0.5).to_vec10();
     s.set_chunk(&TimedActions::uniform(Seconds(0.1), Seconds(0.1), &[a]))
         .unwrap();
     let mut next = start;
@@ -89,8 +90,8 @@ fn setpoints_move_the_emulated_robot_and_states_come_back() {
     assert!(streamed.tracked, "no state said Tracking while streaming");
     // The arm reaches the goal (it holds there once the watchdog fires).
     let near_goal = |r: &avp_host::robot_link::ReceivedState| {
-        r.pose().is_some_and(|(pose, closure)| {
-            (pose.position - goal).norm() < 2e-3 && (closure - 0.5).abs() < 0.05
+        r.pose().is_some_and(|pose| {
+            (pose.position - goal).norm() < 2e-3 && (pose.closure - 0.5).abs() < 0.05
         })
     };
     assert!(

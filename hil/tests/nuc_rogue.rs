@@ -52,10 +52,9 @@ fn tool_down() -> UnitQuaternion<f64> {
 fn setpoint(t: f64, position: Vector3<f64>) -> Setpoint {
     Setpoint {
         t: Seconds(t),
-        pose: Pose::new(position, tool_down()),
+        pose: Pose::new(position, tool_down(), 0.0),
         velocity: Twist::default(),
         acceleration: Twist::default(),
-        gripper: 0.0,
         gripper_velocity: 0.0,
         gripper_acceleration: 0.0,
         mode: MotionMode::Tracking,

@@ -39,7 +39,7 @@ fn recoveries(noise: f64) -> (usize, usize) {
     let buf = ReplayBuffer::open(&out).unwrap();
     let tilt = |row: &[f32]| {
         let v: [f32; 10] = row.try_into().unwrap();
-        tilt_of(&Pose::from_vec10(&v).rotation)
+        tilt_of(&Pose::from_vec10(&v).orientation)
     };
     let (mut off, mut corrected) = (0, 0);
     for e in 0..buf.n_episodes() {

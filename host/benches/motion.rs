@@ -15,8 +15,8 @@ fn figures(c: &mut Criterion) {
 
     let chunks = scenario_chunks(&scenario, 8);
     c.bench_function("smoother step (tracking, 1 kHz)", |b| {
-        let (start, closure) = demo_pose(0.1);
-        let mut s = Smoother::new(SmootherConfig::default(), Seconds(0.0), start, closure).unwrap();
+        let start = demo_pose(0.1);
+        let mut s = Smoother::new(SmootherConfig::default(), Seconds(0.0), start).unwrap();
         let mut k = 0u64;
         b.iter(|| {
             k += 1;
@@ -33,8 +33,8 @@ fn figures(c: &mut Criterion) {
         })
     });
     c.bench_function("smoother set_chunk (9 actions)", |b| {
-        let (start, closure) = demo_pose(0.1);
-        let mut s = Smoother::new(SmootherConfig::default(), Seconds(0.0), start, closure).unwrap();
+        let start = demo_pose(0.1);
+        let mut s = Smoother::new(SmootherConfig::default(), Seconds(0.0), start).unwrap();
         b.iter(|| black_box(s.set_chunk(&chunks[0].1)))
     });
 }

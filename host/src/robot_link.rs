@@ -154,7 +154,7 @@ pub struct ReceivedState {
 
 impl ReceivedState {
     /// The measured pose and closure, if the message's numbers make one.
-    pub fn pose(&self) -> Option<(Pose, f64)> {
+    pub fn pose(&self) -> Option<Pose> {
         measured_pose(&self.state)
     }
 }
@@ -463,13 +463,13 @@ pub fn wire_setpoint(seq: u32, sp: &Setpoint) -> WireSetpoint {
         orientation: [q.i as f32, q.j as f32, q.k as f32, q.w as f32],
         linear_velocity: f(&sp.velocity.linear),
         angular_velocity: f(&sp.velocity.angular),
-        gripper: sp.gripper.clamp(0.0, 1.0) as f32,
+        gripper: sp.pose.closure.clamp(0.0, 1.0) as f32,
     }
 }
 
 /// The pose and closure of a robot state, if its numbers make one (finite, quaternion not
 /// near zero; it is renormalised).
-pub fn measured_pose(s: &RobotState) -> Option<(Pose, f64)> {
+pub fn measured_pose(s: &RobotState) -> Option<Pose> {
     let p = s.position.map(f64::from);
     let [x, y, z, w] = s.orientation.map(f64::from);
     let q = Quaternion::new(w, x, y, z);
@@ -477,8 +477,9 @@ pub fn measured_pose(s: &RobotState) -> Option<(Pose, f64)> {
     if !finite || q.norm() < 0.5 {
         return None;
     }
-    Some((
-        Pose::new(Vector3::from(p), UnitQuaternion::from_quaternion(q)),
+    Some(Pose::new(
+        Vector3::from(p),
+        UnitQuaternion::from_quaternion(q),
         f64::from(s.gripper).clamp(0.0, 1.0),
     ))
 }

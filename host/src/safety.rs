@@ -163,10 +163,8 @@ pub enum ActionError {
 /// An action that passed [`validate_action`], clamped into the workspace.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SafeAction {
-    /// The target pose, position inside the workspace.
+    /// The target pose, position inside the workspace, closure in [0, 1].
     pub pose: Pose,
-    /// Closure in [0, 1].
-    pub closure: f64,
     /// Whether position or closure had to be clamped.
     pub clamped: bool,
 }
@@ -205,8 +203,7 @@ pub fn validate_action(
     let inside = workspace.clamp(&position);
     let clamped_closure = closure.clamp(0.0, 1.0);
     Ok(SafeAction {
-        pose: Pose::new(inside, orientation),
-        closure: clamped_closure,
+        pose: Pose::new(inside, orientation, clamped_closure),
         clamped: inside != position || clamped_closure != closure,
     })
 }
@@ -508,15 +505,11 @@ pub struct Supervisor {
 }
 
 impl Supervisor {
-    /// A supervisor at rest at `pose`/`closure` at time `t0`; the watchdog starts at `t0`.
-    pub fn new(
-        config: SafetyConfig,
-        t0: Seconds,
-        pose: Pose,
-        closure: f64,
-    ) -> Result<Self, SmootherError> {
+    /// A supervisor at rest at `pose` (with its closure) at time `t0`; the watchdog starts at
+    /// `t0`.
+    pub fn new(config: SafetyConfig, t0: Seconds, pose: Pose) -> Result<Self, SmootherError> {
         Ok(Self {
-            smoother: Smoother::new(config.motion, t0, pose, closure)?,
+            smoother: Smoother::new(config.motion, t0, pose)?,
             watchdog: Watchdog::new(config.watchdog, t0),
             stop: StopHandle::default(),
             robot_errors: ErrorFlags::NONE,

@@ -173,8 +173,7 @@ fn controller(t0: Seconds) -> Controller {
     };
     let start = TimedState {
         t: t0,
-        pose: Pose::new(Vector3::new(0.5, 0.0, 0.3), UnitQuaternion::identity()),
-        closure: 0.0,
+        pose: Pose::new(Vector3::new(0.5, 0.0, 0.3), UnitQuaternion::identity(), 0.0),
         errors: ErrorFlags::NONE,
         mode: ControllerMode::Tracking,
     };

@@ -12,7 +12,7 @@ use nalgebra::{UnitQuaternion, Vector3};
 use std::f64::consts::PI;
 
 fn smoother() -> Smoother {
-    Smoother::new(SmootherConfig::default(), Seconds(0.0), home(), 0.0).unwrap()
+    Smoother::new(SmootherConfig::default(), Seconds(0.0), home()).unwrap()
 }
 
 /// Steps `s` at 1 kHz from `from` to `to` (s), checking every step against the limits.
@@ -79,7 +79,7 @@ fn chunk_boundaries_are_continuous_in_position_velocity_and_acceleration() {
         end.pose.position
     );
     assert_eq!(end.mode, MotionMode::Holding);
-    assert!((end.gripper - 1.0).abs() < 1e-9);
+    assert!((end.pose.closure - 1.0).abs() < 1e-9);
 }
 
 #[test]
@@ -134,8 +134,8 @@ fn rotation_through_the_pi_wrap_keeps_turning_one_way() {
         avp_host::motion::Pose::new(
             home().position,
             UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 2.9),
+            0.0,
         ),
-        0.0,
     )
     .unwrap();
     let yaw = |k: usize| {

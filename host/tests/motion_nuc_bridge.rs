@@ -78,10 +78,10 @@ fn setpoint(t: f64, x: f64) -> Setpoint {
         pose: Pose::new(
             Vector3::new(x, 0.0, 0.30),
             UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
+            0.0,
         ),
         velocity: Twist::default(),
         acceleration: Twist::default(),
-        gripper: 0.0,
         gripper_velocity: 0.0,
         gripper_acceleration: 0.0,
         mode: avp_host::motion::MotionMode::Tracking,
@@ -130,7 +130,7 @@ fn robot_link_talks_to_the_python_bridge() {
     assert!(
         wait_until(Duration::from_secs(2), || link.latest().is_some_and(|s| s
             .pose()
-            .is_some_and(|(p, _)| (p.position.x - 0.455).abs() < 2e-3))),
+            .is_some_and(|p| (p.position.x - 0.455).abs() < 2e-3))),
         "fake arm at {:?}",
         link.latest().and_then(|s| s.pose())
     );

@@ -178,7 +178,7 @@ fn build(spec: &ChunkSpec, now: f64) -> TimedActions {
 
 fn run_episode(specs: &[ChunkSpec]) -> Result<(usize, Worst), TestCaseError> {
     let config = SmootherConfig::default();
-    let mut s = Smoother::new(config, Seconds(0.0), home(), 0.0).unwrap();
+    let mut s = Smoother::new(config, Seconds(0.0), home()).unwrap();
     let mut prev = *s.last_setpoint();
     let mut now = 0.0;
     let mut last_chunk: Option<TimedActions> = None;
@@ -207,7 +207,7 @@ fn run_episode(specs: &[ChunkSpec]) -> Result<(usize, Worst), TestCaseError> {
             now += spec.dt;
             let sp = s.step(Seconds(now));
             let finite = sp.pose.is_finite()
-                && sp.gripper.is_finite()
+                && sp.pose.closure.is_finite()
                 && sp
                     .velocity
                     .linear

@@ -24,7 +24,7 @@ fn feed(sup: &mut Supervisor, now: f64, k: usize, silent: &[Sensor]) {
 }
 
 fn moving_supervisor() -> Supervisor {
-    let mut sup = Supervisor::new(SafetyConfig::default(), Seconds(0.0), home(), 0.0).unwrap();
+    let mut sup = Supervisor::new(SafetyConfig::default(), Seconds(0.0), home()).unwrap();
     for s in Sensor::ALL {
         sup.feed(s, Seconds(0.0));
     }

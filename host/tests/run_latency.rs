@@ -17,11 +17,14 @@ use avp_models::policy::{ActionChunk, Observation, ObservationShape, Policy};
 use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
 use nalgebra::{UnitQuaternion, Vector3};
 
+/// The measured state at `pose`, its closure read as open (as before closure was part of it).
 fn state(t: Seconds, pose: Pose) -> TimedState {
     TimedState {
         t,
-        pose,
-        closure: 0.0,
+        pose: Pose {
+            closure: 0.0,
+            ..pose
+        },
         errors: ErrorFlags::NONE,
         mode: ControllerMode::Tracking,
     }
@@ -34,7 +37,11 @@ fn simulate(policy: &mut Policy, latency: Seconds, seconds: f64) -> Controller {
     let config = RunConfig::parse("", "virtual.toml", std::path::Path::new(".")).unwrap();
     let shape = policy.observation_shape();
     let cfg = controller_config(&config, &shape, policy.config().n_action_exec);
-    let start_pose = Pose::new(Vector3::from(run_common::START), UnitQuaternion::identity());
+    let start_pose = Pose::new(
+        Vector3::from(run_common::START),
+        UnitQuaternion::identity(),
+        0.0,
+    );
     let mut ctrl = Controller::new(cfg, Seconds(0.0), &state(Seconds(0.0), start_pose)).unwrap();
     let mut pending: Option<(Seconds, u64, Result<ActionChunk, String>)> = None;
     let mut pose = start_pose;

@@ -101,8 +101,7 @@ fn the_window_is_the_last_frames_at_or_before_each_step() {
     }));
     h.push(Sample::Robot(TimedState {
         t: Seconds(t.0 - 0.5),
-        pose: Pose::new(Vector3::new(0.5, 0.0, 0.3), UnitQuaternion::identity()),
-        closure: 0.0,
+        pose: Pose::new(Vector3::new(0.5, 0.0, 0.3), UnitQuaternion::identity(), 0.0),
         errors: ErrorFlags::NONE,
         mode: ControllerMode::Tracking,
     }));

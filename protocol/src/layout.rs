@@ -28,7 +28,7 @@ pub const CLOSURE: usize = POSITION_DIM + ROTATION_DIM;
 const _: () = assert!(STATE_DIM == 10 && CLOSURE == STATE_DIM - 1);
 
 #[cfg(feature = "pose")]
-pub use rotation::{rotation_to_six_d, six_d_to_rotation, split_vec10, vec10, SixDError};
+pub use rotation::{rotation_to_six_d, six_d_to_rotation, split_vec10, vec10, Pose, SixDError};
 
 #[cfg(feature = "pose")]
 mod rotation {
@@ -129,6 +129,56 @@ mod rotation {
         v
     }
 
+    /// An end-effector pose with its closure, the typed form of the 10-D vector: what a state
+    /// holds, what an action or a setpoint commands, on the host and the bench alike.
+    #[derive(Debug, Clone, Copy, PartialEq)]
+    pub struct Pose {
+        /// Position of the end effector, m, robot base frame.
+        pub position: Vector3<f64>,
+        /// Orientation of the end effector relative to the base frame.
+        pub orientation: UnitQuaternion<f64>,
+        /// Gripper or hand closure, 0 open … 1 closed.
+        pub closure: f64,
+    }
+
+    impl Pose {
+        /// A pose from its parts.
+        pub fn new(position: Vector3<f64>, orientation: UnitQuaternion<f64>, closure: f64) -> Self {
+            Self {
+                position,
+                orientation,
+                closure,
+            }
+        }
+
+        /// Every component finite.
+        pub fn is_finite(&self) -> bool {
+            self.position
+                .iter()
+                .chain(self.orientation.coords.iter())
+                .all(|v| v.is_finite())
+                && self.closure.is_finite()
+        }
+
+        /// The 10-D vector (f32, as stored).
+        pub fn to_vec10(&self) -> [f32; STATE_DIM] {
+            vec10(&self.position, &self.orientation, self.closure)
+        }
+
+        /// Reads a 10-D vector leniently, as the simulated world takes a command: the rotation
+        /// columns are orthonormalised ([`six_d_to_rotation`]), degenerate ones give the identity
+        /// and the closure is clamped to [0, 1]. (The host's safety layer refuses such vectors
+        /// instead of reading them.)
+        pub fn from_vec10(v: &[f32; STATE_DIM]) -> Self {
+            let (position, a, b, closure) = split_vec10(v);
+            Self {
+                position,
+                orientation: six_d_to_rotation(a, b).unwrap_or_else(|_| UnitQuaternion::identity()),
+                closure: closure.clamp(0.0, 1.0),
+            }
+        }
+    }
+
     /// The parts of a 10-D vector in f64, as stored (nothing checked or orthonormalised):
     /// position, the rotation's two columns, closure.
     pub fn split_vec10(v: &[f32; STATE_DIM]) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>, f64) {
@@ -178,7 +228,8 @@ mod rotation {
         #[test]
         fn vec10_is_position_columns_closure() {
             // A quarter turn about z: column 1 is +y, column 2 is −x.
-            let q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), core::f64::consts::FRAC_PI_2);
+            let q =
+                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), core::f64::consts::FRAC_PI_2);
             let v = vec10(&Vector3::new(0.5, -0.25, 0.125), &q, 0.75);
             let want = [0.5, -0.25, 0.125, 0.0, 1.0, 0.0, -1.0, 0.0, 0.0, 0.75];
             for (got, want) in v.iter().zip(want) {
@@ -190,6 +241,29 @@ mod rotation {
             assert_eq!(closure, 0.75);
             let back = six_d_to_rotation(c1, c2).unwrap();
             assert!(back.angle_to(&q) < 1e-6);
+        }
+
+        #[test]
+        fn pose_round_trip_and_lenient_reading() {
+            let q = UnitQuaternion::from_euler_angles(0.3, -0.2, 1.1);
+            let p = Pose::new(Vector3::new(0.5, -0.1, 0.3), q, 0.7);
+            let back = Pose::from_vec10(&p.to_vec10());
+            assert!((back.position - p.position).norm() < 1e-6);
+            assert!(back.orientation.angle_to(&q) < 1e-5);
+            assert!((back.closure - 0.7).abs() < 1e-6);
+            let bad = Pose::from_vec10(&[0.0; STATE_DIM]);
+            assert_eq!(bad.orientation, UnitQuaternion::identity());
+            let mut over = p.to_vec10();
+            over[CLOSURE] = 1.5;
+            assert_eq!(Pose::from_vec10(&over).closure, 1.0);
+            assert!(
+                p.is_finite()
+                    && !Pose {
+                        closure: f64::NAN,
+                        ..p
+                    }
+                    .is_finite()
+            );
         }
     }
 }

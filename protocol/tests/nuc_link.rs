@@ -191,7 +191,11 @@ fn py_numbers(source: &str, name: &str) -> Vec<f64> {
     value
         .trim_matches(|c| c == '[' || c == ']')
         .split(',')
-        .map(|v| v.trim().parse::<f64>().unwrap_or_else(|e| panic!("{name}: {v}: {e}")))
+        .map(|v| {
+            v.trim()
+                .parse::<f64>()
+                .unwrap_or_else(|e| panic!("{name}: {v}: {e}"))
+        })
         .collect()
 }
 
@@ -207,8 +211,16 @@ fn python_bridge_numbers_equal_the_rust_ones() {
         (codec, "PROTOCOL_VERSION", vec![f64::from(NUC_LINK_VERSION)]),
         (codec, "TAG_LEN", vec![TAG_LEN as f64]),
         (codec, "NONCE_LEN", vec![NONCE_LEN as f64]),
-        (codec, "PANDA_MAX_LINEAR_VELOCITY", vec![avp_protocol::panda::MAX_LINEAR_VELOCITY]),
-        (codec, "PANDA_MAX_ANGULAR_VELOCITY", vec![avp_protocol::panda::MAX_ANGULAR_VELOCITY]),
+        (
+            codec,
+            "PANDA_MAX_LINEAR_VELOCITY",
+            vec![avp_protocol::panda::MAX_LINEAR_VELOCITY],
+        ),
+        (
+            codec,
+            "PANDA_MAX_ANGULAR_VELOCITY",
+            vec![avp_protocol::panda::MAX_ANGULAR_VELOCITY],
+        ),
         (
             codec,
             "PANDA_MAX_LINEAR_ACCELERATION",
@@ -220,9 +232,21 @@ fn python_bridge_numbers_equal_the_rust_ones() {
             vec![avp_protocol::panda::MAX_ANGULAR_ACCELERATION],
         ),
         (codec, "STEP_MIN_DT_S", f(STEP_MIN_DT_S)),
-        (codec, "DEFAULT_WORKSPACE_MIN", DEFAULT_WORKSPACE_MIN.map(f64::from).to_vec()),
-        (codec, "DEFAULT_WORKSPACE_MAX", DEFAULT_WORKSPACE_MAX.map(f64::from).to_vec()),
-        (bridge, "WATCHDOG_S", vec![f64::from(NUC_WATCHDOG_MS) / 1000.0]),
+        (
+            codec,
+            "DEFAULT_WORKSPACE_MIN",
+            DEFAULT_WORKSPACE_MIN.map(f64::from).to_vec(),
+        ),
+        (
+            codec,
+            "DEFAULT_WORKSPACE_MAX",
+            DEFAULT_WORKSPACE_MAX.map(f64::from).to_vec(),
+        ),
+        (
+            bridge,
+            "WATCHDOG_S",
+            vec![f64::from(NUC_WATCHDOG_MS) / 1000.0],
+        ),
         (bridge, "STATE_RATE_HZ", vec![f64::from(STATE_RATE_HZ)]),
         (bridge, "RESUME_MAX_DISTANCE_M", f(RESUME_MAX_DISTANCE_M)),
         (bridge, "RESUME_MAX_ANGLE_RAD", f(RESUME_MAX_ANGLE_RAD)),
@@ -232,10 +256,7 @@ fn python_bridge_numbers_equal_the_rust_ones() {
         assert_eq!(got.len(), want.len(), "{name}");
         for (g, w) in got.iter().zip(&want) {
             // The Rust wire constants are f32: equal to the Python float at f32 precision.
-            assert!(
-                (*g as f32) == (*w as f32),
-                "{name}: Python {g}, Rust {w}"
-            );
+            assert!((*g as f32) == (*w as f32), "{name}: Python {g}, Rust {w}");
         }
     }
     // The wire's f32 copies of the limits are the f64 definitions, rounded once.

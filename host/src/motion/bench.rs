@@ -17,7 +17,7 @@ use avp_protocol::rng::SplitMix64;
 use nalgebra::{UnitQuaternion, Vector3};
 
 use super::raw::RawExecutor;
-use super::{to_action, Pose, Seconds, Smoother, SmootherConfig, TimedActions, CONTROL_PERIOD};
+use super::{Pose, Seconds, Smoother, SmootherConfig, TimedActions, CONTROL_PERIOD};
 
 /// The synthetic chunk stream.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -148,7 +148,7 @@ impl Noise {
 }
 
 /// The demonstration the chunks sample: position (m), orientation, closure at time `t`.
-pub fn demo_pose(t: f64) -> (Pose, f64) {
+pub fn demo_pose(t: f64) -> Pose {
     use std::f64::consts::{PI, TAU};
     let p = Vector3::new(
         0.5 + 0.10 * (TAU * 0.25 * t).sin(),
@@ -158,7 +158,7 @@ pub fn demo_pose(t: f64) -> (Pose, f64) {
     let down = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), PI);
     let yaw = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.5 * (TAU * 0.2 * t).sin());
     let closure = if t > 4.0 { 1.0 } else { 0.0 };
-    (Pose::new(p, yaw * down), closure)
+    Pose::new(p, yaw * down, closure)
 }
 
 /// The scenario's chunks: `(arrival time, chunk)`.
@@ -174,9 +174,9 @@ pub fn scenario_chunks(s: &Scenario, executed: usize) -> Vec<(Seconds, TimedActi
             let actions: Vec<_> = (1..=executed + 1)
                 .map(|k| {
                     let t = t_arrive + k as f64 * CONTROL_PERIOD.0;
-                    let (pose, closure) = demo_pose(t);
+                    let pose = demo_pose(t);
                     let p = pose.position + offset + noise.vector(s.action_noise);
-                    to_action(&Pose::new(p, yaw * pose.orientation), closure)
+                    Pose::new(p, yaw * pose.orientation, pose.closure).to_vec10()
                 })
                 .collect();
             let chunk = TimedActions::uniform(
@@ -197,10 +197,10 @@ pub fn boundary_jerk(s: &Scenario) -> BoundaryJerk {
         ..SmootherConfig::default()
     };
     let chunks = scenario_chunks(s, config.executed_actions);
-    let (start, closure) = demo_pose(CONTROL_PERIOD.0);
-    let mut smoother = Smoother::new(config, Seconds(0.0), start, closure)
-        .expect("the default configuration is valid");
-    let mut raw = RawExecutor::new(start, closure, config.executed_actions);
+    let start = demo_pose(CONTROL_PERIOD.0);
+    let mut smoother =
+        Smoother::new(config, Seconds(0.0), start).expect("the default configuration is valid");
+    let mut raw = RawExecutor::new(start, config.executed_actions);
     let dt = 1.0 / s.rate_hz;
     let end = chunks.last().map_or(0.0, |c| c.0 .0) + 0.9;
     let steps = (end / dt).ceil() as usize;
@@ -215,7 +215,7 @@ pub fn boundary_jerk(s: &Scenario) -> BoundaryJerk {
             next += 1;
         }
         let sp = smoother.step(now);
-        let (rp, _) = raw.step(now);
+        let rp = raw.step(now);
         max_deviation = max_deviation.max((sp.pose.position - rp.position).norm());
         smooth_p.push(sp.pose.position);
         raw_p.push(rp.position);
@@ -244,9 +244,9 @@ pub fn step_cost(s: &Scenario, repeats: usize) -> StepCost {
     let dt = 1.0 / s.rate_hz;
     let mut times = Vec::new();
     for _ in 0..repeats.max(1) {
-        let (start, closure) = demo_pose(CONTROL_PERIOD.0);
-        let mut smoother = Smoother::new(config, Seconds(0.0), start, closure)
-            .expect("valid default configuration");
+        let start = demo_pose(CONTROL_PERIOD.0);
+        let mut smoother =
+            Smoother::new(config, Seconds(0.0), start).expect("valid default configuration");
         let mut next = 0;
         let end = chunks.last().map_or(0.0, |c| c.0 .0) + 0.8;
         let mut k = 0;

@@ -49,7 +49,7 @@ pub mod ruckig_smoother;
 
 use std::ops::{Add, Sub};
 
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::Vector3;
 
 pub use limits::{AxisLimits, Limits, LimitsError, PANDA_MAX};
 pub use ruckig_smoother::{
@@ -107,32 +107,9 @@ impl Sub for Seconds {
     }
 }
 
-/// An end-effector pose in the robot base frame.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Pose {
-    /// Position of the end effector, m, base frame.
-    pub position: Vector3<f64>,
-    /// Orientation of the end effector relative to the base frame.
-    pub orientation: UnitQuaternion<f64>,
-}
-
-impl Pose {
-    /// A pose from its parts.
-    pub fn new(position: Vector3<f64>, orientation: UnitQuaternion<f64>) -> Self {
-        Self {
-            position,
-            orientation,
-        }
-    }
-
-    /// Every component finite.
-    pub fn is_finite(&self) -> bool {
-        self.position
-            .iter()
-            .chain(self.orientation.coords.iter())
-            .all(|v| v.is_finite())
-    }
-}
+/// An end-effector pose with its closure in the robot base frame: the one `Pose` of the
+/// workspace (`avp_protocol::layout`), shared with the bench.
+pub use avp_protocol::layout::Pose;
 
 /// Linear and angular rates in the base frame (velocity: m/s, rad/s; acceleration: m/s², rad/s²).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -148,14 +125,12 @@ pub struct Twist {
 pub struct Setpoint {
     /// Host time the setpoint is for.
     pub t: Seconds,
-    /// Commanded end-effector pose, base frame.
+    /// Commanded end-effector pose and closure (0 open … 1 closed), base frame.
     pub pose: Pose,
     /// Its velocity.
     pub velocity: Twist,
     /// Its acceleration.
     pub acceleration: Twist,
-    /// Commanded gripper or hand closure, 0 open … 1 closed.
-    pub gripper: f64,
     /// Closure rate, 1/s.
     pub gripper_velocity: f64,
     /// Closure acceleration, 1/s².
@@ -194,9 +169,4 @@ impl TimedActions {
             .collect();
         Self { actions }
     }
-}
-
-/// The 10-D vector of a pose and closure (the layout of states and actions).
-pub fn to_action(pose: &Pose, closure: f64) -> Action {
-    avp_protocol::layout::vec10(&pose.position, &pose.orientation, closure)
 }

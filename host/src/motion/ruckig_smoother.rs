@@ -151,14 +151,9 @@ pub struct Smoother {
 }
 
 impl Smoother {
-    /// A smoother at rest at `pose` with `closure` at time `t0` ([`MotionMode::Holding`] until
-    /// the first chunk).
-    pub fn new(
-        config: SmootherConfig,
-        t0: Seconds,
-        pose: Pose,
-        closure: f64,
-    ) -> Result<Self, SmootherError> {
+    /// A smoother at rest at `pose` (with its closure) at time `t0` ([`MotionMode::Holding`]
+    /// until the first chunk).
+    pub fn new(config: SmootherConfig, t0: Seconds, pose: Pose) -> Result<Self, SmootherError> {
         validate_config(&config)?;
         let limits = config.limits;
         let mut smoother = Self {
@@ -178,23 +173,23 @@ impl Smoother {
             reference: None,
             rotation_hint: Vector3::zeros(),
             lookahead: [0.0; 3],
-            last: rest_setpoint(t0, &pose, closure),
+            last: rest_setpoint(t0, &pose),
             stats: SmootherStats::default(),
         };
-        smoother.reset(t0, pose, closure)?;
+        smoother.reset(t0, pose)?;
         Ok(smoother)
     }
 
     /// Re-anchors the smoother at rest at `pose` (e.g. the measured pose, after the NUC refused
     /// to resume from a hold); drops the plan.
-    pub fn reset(&mut self, t: Seconds, pose: Pose, closure: f64) -> Result<(), SmootherError> {
-        if !pose.is_finite() || !closure.is_finite() || !t.0.is_finite() {
+    pub fn reset(&mut self, t: Seconds, pose: Pose) -> Result<(), SmootherError> {
+        if !pose.is_finite() || !t.0.is_finite() {
             return Err(SmootherError::NonFiniteStart);
         }
         if !self.config.workspace.contains(&pose.position, BOX_TOL) {
             return Err(SmootherError::StartOutsideWorkspace(pose.position.into()));
         }
-        let closure = closure.clamp(0.0, 1.0);
+        let closure = pose.closure.clamp(0.0, 1.0);
         self.t = t;
         self.pos = State::rest(pose.position.into());
         self.spin = Spin {
@@ -207,7 +202,7 @@ impl Smoother {
         self.reference = None;
         self.rotation_hint = Vector3::zeros();
         self.lookahead = [0.0; 3];
-        self.last = rest_setpoint(t, &pose, closure);
+        self.last = rest_setpoint(t, &pose);
         Ok(())
     }
 
@@ -322,7 +317,7 @@ impl Smoother {
             });
         }
         let knot = |(t, a): &(Seconds, SafeAction)| {
-            Knot::at(t.0, a.pose.position, a.pose.orientation, a.closure)
+            Knot::at(t.0, a.pose.position, a.pose.orientation, a.pose.closure)
         };
         let knots: Vec<Knot> = safe[dropped_stale..executed].iter().map(knot).collect();
         let after = safe.get(executed).map(knot);
@@ -571,7 +566,7 @@ impl Smoother {
     fn setpoint(&self) -> Setpoint {
         Setpoint {
             t: self.t,
-            pose: Pose::new(Vector3::from(self.pos.p), self.spin.r),
+            pose: Pose::new(Vector3::from(self.pos.p), self.spin.r, self.grip.p[0]),
             velocity: Twist {
                 linear: Vector3::from(self.pos.v),
                 angular: self.spin.w,
@@ -580,7 +575,6 @@ impl Smoother {
                 linear: Vector3::from(self.pos.a),
                 angular: self.spin.alpha,
             },
-            gripper: self.grip.p[0],
             gripper_velocity: self.grip.v[0],
             gripper_acceleration: self.grip.a[0],
             mode: self.mode,
@@ -614,13 +608,15 @@ fn chart_limits(config: &SmootherConfig) -> AxisLimits {
     AxisLimits::new(r.velocity * shrink, r.acceleration * shrink, r.jerk * 0.99)
 }
 
-fn rest_setpoint(t: Seconds, pose: &Pose, closure: f64) -> Setpoint {
+fn rest_setpoint(t: Seconds, pose: &Pose) -> Setpoint {
     Setpoint {
         t,
-        pose: *pose,
+        pose: Pose {
+            closure: pose.closure.clamp(0.0, 1.0),
+            ..*pose
+        },
         velocity: Twist::default(),
         acceleration: Twist::default(),
-        gripper: closure.clamp(0.0, 1.0),
         gripper_velocity: 0.0,
         gripper_acceleration: 0.0,
         mode: MotionMode::Holding,

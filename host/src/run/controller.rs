@@ -208,7 +208,7 @@ impl Controller {
         t0: Seconds,
         start: &TimedState,
     ) -> Result<Self, ControllerError> {
-        let supervisor = Supervisor::new(config.safety, t0, start.pose, start.closure)?;
+        let supervisor = Supervisor::new(config.safety, t0, start.pose)?;
         Ok(Self {
             config,
             supervisor,
@@ -483,9 +483,7 @@ impl Controller {
         if !refused || recent {
             return;
         }
-        let Ok(mut supervisor) =
-            Supervisor::new(self.config.safety, self.last_step, s.pose, s.closure)
-        else {
+        let Ok(mut supervisor) = Supervisor::new(self.config.safety, self.last_step, s.pose) else {
             return;
         };
         for (sensor, t) in crate::safety::Sensor::ALL.iter().zip(self.last_fed) {
@@ -570,8 +568,7 @@ mod tests {
     fn start(t: f64) -> TimedState {
         TimedState {
             t: Seconds(t),
-            pose: Pose::new(Vector3::new(0.5, 0.0, 0.3), UnitQuaternion::identity()),
-            closure: 0.0,
+            pose: Pose::new(Vector3::new(0.5, 0.0, 0.3), UnitQuaternion::identity(), 0.0),
             errors: ErrorFlags::NONE,
             mode: ControllerMode::Tracking,
         }

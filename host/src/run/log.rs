@@ -147,7 +147,7 @@ impl RunLog {
             json!({
                 "p": [round(p.x, 6), round(p.y, 6), round(p.z, 6)],
                 "q": [round(q.x, 6), round(q.y, 6), round(q.z, 6), round(q.w, 6)],
-                "g": round(sp.gripper, 5),
+                "g": round(sp.pose.closure, 5),
                 "v": [round(v.x, 5), round(v.y, 5), round(v.z, 5)],
                 "mode": format!("{:?}", sp.mode),
                 "measured": measured.map(|m| m.map(|x| round(x, 6))),

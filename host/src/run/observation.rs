@@ -29,7 +29,7 @@ use avp_models::policy::Observation;
 use avp_protocol::nuc_link::{ControllerMode, ErrorFlags};
 
 use crate::edge_link::TimedFrame;
-use crate::motion::{to_action, Action, Pose, Seconds, CONTROL_PERIOD};
+use crate::motion::{Action, Pose, Seconds, CONTROL_PERIOD};
 
 /// A preprocessed point cloud: N points, robot base frame, metres.
 #[derive(Debug, Clone, PartialEq)]
@@ -45,10 +45,8 @@ pub struct TimedCloud {
 pub struct TimedState {
     /// Host time of the measurement (arrival of the NUC's datagram).
     pub t: Seconds,
-    /// Measured end-effector pose, base frame.
+    /// Measured end-effector pose and closure (0 … 1), base frame.
     pub pose: Pose,
-    /// Measured closure, 0 … 1.
-    pub closure: f64,
     /// The NUC's error flags.
     pub errors: ErrorFlags,
     /// The NUC's controller mode.
@@ -58,7 +56,7 @@ pub struct TimedState {
 impl TimedState {
     /// The 10-D state vector.
     pub fn vector(&self) -> Action {
-        to_action(&self.pose, self.closure)
+        self.pose.to_vec10()
     }
 }
 
@@ -368,8 +366,7 @@ mod tests {
     fn state(t: f64, x: f64) -> TimedState {
         TimedState {
             t: Seconds(t),
-            pose: Pose::new(Vector3::new(x, 0.0, 0.3), UnitQuaternion::identity()),
-            closure: 0.5,
+            pose: Pose::new(Vector3::new(x, 0.0, 0.3), UnitQuaternion::identity(), 0.5),
             errors: ErrorFlags::NONE,
             mode: ControllerMode::Tracking,
         }

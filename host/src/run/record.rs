@@ -430,8 +430,11 @@ mod tests {
         let us = (t * 1e6).round() as u64;
         r.observe(Sample::Robot(TimedState {
             t: Seconds(t),
-            pose: Pose::new(Vector3::new(0.4 + t, 0.0, 0.3), UnitQuaternion::identity()),
-            closure: 0.0,
+            pose: Pose::new(
+                Vector3::new(0.4 + t, 0.0, 0.3),
+                UnitQuaternion::identity(),
+                0.0,
+            ),
             errors: ErrorFlags::NONE,
             mode: ControllerMode::Idle,
         }));

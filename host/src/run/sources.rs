@@ -132,11 +132,10 @@ impl CloudPipeline {
 
 /// The robot state of a NUC message, on the host time base (None if its pose is not a pose).
 pub fn robot_sample(received: &ReceivedState) -> Option<TimedState> {
-    let (pose, closure) = received.pose()?;
+    let pose = received.pose()?;
     Some(TimedState {
         t: Seconds::from_us(received.t_host_rx_us),
         pose,
-        closure,
         errors: received.state.errors,
         mode: received.state.mode,
     })

@@ -2,9 +2,7 @@
 //! setpoints.
 #![allow(dead_code)] // each test binary uses a subset
 
-use avp_host::motion::{
-    to_action, Action, Limits, Pose, Seconds, Setpoint, SmootherConfig, TimedActions,
-};
+use avp_host::motion::{Action, Limits, Pose, Seconds, Setpoint, SmootherConfig, TimedActions};
 use nalgebra::{UnitQuaternion, Vector3};
 
 /// Tool pointing down, the usual table-top orientation.
@@ -12,14 +10,14 @@ pub fn down() -> UnitQuaternion<f64> {
     UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI)
 }
 
-/// A pose in the middle of the default workspace.
+/// A pose in the middle of the default workspace, open.
 pub fn home() -> Pose {
-    Pose::new(Vector3::new(0.5, 0.0, 0.3), down())
+    Pose::new(Vector3::new(0.5, 0.0, 0.3), down(), 0.0)
 }
 
 /// An action at `p` with orientation `r` and closure `g`.
 pub fn action(p: Vector3<f64>, r: UnitQuaternion<f64>, g: f64) -> Action {
-    to_action(&Pose::new(p, r), g)
+    Pose::new(p, r, g).to_vec10()
 }
 
 /// `n` actions every 100 ms from `t0`, produced by `f(k)`.
@@ -156,8 +154,8 @@ pub fn check_step(
     lin("g̈", g2, g.acceleration, tl[1], &mut worst.acceleration)?;
     diff(
         "Δg/dt",
-        a.gripper,
-        b.gripper,
+        a.pose.closure,
+        b.pose.closure,
         g.velocity,
         tl[0],
         &mut worst.velocity,
@@ -179,8 +177,8 @@ pub fn check_step(
             b.pose.position
         ));
     }
-    if !(0.0..=1.0).contains(&b.gripper) {
-        return Err(format!("gripper {} outside [0, 1]", b.gripper));
+    if !(0.0..=1.0).contains(&b.pose.closure) {
+        return Err(format!("gripper {} outside [0, 1]", b.pose.closure));
     }
     Ok(())
 }
