@@ -8,7 +8,7 @@
 //! with the MI itself; the tests measure it on Gaussians whose MI is known in closed form, and
 //! [`BIAS_NOTE`] states what they found, so a table can say how far to trust a figure.
 
-use avp_models::rng::SplitMix64;
+use avp_protocol::rng::SplitMix64;
 
 /// Neighbours per sample (KSG recommend 2–4: fewer is noisier, more is more biased).
 pub const K: usize = 3;

@@ -1,5 +1,5 @@
 //! The simulated Panda end effector: follows commanded setpoints through a critically damped
-//! second-order tracking model clipped to the Panda's Cartesian limits, optionally held by a
+//! second-order tracking model clipped to the Panda's Cartesian limits (`avp_protocol::panda`), optionally held by a
 //! contact (the cabinet handle), and reports a noisy measured state.
 
 use nalgebra::{UnitQuaternion, Vector3};
@@ -25,13 +25,14 @@ pub struct Limits {
 }
 
 impl Limits {
-    /// The Panda: 1.7 m/s, 13 m/s², 2.5 rad/s, 25 rad/s²; gripper 1.25 closures per second.
+    /// The Panda (`avp_protocol::panda`): 1.7 m/s, 13 m/s², 2.5 rad/s, 25 rad/s²; gripper 1.25
+    /// closures per second.
     pub const PANDA: Limits = Limits {
-        v_max: 1.7,
-        a_max: 13.0,
-        w_max: 2.5,
-        alpha_max: 25.0,
-        closure_rate: 1.25,
+        v_max: avp_protocol::panda::MAX_LINEAR_VELOCITY,
+        a_max: avp_protocol::panda::MAX_LINEAR_ACCELERATION,
+        w_max: avp_protocol::panda::MAX_ANGULAR_VELOCITY,
+        alpha_max: avp_protocol::panda::MAX_ANGULAR_ACCELERATION,
+        closure_rate: avp_protocol::panda::MAX_CLOSURE_RATE,
         omega: 14.0,
     };
 }
@@ -81,7 +82,7 @@ impl Robot {
             noise: StateNoise::PANDA,
             position: start.position,
             velocity: Vector3::zeros(),
-            rotation: start.rotation,
+            rotation: start.orientation,
             angular_velocity: Vector3::zeros(),
             closure: start.closure,
             target: start,
@@ -93,7 +94,7 @@ impl Robot {
     /// The setpoint to track (clamped closure; non-finite setpoints are ignored).
     pub fn set_target(&mut self, target: Pose) {
         let finite = target.position.iter().all(|v| v.is_finite())
-            && target.rotation.coords.iter().all(|v| v.is_finite())
+            && target.orientation.coords.iter().all(|v| v.is_finite())
             && target.closure.is_finite();
         if finite {
             self.target = Pose {
@@ -119,7 +120,7 @@ impl Robot {
         self.velocity = clamp_norm(self.velocity + acc * dt, l.v_max);
         self.position += self.velocity * dt;
 
-        let err = (self.target.rotation * self.rotation.inverse()).scaled_axis();
+        let err = (self.target.orientation * self.rotation.inverse()).scaled_axis();
         let alpha = clamp_norm(kp * err - kd * self.angular_velocity, l.alpha_max);
         self.angular_velocity = clamp_norm(self.angular_velocity + alpha * dt, l.w_max);
         self.rotation =
@@ -163,7 +164,7 @@ impl Robot {
         let closure = (p.closure + r.normal() * n.closure).clamp(0.0, 1.0);
         Pose::new(
             p.position + dp,
-            UnitQuaternion::from_scaled_axis(dr) * p.rotation,
+            UnitQuaternion::from_scaled_axis(dr) * p.orientation,
             closure,
         )
     }

@@ -163,10 +163,8 @@ pub enum ActionError {
 /// An action that passed [`validate_action`], clamped into the workspace.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SafeAction {
-    /// The target pose, position inside the workspace.
+    /// The target pose, position inside the workspace, closure in [0, 1].
     pub pose: Pose,
-    /// Closure in [0, 1].
-    pub closure: f64,
     /// Whether position or closure had to be clamped.
     pub clamped: bool,
 }
@@ -180,8 +178,7 @@ pub fn validate_action(
     if let Some((component, &value)) = action.iter().enumerate().find(|(_, v)| !v.is_finite()) {
         return Err(ActionError::NonFinite { component, value });
     }
-    let f = |i: usize| f64::from(action[i]);
-    let position = Vector3::new(f(0), f(1), f(2));
+    let (position, c1, c2, closure) = avp_protocol::layout::split_vec10(action);
     let excess = workspace.excess(&position);
     if excess > bounds.position_margin {
         return Err(ActionError::PositionOutOfRange {
@@ -189,10 +186,6 @@ pub fn validate_action(
             excess,
         });
     }
-    let (c1, c2) = (
-        Vector3::new(f(3), f(4), f(5)),
-        Vector3::new(f(6), f(7), f(8)),
-    );
     for (column, c) in [(1u8, c1), (2, c2)] {
         let norm = c.norm();
         if !(bounds.column_norm.0..=bounds.column_norm.1).contains(&norm) {
@@ -204,15 +197,13 @@ pub fn validate_action(
         return Err(SixDError::Parallel { sine }.into());
     }
     let orientation: UnitQuaternion<f64> = six_d_to_rotation(c1, c2)?;
-    let closure = f(9);
     if !(bounds.closure.0..=bounds.closure.1).contains(&closure) {
         return Err(ActionError::ClosureOutOfRange { value: closure });
     }
     let inside = workspace.clamp(&position);
     let clamped_closure = closure.clamp(0.0, 1.0);
     Ok(SafeAction {
-        pose: Pose::new(inside, orientation),
-        closure: clamped_closure,
+        pose: Pose::new(inside, orientation, clamped_closure),
         clamped: inside != position || clamped_closure != closure,
     })
 }
@@ -514,15 +505,11 @@ pub struct Supervisor {
 }
 
 impl Supervisor {
-    /// A supervisor at rest at `pose`/`closure` at time `t0`; the watchdog starts at `t0`.
-    pub fn new(
-        config: SafetyConfig,
-        t0: Seconds,
-        pose: Pose,
-        closure: f64,
-    ) -> Result<Self, SmootherError> {
+    /// A supervisor at rest at `pose` (with its closure) at time `t0`; the watchdog starts at
+    /// `t0`.
+    pub fn new(config: SafetyConfig, t0: Seconds, pose: Pose) -> Result<Self, SmootherError> {
         Ok(Self {
-            smoother: Smoother::new(config.motion, t0, pose, closure)?,
+            smoother: Smoother::new(config.motion, t0, pose)?,
             watchdog: Watchdog::new(config.watchdog, t0),
             stop: StopHandle::default(),
             robot_errors: ErrorFlags::NONE,

@@ -132,7 +132,7 @@ impl RunLog {
             t: sp.t.0,
             p: [p.x, p.y, p.z].map(|x| round(x, 6)),
             q: [q.x, q.y, q.z, q.w].map(|x| round(x, 6)),
-            g: round(sp.gripper, 5),
+            g: round(sp.pose.closure, 5),
             v: [v.x, v.y, v.z].map(|x| round(x, 5)),
             mode: format!("{:?}", sp.mode),
             measured: measured.map(|m| m.map(|x| round(x, 6))),
@@ -526,13 +526,13 @@ pub(crate) mod tests {
             pose: Pose::new(
                 Vector3::new(x, 0.0, 0.3),
                 UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0),
+                0.25,
             ),
             velocity: Twist {
                 linear: Vector3::new(0.01, 0.0, 0.0),
                 angular: Vector3::zeros(),
             },
             acceleration: Twist::default(),
-            gripper: 0.25,
             gripper_velocity: 0.0,
             gripper_acceleration: 0.0,
             mode: MotionMode::Tracking,
