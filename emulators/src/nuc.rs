@@ -8,7 +8,7 @@
 //! datagrams read per tick; it holds by itself after 50 ms without setpoints, refuses steps
 //! beyond the Panda's limits or outside its workspace box, and drives any [`RobotModel`] (the
 //! simple [`FirstOrderRobot`] here; the simulated world's arm in
-//! `avp_hil::realtime::WorldArm`). Link faults (dropped or reordered states, paused streaming)
+//! `avp_hil::loops::realtime::WorldArm`). Link faults (dropped or reordered states, paused streaming)
 //! can be injected for the tests.
 
 mod core;

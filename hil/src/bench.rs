@@ -10,15 +10,15 @@ use avp_host::point_cloud::{
 };
 use nalgebra::Isometry3;
 
-use crate::actor::ScriptedActor;
-use crate::camera::{Camera, Shape};
-use crate::collect::{self, CollectArgs};
-use crate::container::ContainerId;
+use crate::actors::actor::ScriptedActor;
+use crate::data::collect::{self, CollectArgs};
 use crate::error::HilError;
-use crate::pouring::{pose_for_lip, Pouring};
-use crate::rng::SimRng;
-use crate::robot::Robot;
-use crate::task::{Task, TaskKind};
+use crate::sim::camera::{Camera, Shape};
+use crate::sim::container::ContainerId;
+use crate::sim::pouring::{pose_for_lip, Pouring};
+use crate::sim::rng::SimRng;
+use crate::sim::robot::Robot;
+use crate::sim::task::{Task, TaskKind};
 
 /// Arguments of `avp-hil bench`.
 #[derive(Debug, Clone, clap::Args)]

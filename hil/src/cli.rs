@@ -1,7 +1,7 @@
 //! The `avp-hil` command line: its clap parser lives here, on the library side, so that tests
 //! can hold the READMEs' commands to it (`tests/tests/readme_commands.rs`).
 
-use crate::{bench, collect, diagnose, render};
+use crate::{bench, data::collect, data::render, eval::diagnose};
 use clap::{Parser, Subcommand};
 
 #[derive(Debug, Parser)]
@@ -29,11 +29,11 @@ pub enum Command {
     /// The emulated MCU (in process, or the real firmware under QEMU) behind a serial device.
     Mcu(crate::mcu_command::McuArgs),
     /// A learned policy in closed loop on the simulated tasks: metric table, JSON.
-    Eval(crate::policy_eval::EvalArgs),
+    Eval(crate::eval::policy_eval::EvalArgs),
     /// Checkpoint tools (export-f16).
-    Policy(crate::policy_eval::PolicyArgs),
+    Policy(crate::eval::policy_eval::PolicyArgs),
     /// Does a policy's audio embedding hear the level (or the latch)? Linear read-out, R².
-    Probe(crate::probe::ProbeArgs),
+    Probe(crate::eval::probe::ProbeArgs),
     /// The paper's Tables I–IV from one resumable run: collect, train every variant, evaluate.
     Experiment(crate::experiment::ExperimentArgs),
 }

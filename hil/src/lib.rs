@@ -2,51 +2,22 @@
 //!
 //! It holds the simulated pouring and cabinet tasks (physics at 1 kHz, audio at 16 kHz through
 //! the edge front end, a D455-like depth camera through the host's point-cloud preprocessing,
-//! control at 10 Hz), the scripted experts and diagnostic controllers, the emulated MCU and NUC,
-//! the closed loops that evaluate a policy, and DP3-compatible demonstration datasets.
-//!
-//! The layers, bottom up: [`rng`], [`pose`], [`robot`], [`acoustics`], [`camera`],
-//! [`container`], the tasks ([`pouring`], [`cabinet`] behind [`task::Task`]), the stepping
-//! [`world`], the [`actor`]s ([`expert`], [`blind`], [`audio_only`] with their [`primitives`];
-//! [`policy_actor`]), one [`episode`], and
-//! the commands ([`collect`], [`diagnose`], [`render`], [`bench`], [`mcu_command`]). The
+//! control at 10 Hz), the scripted experts and diagnostic controllers, the closed loops that
+//! evaluate a policy, DP3-compatible demonstration datasets and the paper's experiments. The
 //! emulated MCU and NUC the bench runs the host against are `avp-emulators`.
+//!
+//! One folder per role, bottom up: [`sim`] (the world and the tasks), [`actors`] (who acts:
+//! scripted controllers and the learned policy), [`loops`] (how an episode is run), [`eval`]
+//! (scores, tables, probes), [`data`] (datasets), [`experiment`] (Tables I–IV); and the
+//! commands' own modules ([`cli`], [`bench`], [`mcu_command`]).
 
-pub mod acoustics;
-pub mod actor;
-pub mod audio_features;
-pub mod audio_only;
+pub mod actors;
 pub mod bench;
-pub mod blind;
-pub mod cabinet;
-pub mod camera;
 pub mod cli;
-pub mod collect;
-pub mod container;
-pub mod diagnose;
-pub mod episode;
-pub mod episode_end;
-pub mod episode_plot;
-pub mod episode_trace;
+pub mod data;
 pub mod error;
+pub mod eval;
 pub mod experiment;
-pub mod expert;
-pub mod host_loop;
-pub mod injection;
+pub mod loops;
 pub mod mcu_command;
-pub mod mutual_information;
-pub mod parallel;
-pub mod policy_actor;
-pub mod policy_eval;
-pub mod pose;
-pub mod pouring;
-pub mod primitives;
-pub mod probe;
-pub mod realtime;
-pub mod realtime_trace;
-pub mod render;
-pub mod rng;
-pub mod robot;
-pub mod score;
-pub mod task;
-pub mod world;
+pub mod sim;

@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use avp_hil::cli::{Cli, Command};
 use avp_hil::error::HilError;
-use avp_hil::{bench, collect, diagnose, render};
+use avp_hil::{bench, data::collect, data::render, eval::diagnose};
 use clap::Parser;
 
 fn dispatch(command: Command) -> anyhow::Result<()> {
@@ -19,9 +19,9 @@ fn dispatch(command: Command) -> anyhow::Result<()> {
         Command::Diagnose(a) => print!("{}", diagnose::table(&diagnose::run(&a)?)),
         Command::Bench(a) => println!("{}", bench::run(&a)?),
         Command::Mcu(a) => avp_hil::mcu_command::run(&a, &mut std::io::stdout().lock())?,
-        Command::Eval(a) => print!("{}", avp_hil::policy_eval::run_eval_command(&a)?),
-        Command::Policy(a) => print!("{}", avp_hil::policy_eval::run_policy_command(&a)?),
-        Command::Probe(a) => print!("{}", avp_hil::probe::run(&a)?),
+        Command::Eval(a) => print!("{}", avp_hil::eval::policy_eval::run_eval_command(&a)?),
+        Command::Policy(a) => print!("{}", avp_hil::eval::policy_eval::run_policy_command(&a)?),
+        Command::Probe(a) => print!("{}", avp_hil::eval::probe::run(&a)?),
         Command::Experiment(a) => println!("{}", avp_hil::experiment::run(&a)?),
     }
     Ok(())

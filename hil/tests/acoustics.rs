@@ -2,9 +2,9 @@
 //! level (quarter-wave tube with end correction), in every container.
 
 use avp_edge::{FrontEnd, HOP_LEN};
-use avp_hil::audio_features::quarter_wave_fundamental;
-use avp_hil::container::ContainerId;
-use avp_hil::pouring::steady_pour_audio;
+use avp_hil::sim::audio_features::quarter_wave_fundamental;
+use avp_hil::sim::container::ContainerId;
+use avp_hil::sim::pouring::steady_pour_audio;
 
 /// The resonance heard in 1 s of steady pouring at air column `l`.
 fn heard_resonance(id: ContainerId, l: f64, seed: u64) -> f64 {
@@ -18,7 +18,7 @@ fn heard_resonance(id: ContainerId, l: f64, seed: u64) -> f64 {
         }
     }
     // Skip the first 0.2 s (filters and envelopes settle).
-    let spec = avp_hil::audio_features::mean_db(&frames[20..]);
+    let spec = avp_hil::sim::audio_features::mean_db(&frames[20..]);
     quarter_wave_fundamental(&spec, 300.0, 5000.0, 3.0).expect("a resonance stands out")
 }
 

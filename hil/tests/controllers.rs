@@ -2,11 +2,11 @@
 //! clearly beats the blind controller (no audio, no privileged state), and hearing alone gets
 //! close to the expert.
 
-use avp_hil::actor::ScriptedActor;
-use avp_hil::container::ContainerId;
-use avp_hil::diagnose::{verdicts, Stats};
-use avp_hil::score::Verdict;
-use avp_hil::task::{Outcome, TaskKind};
+use avp_hil::actors::actor::ScriptedActor;
+use avp_hil::eval::diagnose::{verdicts, Stats};
+use avp_hil::eval::score::Verdict;
+use avp_hil::sim::container::ContainerId;
+use avp_hil::sim::task::{Outcome, TaskKind};
 
 const EPISODES: usize = 6;
 

@@ -5,10 +5,10 @@ use std::path::PathBuf;
 use std::process::Command;
 
 use avp_dataset::ReplayBuffer;
-use avp_hil::actor::ScriptedActor;
-use avp_hil::collect::{self, partial_path, CollectArgs};
-use avp_hil::container::ContainerId;
-use avp_hil::task::TaskKind;
+use avp_hil::actors::actor::ScriptedActor;
+use avp_hil::data::collect::{self, partial_path, CollectArgs};
+use avp_hil::sim::container::ContainerId;
+use avp_hil::sim::task::TaskKind;
 
 const POINTS: usize = 128;
 
@@ -54,7 +54,7 @@ fn collected_store_reads_back() {
     let meta = buf.episode_meta(1).unwrap();
     assert_eq!(meta.task, "pour");
     assert_eq!(meta.container, "cup_ii");
-    assert_eq!(meta.seed, avp_hil::parallel::episode_seed(3, 1));
+    assert_eq!(meta.seed, avp_hil::loops::parallel::episode_seed(3, 1));
     assert!(
         meta.outcome > 0.0 && meta.outcome < 0.1,
         "air column {} m",
@@ -118,11 +118,11 @@ fn interrupted_collection_resumes() {
     let out = dir.path().join("cab.zarr");
     // An interrupted run: one episode in PATH.partial and no store at PATH.
     let mut w = avp_dataset::ReplayBufferWriter::create(&out, POINTS).unwrap();
-    let first = avp_hil::episode::run_episode(
-        avp_hil::world::EpisodeSpec {
+    let first = avp_hil::loops::episode::run_episode(
+        avp_hil::sim::world::EpisodeSpec {
             task: TaskKind::Cabinet,
             container: ContainerId::I,
-            seed: avp_hil::parallel::episode_seed(3, 0),
+            seed: avp_hil::loops::parallel::episode_seed(3, 0),
         },
         ScriptedActor::Expert,
         POINTS,

@@ -1,11 +1,11 @@
 //! Same seed, same episode: states, actions, clouds, audio frames and outcome are identical;
 //! another seed gives another episode.
 
-use avp_hil::actor::ScriptedActor;
-use avp_hil::container::ContainerId;
-use avp_hil::episode::run_episode;
-use avp_hil::task::TaskKind;
-use avp_hil::world::EpisodeSpec;
+use avp_hil::actors::actor::ScriptedActor;
+use avp_hil::loops::episode::run_episode;
+use avp_hil::sim::container::ContainerId;
+use avp_hil::sim::task::TaskKind;
+use avp_hil::sim::world::EpisodeSpec;
 
 fn same(task: TaskKind) {
     let spec = EpisodeSpec {

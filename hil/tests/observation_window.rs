@@ -5,13 +5,13 @@
 //! training's normalised batch is the policy's own normalisation of them.
 
 use avp_edge::quant::onset_strength_from_u16;
-use avp_hil::actor::Actor;
-use avp_hil::expert::PourExpert;
-use avp_hil::host_loop::{audio_sample, robot_state};
-use avp_hil::policy_actor::PolicyActor;
-use avp_hil::policy_eval::fixtures::{pour_spec, tiny_checkpoint};
-use avp_hil::policy_eval::{load_policy, settings_for};
-use avp_hil::world::{Observation, StepAudio, World, CONTROL_HZ, FRAMES_PER_STEP};
+use avp_hil::actors::actor::Actor;
+use avp_hil::actors::expert::PourExpert;
+use avp_hil::actors::policy_actor::PolicyActor;
+use avp_hil::eval::policy_eval::fixtures::{pour_spec, tiny_checkpoint};
+use avp_hil::eval::policy_eval::{load_policy, settings_for};
+use avp_hil::loops::host_loop::{audio_sample, robot_state};
+use avp_hil::sim::world::{Observation, StepAudio, World, CONTROL_HZ, FRAMES_PER_STEP};
 use avp_host::motion::Seconds;
 use avp_host::run::{History, ObservationLayout, Sample, TimedCloud};
 use avp_models::policy::Observation as PolicyObservation;
@@ -23,7 +23,7 @@ use avp_models::{FusionKind, PolicyConfig};
 struct Recorded {
     obs: Observation,
     frames: Vec<avp_edge::Features>,
-    measured: avp_hil::pose::Pose,
+    measured: avp_hil::sim::pose::Pose,
     action: [f32; 10],
 }
 

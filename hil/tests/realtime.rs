@@ -13,10 +13,10 @@ use std::path::PathBuf;
 use std::sync::{Mutex, OnceLock};
 use std::time::Instant;
 
-use avp_hil::container::ContainerId;
-use avp_hil::realtime::{self, Kill, RealtimeEpisode, RealtimeOptions};
-use avp_hil::task::TaskKind;
-use avp_hil::world::{EpisodeSpec, World};
+use avp_hil::loops::realtime::{self, Kill, RealtimeEpisode, RealtimeOptions};
+use avp_hil::sim::container::ContainerId;
+use avp_hil::sim::task::TaskKind;
+use avp_hil::sim::world::{EpisodeSpec, World};
 use avp_host::run::log::Record;
 use avp_host::safety::WatchdogConfig;
 
@@ -143,7 +143,7 @@ fn a_pouring_episode_runs_through_avp_run_within_the_limits() {
 }
 
 /// The world was sampled every 100 ms of episode time from its start to its end.
-fn assert_steps_at_10_hz(trace: &avp_hil::episode_trace::EpisodeTrace, duration_s: f64) {
+fn assert_steps_at_10_hz(trace: &avp_hil::eval::episode_trace::EpisodeTrace, duration_s: f64) {
     let t: Vec<f64> = trace.steps.iter().map(|s| s.t_s).collect();
     assert_eq!(t[0], 0.0);
     assert!(
@@ -157,7 +157,7 @@ fn assert_steps_at_10_hz(trace: &avp_hil::episode_trace::EpisodeTrace, duration_
 }
 
 /// Times of the trace's first and last frame (s).
-fn frame_span(trace: &avp_hil::episode_trace::EpisodeTrace) -> (f64, f64) {
+fn frame_span(trace: &avp_hil::eval::episode_trace::EpisodeTrace) -> (f64, f64) {
     let n = trace.frames.len();
     assert!(n > 0, "no frames");
     assert!(trace.frames.iter().all(|f| f.len() == avp_edge::N_MELS));

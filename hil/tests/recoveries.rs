@@ -4,12 +4,12 @@
 //! demonstrations contain (almost) none.
 
 use avp_dataset::ReplayBuffer;
-use avp_hil::actor::ScriptedActor;
-use avp_hil::collect::{self, CollectArgs};
-use avp_hil::container::ContainerId;
-use avp_hil::pose::Pose;
-use avp_hil::pouring::tilt_of;
-use avp_hil::task::TaskKind;
+use avp_hil::actors::actor::ScriptedActor;
+use avp_hil::data::collect::{self, CollectArgs};
+use avp_hil::sim::container::ContainerId;
+use avp_hil::sim::pose::Pose;
+use avp_hil::sim::pouring::tilt_of;
+use avp_hil::sim::task::TaskKind;
 
 /// The arm is off the expert's path when its tilt is this far (rad) from the expert's previous
 /// target: 3°, beyond what tracking lags behind a steady target.

@@ -1,7 +1,7 @@
 //! The Franka Emika Panda's Cartesian limits (Franka's "Robot and interface specifications",
 //! Euclidean norms), their one definition: the host's smoother validates its limits against
 //! them (`avp_host::motion::PANDA_MAX`), the bench's simulated arm is clipped to them
-//! (`avp_hil::robot::Limits::PANDA`), and the NUC refuses a setpoint whose step exceeds them
+//! (`avp_hil::sim::robot::Limits::PANDA`), and the NUC refuses a setpoint whose step exceeds them
 //! ([`crate::nuc_link::PANDA_MAX_LINEAR_VELOCITY`] …, and `nuc/avp_nuc_codec.py`, which a test
 //! holds equal to these).
 

@@ -162,7 +162,7 @@ pub fn run(root: &Path, demo: Demo) -> Result {
 /// Whether a line of `avp-hil eval --json` is an episode that succeeded: not failed (no spill,
 /// the door shut and latched, in time) and with no error in the run (`avp run` failing, a
 /// setpoint beyond a limit). serde_json writes it compactly, so the fields read as written
-/// (`avp_hil::policy_eval::EvalLine`, whose test holds it to these two strings).
+/// (`avp_hil::eval::policy_eval::EvalLine`, whose test holds it to these two strings).
 fn succeeded(line: &str) -> bool {
     line.contains("\"failed\":false") && line.contains("\"error\":null")
 }

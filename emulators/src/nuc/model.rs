@@ -1,6 +1,6 @@
 //! What the emulated NUC drives: a [`RobotModel`], and a first-order tracking model of its
 //! own ([`FirstOrderRobot`]) for tests that need no simulated world
-//! (`avp_hil::realtime::WorldArm` drives that one).
+//! (`avp_hil::loops::realtime::WorldArm` drives that one).
 
 use avp_protocol::nuc_link::{ErrorFlags, Setpoint};
 use nalgebra::{UnitQuaternion, Vector3};

@@ -7,13 +7,13 @@
 
 use avp_models::policy::Policy;
 
-use crate::episode::{Ending, StepRecord};
+use crate::actors::policy_actor::{PolicyActor, PolicySettings};
 use crate::error::HilError;
-use crate::policy_actor::{PolicyActor, PolicySettings};
-use crate::policy_eval::{model_error, run_policy_episode};
-use crate::score::Verdict;
-use crate::task::Outcome;
-use crate::world::{EpisodeSpec, Observation};
+use crate::eval::policy_eval::{model_error, run_policy_episode};
+use crate::eval::score::Verdict;
+use crate::loops::episode::{Ending, StepRecord};
+use crate::sim::task::Outcome;
+use crate::sim::world::{EpisodeSpec, Observation};
 
 /// The outcome Table IV relates z_t to.
 pub fn outcome_of(verdict: &Verdict) -> f64 {

@@ -21,17 +21,17 @@ use avp_models::train::{self, TrainOptions};
 use avp_models::{FusionKind, PolicyConfig};
 use serde::{Deserialize, Serialize};
 
-use crate::actor::ScriptedActor;
-use crate::collect::{self, CollectArgs};
-use crate::container::ContainerId;
-use crate::episode::Ending;
+use crate::actors::actor::ScriptedActor;
+use crate::data::collect::{self, CollectArgs};
 use crate::error::HilError;
-use crate::mutual_information::{self, Samples};
-use crate::parallel::{default_threads, episode_seed};
-use crate::policy_eval::{self, model_error, settings_for, LoopMode};
-use crate::score::Verdict;
-use crate::task::TaskKind;
-use crate::world::EpisodeSpec;
+use crate::eval::mutual_information::{self, Samples};
+use crate::eval::policy_eval::{self, model_error, settings_for, LoopMode};
+use crate::eval::score::Verdict;
+use crate::loops::episode::Ending;
+use crate::loops::parallel::{default_threads, episode_seed};
+use crate::sim::container::ContainerId;
+use crate::sim::task::TaskKind;
+use crate::sim::world::EpisodeSpec;
 use plan::{Budget, Cell, HELD_OUT_SEED};
 
 /// Arguments of `avp-hil experiment`.

@@ -4,8 +4,8 @@
 use avp_models::FusionKind;
 use serde::{Deserialize, Serialize};
 
-use crate::container::ContainerId;
-use crate::task::TaskKind;
+use crate::sim::container::ContainerId;
+use crate::sim::task::TaskKind;
 
 /// Table I's methods, in the paper's order.
 pub const COMPARED: [FusionKind; 4] = [

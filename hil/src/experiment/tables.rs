@@ -13,14 +13,14 @@ use plotters::prelude::*;
 
 use super::plan::{Budget, Cell, ABLATIONS, COMPARED, NOVEL_CONTAINERS};
 use super::{CellResult, RunSpec};
-use crate::actor::ScriptedActor;
-use crate::container::ContainerId;
-use crate::diagnose::{self, pm, Row, Stats};
+use crate::actors::actor::ScriptedActor;
+use crate::data::render::draw_err;
 use crate::error::HilError;
-use crate::mutual_information::BIAS_NOTE;
-use crate::render::draw_err;
-use crate::score::Verdict;
-use crate::task::TaskKind;
+use crate::eval::diagnose::{self, pm, Row, Stats};
+use crate::eval::mutual_information::BIAS_NOTE;
+use crate::eval::score::Verdict;
+use crate::sim::container::ContainerId;
+use crate::sim::task::TaskKind;
 
 /// The paper's figures (mean, std), lower is better except Table IV.
 mod paper {
