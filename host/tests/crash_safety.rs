@@ -106,7 +106,7 @@ fn killed_recordings_keep_every_saved_episode() {
     }
     // A last session resumes it and finishes.
     let rec = Recording::start(&rig.config, &["--duration", "1.0"]);
-    rec.wait_for("episodes (");
+    rec.wait_for(" holds ");
     assert_eq!(rec.exit_code(), 0);
     let done = kill_common::snapshot(&rig.store);
     kill_common::assert_keeps(&published, &done, "the finished store");

@@ -5,7 +5,7 @@
 mod run_common;
 
 use std::path::Path;
-use std::time::Duration;
+use std::time::Instant;
 
 use avp_dataset::ReplayBuffer;
 use run_common::record::{rig, Recording};
@@ -39,21 +39,31 @@ fn check_store(path: &Path, episodes: usize) -> ReplayBuffer {
 #[test]
 fn enter_starts_the_next_episode_and_q_finishes() {
     let rig = rig();
+    let spawned = Instant::now();
     let mut rec = Recording::start(&rig.config, &[]);
-    // Time the first episode from its first step (sensors may take a while to come up).
-    rec.wait_for("episode 1 started");
-    std::thread::sleep(Duration::from_millis(1200));
+    // A second or so of demonstration in each episode, as the recording itself reports it.
+    let before_enter = rec.wait_for_steps(1, 10);
     rec.key("");
-    std::thread::sleep(Duration::from_millis(1000));
+    let before_q = rec.wait_for_steps(2, 5);
     rec.key("q");
-    let done = rec.wait_for("episodes (");
+    let done = rec.wait_for(" holds ");
+    let elapsed = spawned.elapsed();
     assert_eq!(rec.exit_code(), 0);
     assert!(done.contains("holds 2 episodes"), "{done}");
     let buf = check_store(&rig.store, 2);
-    let first = buf.episode_range(0).unwrap().len();
+    let [first, second] = [0, 1].map(|i| buf.episode_range(i).unwrap().len());
+    // Enter ends the episode where it was pressed: every step before it is kept, and the
+    // next episode is not swallowed (generous: a loaded machine delays the key).
     assert!(
-        (9..=14).contains(&first),
-        "about 1.2 s at 10 Hz: {first} steps"
+        (before_enter..=before_enter + 30).contains(&first),
+        "{before_enter} steps when Enter was pressed, {first} in the episode"
+    );
+    assert!(second >= before_q, "{before_q} steps at q, {second} kept");
+    // Steps lie 100 ms apart in host time: never more of them than that allows.
+    let ticks = (elapsed.as_secs_f64() / 0.1) as usize + 1;
+    assert!(
+        first + second <= ticks,
+        "{first} + {second} steps in {elapsed:?}"
     );
     drop(rig.dir);
 }
@@ -62,9 +72,11 @@ fn enter_starts_the_next_episode_and_q_finishes() {
 fn ctrl_c_keeps_the_finished_episodes() {
     let rig = rig();
     let mut rec = Recording::start(&rig.config, &[]);
-    std::thread::sleep(Duration::from_millis(1000));
+    rec.wait_for_steps(1, 5);
     rec.key("");
-    std::thread::sleep(Duration::from_millis(800));
+    rec.wait_for("episode 1 saved");
+    // Interrupted with an unfinished episode under way, which is dropped.
+    rec.wait_for("episode 2 started");
     rec.signal(libc::SIGINT);
     let done = rec.wait_for("interrupted");
     assert_eq!(rec.exit_code(), 0);
@@ -76,17 +88,20 @@ fn ctrl_c_keeps_the_finished_episodes() {
 fn a_killed_recording_is_resumed_with_its_finished_episodes() {
     let rig = rig();
     let mut rec = Recording::start(&rig.config, &[]);
-    std::thread::sleep(Duration::from_millis(1000));
+    rec.wait_for_steps(1, 5);
     rec.key("");
-    std::thread::sleep(Duration::from_millis(600));
+    // Reported once it is durably appended.
+    rec.wait_for("episode 1 saved");
     rec.signal(libc::SIGKILL);
     assert_eq!(rec.exit_code(), -1);
     let mut partial = rig.store.clone().into_os_string();
     partial.push(".partial");
     assert!(Path::new(&partial).exists() && !rig.store.exists());
     // The next session resumes the interrupted store and adds to it.
-    let rec = Recording::start(&rig.config, &["--duration", "1.0"]);
-    let done = rec.wait_for("episodes (");
+    let mut rec = Recording::start(&rig.config, &[]);
+    rec.wait_for_steps(2, 5);
+    rec.key("q");
+    let done = rec.wait_for(" holds ");
     assert_eq!(rec.exit_code(), 0);
     assert!(done.contains("holds 2 episodes (1 new"), "{done}");
     check_store(&rig.store, 2);

@@ -21,9 +21,9 @@ use avp_models::train::{self, TrainOptions};
 use avp_models::{FusionKind, PolicyConfig};
 use serde::{Deserialize, Serialize};
 
+use crate::actor::ScriptedActor;
 use crate::collect::{self, CollectArgs};
 use crate::container::ContainerId;
-use crate::actor::ScriptedActor;
 use crate::error::HilError;
 use crate::mutual_information::{self, Samples};
 use crate::parallel::{default_threads, episode_seed};

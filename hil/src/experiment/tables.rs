@@ -13,8 +13,8 @@ use plotters::prelude::*;
 
 use super::plan::{Budget, Cell, ABLATIONS, COMPARED, NOVEL_CONTAINERS};
 use super::{CellResult, RunSpec};
-use crate::container::ContainerId;
 use crate::actor::ScriptedActor;
+use crate::container::ContainerId;
 use crate::diagnose::{self, pm, Row, Stats};
 use crate::error::HilError;
 use crate::mutual_information::BIAS_NOTE;
