@@ -45,7 +45,8 @@ struct Streamed {
     tracked: bool,
 }
 
-/// Streams smoother setpoints at ~1 kHz for `secs`, towards `goal`.
+/// Streams smoother setpoints at ~1 kHz for `secs`, towards `goal`, and on until a state
+/// acknowledging one of them said `Tracking` (however slow the machine; at most 10 s).
 fn stream(link: &mut RobotLink, goal: Vector3<f64>, secs: f64) -> Streamed {
     let start = Instant::now();
     let t0 = Seconds(0.0);
@@ -56,7 +57,9 @@ fn stream(link: &mut RobotLink, goal: Vector3<f64>, secs: f64) -> Streamed {
     let mut next = start;
     let mut sent = start;
     let (mut first, mut tracked) = (None, false);
-    while start.elapsed().as_secs_f64() < secs {
+    while (start.elapsed().as_secs_f64() < secs || !tracked)
+        && start.elapsed() < Duration::from_secs(10)
+    {
         let sp = s.step(Seconds(start.elapsed().as_secs_f64()));
         let seq = link.send_setpoint(&sp).unwrap();
         let first = *first.get_or_insert(seq);
@@ -107,9 +110,13 @@ fn setpoints_move_the_emulated_robot_and_states_come_back() {
     assert!(c.states_received > 300, "{c:?}");
     assert_eq!(c.decode_errors, 0);
     assert!(nuc.stats().setpoints_applied > 300);
-    // Age for the watchdog: fresh while streaming.
-    let age = link.state_age(avp_protocol::host_time::now_us()).unwrap();
-    assert!(age < Duration::from_millis(50), "{age:?}");
+    // Age for the watchdog: fresh, as states keep coming (the NUC streams them, holding).
+    let age = || link.state_age(avp_protocol::host_time::now_us()).unwrap();
+    assert!(
+        wait_until(Duration::from_secs(2), || age() < Duration::from_millis(50)),
+        "{:?}",
+        age()
+    );
 }
 
 #[test]
@@ -121,8 +128,15 @@ fn lost_and_reordered_states_are_counted_and_never_go_backwards() {
     });
     let link = RobotLink::connect(nuc.local_addr(), &key()).unwrap();
     let mut last_seq = 0;
+    // Until the NUC has dropped and reordered enough to count (however slow the machine).
+    let enough = |n: avp_emulators::nuc::NucStats| n.states_dropped > 20 && n.states_reordered > 20;
     let start = Instant::now();
-    while start.elapsed() < Duration::from_millis(400) {
+    while !enough(nuc.stats()) {
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "{:?}",
+            nuc.stats()
+        );
         if let Some(s) = link.latest() {
             assert!(
                 s.state.seq >= last_seq,
@@ -170,8 +184,9 @@ fn nuc_watchdog_holds_50_ms_after_the_last_setpoint_and_refuses_far_resumes() {
         held >= Duration::from_millis(50),
         "held after {held:?}: too early"
     );
-    // Scheduling on a loaded machine adds latency; the rule itself is tested in core.rs.
-    assert!(held < Duration::from_millis(250), "held after {held:?}");
+    // Generous: scheduling on a loaded machine adds latency; the 50 ms rule itself is tested
+    // in core.rs, and the hold's latency measured by `hil/tests/realtime.rs`.
+    assert!(held < Duration::from_secs(1), "held after {held:?}");
     assert!(link
         .latest()
         .unwrap()

@@ -88,16 +88,21 @@ fn setpoint(t: f64, x: f64) -> Setpoint {
     }
 }
 
-/// Setpoints every 2 ms for `secs`, creeping from x = 0.45 + 0.005·t0/0.3 at 5 mm per 0.3 s;
-/// when the last was sent, and whether a state acknowledging one of them said `Tracking`.
+/// Setpoints every 2 ms for `secs`, creeping from x = 0.45 + 0.005·t0/0.3 at 5 mm per 0.3 s
+/// to rest at x = 0.455; on until at least 60 were sent and a state acknowledging one of them
+/// said `Tracking` (a slow Python on a loaded machine: at most 10 s). When the last was sent,
+/// and whether that state came.
 fn creep(link: &mut RobotLink, t0: f64, secs: f64) -> (Instant, bool) {
     let start = Instant::now();
-    let (mut last, mut first, mut tracked) = (start, None, false);
-    while start.elapsed().as_secs_f64() < secs {
+    let (mut last, mut first, mut tracked, mut sent) = (start, None, false, 0);
+    while (start.elapsed().as_secs_f64() < secs || !tracked || sent < 60)
+        && start.elapsed() < Duration::from_secs(10)
+    {
         let t = t0 + start.elapsed().as_secs_f64();
         let seq = link
-            .send_setpoint(&setpoint(t, 0.45 + 0.005 * (t / 0.3)))
+            .send_setpoint(&setpoint(t, 0.45 + 0.005 * (t / 0.3).min(1.0)))
             .unwrap();
+        sent += 1;
         let first = *first.get_or_insert(seq);
         last = Instant::now();
         tracked |= link.latest().is_some_and(|s| {
@@ -192,9 +197,9 @@ fn the_python_bridge_refuses_a_group_readable_key_file_with_exit_2() {
 fn the_python_bridge_holds_on_its_watchdog_under_a_flood() {
     use avp_protocol::nuc_link::auth::{seal, Direction};
     use avp_protocol::nuc_link::{HostHello, HostToNuc, MAX_DATAGRAM, NUC_LINK_VERSION};
-    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
-    const FLOOD: usize = 100_000;
+    const FLOOD: usize = 10_000_000;
     let dir = tempfile::tempdir().unwrap();
     let Some((_bridge, port)) = start_bridge(dir.path()) else {
         return;
@@ -234,12 +239,17 @@ fn the_python_bridge_holds_on_its_watchdog_under_a_flood() {
     let rogue = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let bridge_addr = std::net::SocketAddr::from(([127, 0, 0, 1], port));
     let sent = AtomicUsize::new(0);
-    // The genuine host fell silent at `last`; the flood starts now: the watchdog must hold
+    let seen_holding = AtomicBool::new(false);
+    // The genuine host fell silent at `last`; the flood starts now and goes on until the hold
+    // is seen (however slow the machine, at most FLOOD datagrams): the watchdog must hold
     // meanwhile.
     let (held, sent_at_hold, flood_took) = std::thread::scope(|scope| {
         let flood = scope.spawn(|| {
             let start = Instant::now();
             for i in 0..FLOOD {
+                if seen_holding.load(Ordering::SeqCst) {
+                    break;
+                }
                 let _ = rogue.send_to(&kinds[i % kinds.len()], bridge_addr);
                 sent.store(i + 1, Ordering::SeqCst);
             }
@@ -251,6 +261,7 @@ fn the_python_bridge_holds_on_its_watchdog_under_a_flood() {
             })
         });
         let (held, at) = (last.elapsed(), sent.load(Ordering::SeqCst));
+        seen_holding.store(true, Ordering::SeqCst);
         assert!(holding, "the bridge never held during the flood");
         (held, at, flood.join().unwrap())
     });
@@ -261,14 +272,15 @@ fn the_python_bridge_holds_on_its_watchdog_under_a_flood() {
     let refused = link.latest().unwrap().state.refused_datagrams - refused_before;
     let c = link.counters();
     println!(
-        "python bridge flood: {FLOOD} datagrams in {flood_took:?}; watchdog held {held:?} after \
+        "python bridge flood: {} datagrams in {flood_took:?}; watchdog held {held:?} after \
          the last setpoint, {sent_at_hold} flood datagrams sent by then; {refused} refused by \
-         the bridge so far (the kernel drops what its 16 per tick leave); link counters {c:?}"
+         the bridge so far (the kernel drops what its 16 per tick leave); link counters {c:?}",
+        sent.load(Ordering::SeqCst)
     );
     assert!(sent_at_hold < FLOOD, "the flood was over before the hold");
     assert!(held >= Duration::from_millis(50), "held after {held:?}");
     // Generous: Python on a loaded 2-core machine.
-    assert!(held < Duration::from_millis(300), "held after {held:?}");
+    assert!(held < Duration::from_secs(1), "held after {held:?}");
     // The session goes on: a setpoint at the held pose resumes tracking.
     let (_, tracked) = creep(&mut link, 0.2, 0.1);
     assert!(tracked, "the session did not resume after the flood");

@@ -183,13 +183,24 @@ fn real_time_a_slow_inference_is_logged_late() {
         Ok(Box::new(Slow(p)) as Box<dyn ActionSource>)
     });
     let options = RunOptions {
-        duration: Some(Duration::from_millis(2500)),
+        duration: Some(Duration::from_secs(60)),
         quiet: true,
     };
-    let report = avp_host::run::start(config, factory, options)
-        .unwrap()
-        .join()
-        .unwrap();
+    let handle = avp_host::run::start(config, factory, options).unwrap();
+    // Three late chunks, however long a loaded machine takes to bring the sensors up.
+    assert!(
+        avp_testkit::wait_until(Duration::from_secs(30), || handle
+            .status()
+            .stats
+            .late_chunks
+            >= 3),
+        "{:?}",
+        handle.status().stats
+    );
+    handle
+        .stop_handle()
+        .request(avp_host::safety::StopCause::Operator);
+    let report = handle.join().unwrap();
     let s = report.stats;
     assert!(s.late_chunks >= 3, "{s:?}");
     assert!(s.stale_actions >= 2 * s.chunks_accepted, "{s:?}");

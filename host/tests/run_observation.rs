@@ -12,14 +12,16 @@ use avp_host::run::{History, ObservationLayout, Sample, TimedCloud, TimedState};
 use avp_protocol::nuc_link::{ErrorFlags, RobotMode};
 use nalgebra::{UnitQuaternion, Vector3};
 
-/// Frames of ~1.6 s from the bench, as the link stamped them, with the clock at the end.
+/// 160 frames (1.6 s) from the bench, as the link stamped them, with the clock at the end.
 fn live_frames() -> (Vec<TimedFrame>, avp_host::edge_link::ClockEstimate, u64) {
     let bench = run_common::bench();
     let link = EdgeLink::open(LinkOptions::new(bench.path().to_string_lossy())).unwrap();
     let mut frames: Vec<TimedFrame> = Vec::new();
     let mut seen = 0u64;
-    let start = Instant::now();
-    while start.elapsed() < Duration::from_millis(1600) {
+    // However slowly a loaded machine brings the link up: a generous deadline.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while frames.len() < 160 || link.state().clock_estimate().is_none() {
+        assert!(Instant::now() < deadline, "{} frames", frames.len());
         std::thread::sleep(Duration::from_millis(20));
         let s = link.state();
         let new = (s.stats.frames - seen).min(s.ring.len() as u64) as usize;

@@ -93,9 +93,15 @@ fn assert_holds_still(h: &RunHandle) {
         std::thread::sleep(Duration::from_millis(5));
     }
     let a = h.status().setpoint.unwrap();
-    std::thread::sleep(Duration::from_millis(200));
+    // 200 ms of the run's setpoints later (however long a loaded machine takes to run them).
+    assert!(
+        avp_testkit::wait_until(Duration::from_secs(10), || h
+            .status()
+            .setpoint
+            .is_some_and(|b| b.t.0 >= a.t.0 + 0.2)),
+        "no setpoints after the hold"
+    );
     let b = h.status().setpoint.unwrap();
-    assert!(b.t.0 > a.t.0);
     assert_eq!(a.pose, b.pose, "the robot holds still");
     assert_eq!(b.velocity.linear.norm(), 0.0);
 }

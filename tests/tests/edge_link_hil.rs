@@ -59,33 +59,52 @@ fn options(
     }
 }
 
-/// Collects every frame the link delivers until `done` says stop.
-fn collect(link: &EdgeLink, mut done: impl FnMut(&LinkState) -> bool) -> Vec<FrameRecord> {
+/// Collects every frame the link delivers until `done` holds for the link's state and the
+/// frames so far (by sequence number), or `limit` has passed (the asserts after it say what
+/// is missing).
+fn collect(
+    link: &EdgeLink,
+    limit: Duration,
+    mut done: impl FnMut(&LinkState, &BTreeMap<u32, FrameRecord>) -> bool,
+) -> Vec<FrameRecord> {
+    let deadline = Instant::now() + limit;
     let mut frames: BTreeMap<u32, FrameRecord> = BTreeMap::new();
-    let mut quiet_since: Option<Instant> = None;
     let mut seen = 0u64;
     loop {
-        std::thread::sleep(Duration::from_millis(20));
-        let state = link.state();
-        let before = frames.len();
-        // Only the frames that came since the last look: copying the whole ring under the
-        // link's lock would slow the link itself.
-        let new = (state.stats.frames - seen) as usize;
-        seen = state.stats.frames;
-        for f in state.ring.window_until(u64::MAX, new) {
-            frames.entry(f.frame.seq).or_insert_with(|| f.frame.clone());
-        }
-        // Once done, keep reading until nothing new has arrived for a while: the last frames
-        // may still be in flight on a busy machine.
-        if done(&state) {
-            let quiet = *quiet_since.get_or_insert_with(Instant::now);
-            if frames.len() != before {
-                quiet_since = Some(Instant::now());
-            } else if quiet.elapsed() > Duration::from_millis(300) {
+        {
+            let state = link.state();
+            // Only the frames that came since the last look: copying the whole ring under the
+            // link's lock would slow the link itself.
+            let new = (state.stats.frames - seen) as usize;
+            seen = state.stats.frames;
+            for f in state.ring.window_until(u64::MAX, new) {
+                frames.entry(f.frame.seq).or_insert_with(|| f.frame.clone());
+            }
+            if done(&state, &frames) || Instant::now() > deadline {
                 return frames.into_values().collect();
             }
         }
+        std::thread::sleep(Duration::from_millis(20));
     }
+}
+
+/// Whether the bench has finished and every frame it sent undamaged has arrived, except as
+/// many as the edge reports dropping: the state the fault tests' books are checked in.
+fn all_delivered(
+    bench: &Harness,
+    truth: &BTreeMap<u32, FrameRecord>,
+    state: &LinkState,
+    frames: &BTreeMap<u32, FrameRecord>,
+) -> bool {
+    if !bench.is_done() {
+        return false;
+    }
+    let lost = bench.report().faults.frames_lost;
+    let missing = truth
+        .keys()
+        .filter(|s| !lost.contains(s) && !frames.contains_key(s))
+        .count();
+    missing as u64 <= edge_dropped(state)
 }
 
 /// Link options whose ring keeps every frame of a test stream, so a reader that polls less
@@ -104,10 +123,8 @@ fn in_process_mcu_on_a_pty_matches_avp_features_with_no_loss() {
     let truth = ground_truth(&pcm);
     let bench = Harness::start(options(pcm, false, FaultSpec::default(), None, false)).unwrap();
     let link = EdgeLink::open(lossless(bench.path().to_str().unwrap())).unwrap();
-    let last = *truth.keys().last().unwrap();
-    let deadline = Instant::now() + Duration::from_secs(30);
-    let got = collect(&link, |s| {
-        s.ring.latest().is_some_and(|f| f.frame.seq == last) || Instant::now() > deadline
+    let got = collect(&link, Duration::from_secs(60), |_, got| {
+        truth.keys().all(|k| got.contains_key(k))
     });
     let state = link.state();
     let missing: Vec<&u32> = truth
@@ -138,10 +155,8 @@ fn qemu_firmware_on_a_pty_matches_avp_features_with_no_loss_at_real_time() {
         "QEMU and the firmware are installed by `cargo xtask setup` and `cargo xtask firmware`",
     );
     let link = EdgeLink::open(lossless(bench.path().to_str().unwrap())).unwrap();
-    let last = *truth.keys().last().unwrap();
-    let deadline = Instant::now() + Duration::from_secs(30);
-    let got = collect(&link, |s| {
-        s.ring.latest().is_some_and(|f| f.frame.seq == last) || Instant::now() > deadline
+    let got = collect(&link, Duration::from_secs(60), |_, got| {
+        truth.keys().all(|k| got.contains_key(k))
     });
     let state = link.state();
     assert_eq!(
@@ -195,8 +210,10 @@ fn faults_never_let_a_corrupt_frame_through_and_loss_is_counted_exactly() {
     let link_path = dir.path().join("edge");
     let bench = Harness::start(options(pcm, false, spec, Some(link_path.clone()), false)).unwrap();
     let link = EdgeLink::open(lossless(link_path.to_str().unwrap())).unwrap();
-    let got = collect(&link, |_| bench.is_done());
-    std::thread::sleep(Duration::from_millis(300));
+    let limit = Duration::from_secs(seconds as u64 * 2 + 60);
+    let got = collect(&link, limit, |state, got| {
+        all_delivered(&bench, &truth, state, got)
+    });
     let report = bench.stop().unwrap();
     let state = link.state();
 
@@ -304,8 +321,10 @@ fn run_faults(spec: &str, seconds: usize) -> Option<avp_host::edge_link::ClockEs
     ))
     .unwrap();
     let link = EdgeLink::open(lossless(link_path.to_str().unwrap())).unwrap();
-    let got = collect(&link, |_| bench.is_done());
-    std::thread::sleep(Duration::from_millis(300));
+    let limit = Duration::from_secs(seconds as u64 * 2 + 60);
+    let got = collect(&link, limit, |state, got| {
+        all_delivered(&bench, &truth, state, got)
+    });
     let report = bench.stop().unwrap();
     let state = link.state();
     assert!(

@@ -353,20 +353,37 @@ mod tests {
         let (addr, server) = spawn_server("127.0.0.1:0", rx).unwrap();
         let stop = Arc::new(AtomicBool::new(false));
         let mut client = CloudClient::new(addr.to_string(), stop);
+        let received = Arc::new(AtomicBool::new(false));
+        let done = received.clone();
+        // A cloud every 10 ms (a camera's pace) until the client has one, however late it
+        // connects; what was sent when, for the check.
         let sender = std::thread::spawn(move || {
-            for k in 0..50u64 {
+            let mut sent = Vec::new();
+            let deadline = std::time::Instant::now() + Duration::from_secs(30);
+            while !done.load(Ordering::Relaxed) && std::time::Instant::now() < deadline {
                 let t = host_time::now_us();
                 let _ = tx.send(StreamCloud {
                     t_host_us: t,
-                    points: vec![[k as f32, 0.0, 0.0]; 3],
+                    points: vec![[sent.len() as f32, 0.0, 0.0]; 3],
                 });
+                sent.push(t);
                 std::thread::sleep(Duration::from_millis(10));
             }
+            sent
         });
         let cloud = client.next_cloud().unwrap();
+        received.store(true, Ordering::Relaxed);
+        let sent = sender.join().unwrap();
         assert_eq!(cloud.points.len(), 3);
-        assert!(host_time::now_us().abs_diff(cloud.t_host_us) < 100_000);
-        sender.join().unwrap();
+        // Its stamp is the one it was sent with, through the wire's monotonic clock.
+        let k = cloud.points[0][0] as usize;
+        assert!(
+            sent.get(k)
+                .is_some_and(|t| t.abs_diff(cloud.t_host_us) < 100),
+            "cloud {k} stamped {} µs, sent at {:?}",
+            cloud.t_host_us,
+            sent.get(k)
+        );
         let report = server.join().unwrap().unwrap();
         assert_eq!(report.clients, 1);
         assert!(report.sent >= 1);
