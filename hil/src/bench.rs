@@ -2,6 +2,11 @@
 //! - `fps`: a full-resolution (1280×720) simulated D455 frame of the pouring scene, cropped to a
 //!   large box (about 220 000 points), sampled to 1024 points with the host's exact FPS.
 //! - `collect`: a collection into a temporary store, timed end to end.
+//! - `realtime`: the real-time loop's promised figures, from three `avp run` episodes on the
+//!   bench ([`crate::realtime`]; the `avp` binary next to this one): setpoint rate and jitter,
+//!   a click's latency to the host and to the first setpoint, and the hold after killing the
+//!   MCU and the NUC. Fails (exit 1) when a figure misses its promise; the tests
+//!   (`hil/tests/realtime.rs`) keep only generous bounds, as a loaded machine needs.
 
 use std::time::Instant;
 
@@ -23,7 +28,7 @@ use crate::task::{Task, TaskKind};
 /// Arguments of `avp-hil bench`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchArgs {
-    /// What to measure: fps or collect.
+    /// What to measure: fps, collect or realtime.
     pub what: String,
     /// fps: points to sample.
     #[arg(long, default_value_t = 1024)]
@@ -50,8 +55,9 @@ pub fn run(args: &BenchArgs) -> Result<String, HilError> {
     match args.what.as_str() {
         "fps" => fps(args),
         "collect" => collect_bench(args),
+        "realtime" => realtime_bench(),
         other => Err(HilError::BadInput(format!(
-            "unknown benchmark `{other}` (expected fps or collect)"
+            "unknown benchmark `{other}` (expected fps, collect or realtime)"
         ))),
     }
 }
@@ -143,4 +149,115 @@ fn collect_bench(args: &BenchArgs) -> Result<String, HilError> {
     let _ = std::fs::remove_dir_all(&out);
     let _ = std::fs::remove_dir_all(collect::partial_path(&out));
     Ok(format!("bench collect: {}", summary?))
+}
+
+/// The real-time loop's promises: setpoints at 1 kHz (above 800 Hz over an episode, jitter
+/// p50 under 1 ms), a click heard by the host within 100 ms and reflected in a setpoint within
+/// 300 ms, and a hold within one watchdog period (+ 25 ms) of a part's death.
+const MIN_SETPOINT_HZ: f64 = 800.0;
+const MAX_JITTER_P50_MS: f64 = 1.0;
+const MAX_CLICK_TO_HOST_MS: f64 = 100.0;
+const MAX_CLICK_TO_SETPOINT_MS: f64 = 300.0;
+const HOLD_SLACK_S: f64 = 0.025;
+
+fn realtime_bench() -> Result<String, HilError> {
+    use crate::realtime::{self, Kill, RealtimeOptions};
+    use crate::world::{EpisodeSpec, World};
+    use avp_host::safety::WatchdogConfig;
+
+    let dir = tempfile::tempdir().map_err(|e| HilError::io(&std::env::temp_dir(), e))?;
+    let spec = EpisodeSpec {
+        task: TaskKind::Pour,
+        container: ContainerId::Ii,
+        seed: 5,
+    };
+    let start = World::new(spec, 32).robot_pose();
+    let policy = realtime::random_policy(dir.path(), &start, 3)?;
+    let episode = |name: &str, max_s: f64, kill: Option<Kill>| {
+        let opts = RealtimeOptions {
+            watchdog_kill: kill,
+            max_s: Some(max_s),
+            click_at_s: Some(max_s * 0.4),
+            ..RealtimeOptions::new(dir.path().join(name))
+        };
+        realtime::run_episode(spec, &policy, &opts)
+    };
+    let mut missed = Vec::new();
+    let mut check = |ok: bool, what: String| {
+        if !ok {
+            missed.push(what);
+        }
+    };
+    let ep = episode("run", 6.0, None)?;
+    let (p50, p99) = ep.jitter_ms;
+    check(
+        ep.setpoint_rate_hz > MIN_SETPOINT_HZ,
+        format!(
+            "setpoint rate {:.0} Hz (> {MIN_SETPOINT_HZ})",
+            ep.setpoint_rate_hz
+        ),
+    );
+    check(
+        p50 < MAX_JITTER_P50_MS,
+        format!("jitter p50 {p50:.2} ms (< {MAX_JITTER_P50_MS})"),
+    );
+    let click = ep
+        .click_latency_ms
+        .ok_or_else(|| HilError::Runtime("the click was not heard".into()))?;
+    check(
+        click.to_host_ms < MAX_CLICK_TO_HOST_MS,
+        format!(
+            "click to host {:.0} ms (< {MAX_CLICK_TO_HOST_MS})",
+            click.to_host_ms
+        ),
+    );
+    check(
+        click.to_setpoint_ms < MAX_CLICK_TO_SETPOINT_MS,
+        format!(
+            "click to setpoint {:.0} ms (< {MAX_CLICK_TO_SETPOINT_MS})",
+            click.to_setpoint_ms
+        ),
+    );
+    let watchdog = WatchdogConfig::default();
+    let mut holds = Vec::new();
+    for (name, kill, period) in [
+        ("mcu", Kill::Mcu { at_s: 3.0 }, watchdog.audio.0),
+        ("nuc", Kill::Nuc { at_s: 3.0 }, watchdog.robot_state.0),
+    ] {
+        let killed = episode(name, 5.0, Some(kill))?;
+        let (after, _) = killed.hold.ok_or_else(|| {
+            HilError::Runtime(format!(
+                "no hold after killing the {name}: {}",
+                killed.summary
+            ))
+        })?;
+        check(
+            after <= period + HOLD_SLACK_S,
+            format!(
+                "{name} killed: hold after {:.0} ms (<= {:.0})",
+                after * 1e3,
+                (period + HOLD_SLACK_S) * 1e3
+            ),
+        );
+        holds.push(format!(
+            "{name} {:.0} ms (watchdog {:.0})",
+            after * 1e3,
+            period * 1e3
+        ));
+    }
+    let line = format!(
+        "realtime: setpoints {:.0} Hz, jitter p50/p99 {p50:.2} / {p99:.2} ms; click to host {:.0} ms, to setpoint {:.0} ms; killed → hold: {}",
+        ep.setpoint_rate_hz,
+        click.to_host_ms,
+        click.to_setpoint_ms,
+        holds.join(", ")
+    );
+    if missed.is_empty() {
+        Ok(line)
+    } else {
+        Err(HilError::Runtime(format!(
+            "{line}; promises missed: {}",
+            missed.join("; ")
+        )))
+    }
 }
