@@ -165,7 +165,7 @@ fn realtime_bench() -> Result<String, HilError> {
     use crate::world::{EpisodeSpec, World};
     use avp_host::safety::WatchdogConfig;
 
-    let dir = tempfile::tempdir().map_err(|e| HilError::io(&std::env::temp_dir(), e))?;
+    let dir = tempfile::tempdir().map_err(|e| HilError::io(std::env::temp_dir(), e))?;
     let spec = EpisodeSpec {
         task: TaskKind::Pour,
         container: ContainerId::Ii,
