@@ -29,6 +29,7 @@ use avp_models::window::{ObservationWindow, WindowStep};
 use avp_models::ModelError;
 
 use crate::actors::actor::Actor;
+use crate::loops::episode::StepRecord;
 use crate::sim::pose::{Pose, POSE_DIM};
 use crate::sim::task::Privileged;
 use crate::sim::world::{Observation, FRAMES_PER_STEP};
@@ -208,4 +209,28 @@ impl Actor for PolicyActor<'_> {
     fn done(&self) -> bool {
         self.done
     }
+}
+
+/// The policy's observation after each step of a recorded episode, exactly as a
+/// [`PolicyActor`] with `settings` builds them while acting (the probe and Table IV read
+/// embeddings along recorded episodes through it).
+pub fn replay_observations(
+    policy: &Policy,
+    settings: PolicySettings,
+    steps: &[StepRecord],
+) -> Result<Vec<PolicyObservation>, ModelError> {
+    let mut actor = PolicyActor::new(policy, settings)?;
+    let mut out = Vec::with_capacity(steps.len());
+    for (k, s) in steps.iter().enumerate() {
+        actor.push(&Observation {
+            step: k,
+            time_s: k as f64 / f64::from(crate::sim::world::CONTROL_HZ),
+            state: s.state,
+            point_cloud: s.point_cloud.clone(),
+            audio: s.audio,
+        });
+        // After a push the history has a newest step, so there is an observation.
+        out.extend(actor.policy_observation());
+    }
+    Ok(out)
 }

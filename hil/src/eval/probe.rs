@@ -11,7 +11,7 @@
 //! log-Mel spectrum of the newest control step, 64 dB values) as a reference: a learned encoder
 //! should keep at least what a linear map of its input gives.
 //!
-//! The audio windows are the policy's own ([`PolicyActor::policy_observation`]: T frames
+//! The audio windows are the policy's own ([`replay_observations`]: T frames
 //! ending with the step's last wire frame), so the probe sees exactly what the policy sees.
 
 use std::fmt;
@@ -23,14 +23,14 @@ use nalgebra::{DMatrix, DVector};
 use tch::{nn::Module, Tensor};
 
 use crate::actors::actor::ScriptedActor;
-use crate::actors::policy_actor::PolicyActor;
+use crate::actors::policy_actor::replay_observations;
 use crate::error::HilError;
 use crate::eval::policy_eval::{load_policy, model_error, settings_for};
 use crate::loops::episode::{run_episode, StepRecord};
 use crate::loops::parallel::{default_threads, episode_seed, ordered_map};
 use crate::sim::container::ContainerId;
 use crate::sim::task::TaskKind;
-use crate::sim::world::{EpisodeSpec, Observation};
+use crate::sim::world::EpisodeSpec;
 
 /// Ridge penalty, relative to the mean diagonal of XᵀX (keeps the fit defined when features
 /// are collinear, as ReLU-and-LayerNorm embeddings often are).
@@ -243,25 +243,16 @@ fn probe_episode(
     spec: EpisodeSpec,
     steps: &[StepRecord],
 ) -> Result<Vec<Sample>, HilError> {
-    let mut ctl = PolicyActor::new(policy, settings_for(&spec, 1)).map_err(model_error)?;
+    let observations =
+        replay_observations(policy, settings_for(&spec, 1), steps).map_err(model_error)?;
     let shape = policy.observation_shape();
     let window = shape.audio_frames * shape.n_mels;
     let mut out = Vec::with_capacity(steps.len());
     let mut windows = Vec::with_capacity(steps.len() * window);
     let mut previous = steps.first().map_or(0.0, |s| s.trace);
-    for (k, s) in steps.iter().enumerate() {
+    for (s, obs) in steps.iter().zip(&observations) {
         let changing = (s.trace - previous).abs() > 1e-6;
         previous = s.trace;
-        ctl.push(&Observation {
-            step: k,
-            time_s: k as f64 * 0.1,
-            state: s.state,
-            point_cloud: s.point_cloud.clone(),
-            audio: s.audio,
-        });
-        let obs = ctl
-            .policy_observation()
-            .ok_or_else(|| HilError::Runtime("no observation after a step".into()))?;
         // The newest observation step's window is the last one.
         windows.extend_from_slice(&obs.mel_db[obs.mel_db.len() - window..]);
         let spectrum = mean_spectrum(&s.audio.mel_q);

@@ -7,13 +7,13 @@
 
 use avp_models::policy::Policy;
 
-use crate::actors::policy_actor::{PolicyActor, PolicySettings};
+use crate::actors::policy_actor::{replay_observations, PolicySettings};
 use crate::error::HilError;
 use crate::eval::policy_eval::{model_error, run_policy_episode};
 use crate::eval::score::Verdict;
 use crate::loops::episode::{Ending, StepRecord};
 use crate::sim::task::Outcome;
-use crate::sim::world::{EpisodeSpec, Observation};
+use crate::sim::world::EpisodeSpec;
 
 /// The outcome Table IV relates z_t to.
 pub fn outcome_of(verdict: &Verdict) -> f64 {
@@ -41,21 +41,12 @@ fn latents(
     settings: PolicySettings,
     steps: &[StepRecord],
 ) -> Result<Vec<Vec<f64>>, HilError> {
-    let mut ctl = PolicyActor::new(policy, settings).map_err(model_error)?;
-    let mut out = Vec::with_capacity(steps.len());
-    for (k, s) in steps.iter().enumerate() {
-        ctl.push(&Observation {
-            step: k,
-            time_s: k as f64 * 0.1,
-            state: s.state,
-            point_cloud: s.point_cloud.clone(),
-            audio: s.audio,
-        });
-        let obs = ctl
-            .policy_observation()
-            .ok_or_else(|| HilError::Runtime("no observation after a step".into()))?;
-        let z = policy.latent(&obs).map_err(model_error)?;
-        out.push(z.into_iter().map(f64::from).collect());
-    }
-    Ok(out)
+    replay_observations(policy, settings, steps)
+        .map_err(model_error)?
+        .iter()
+        .map(|obs| {
+            let z = policy.latent(obs).map_err(model_error)?;
+            Ok(z.into_iter().map(f64::from).collect())
+        })
+        .collect()
 }

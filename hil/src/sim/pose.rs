@@ -26,18 +26,16 @@ pub fn tool_down() -> UnitQuaternion<f64> {
 mod tests {
     use super::*;
 
+    /// The bench's own rule on top of the shared conversion (whose round trip
+    /// `avp_protocol::layout` tests): degenerate columns read as the identity.
     #[test]
-    fn round_trip() {
-        let q = UnitQuaternion::from_euler_angles(0.3, -0.2, 1.1);
-        let p = Pose::new(Vector3::new(0.5, -0.1, 0.3), q, 0.7);
-        let back = Pose::from_vec10(&p.to_vec10());
-        assert!((back.position - p.position).norm() < 1e-6);
-        assert!(back.orientation.angle_to(&q) < 1e-5);
-        assert!((back.closure - 0.7).abs() < 1e-6);
-        let bad = Pose::from_vec10(&[0.0; 10]);
-        assert_eq!(bad.orientation, UnitQuaternion::identity());
+    fn degenerate_columns_read_as_the_identity() {
         assert_eq!(
             six_d_to_rotation(Vector3::x(), Vector3::x()),
+            UnitQuaternion::identity()
+        );
+        assert_eq!(
+            Pose::from_vec10(&[0.0; POSE_DIM]).orientation,
             UnitQuaternion::identity()
         );
     }
