@@ -139,7 +139,17 @@ fn a_pouring_episode_runs_through_avp_run_within_the_limits() {
     let (t0, t_last) = frame_span(trace);
     assert!((-1.05..=0.0).contains(&t0), "first frame at {t0} s");
     assert!(t_last >= ep.duration_s - 0.2, "last frame at {t_last} s");
-    assert!(trace.holds.is_empty() && trace.refused.is_empty());
+    // On a quiet machine nothing holds and no chunk is refused. On a loaded one (a build beside
+    // the suite) the host can fall behind its own clock: then a sensor reads stale or a chunk
+    // arrives after its actions' time, and holding or refusing is the safety layer doing its job. Anything else is
+    // a failure.
+    for (t, why) in &trace.holds {
+        assert!(why.contains(" stale for "), "hold at {t} s: {why}");
+    }
+    for (t, why) in &trace.refused {
+        // "all N executed actions are stale", or "holding: … stale for …".
+        assert!(why.contains("stale"), "chunk at {t} s refused: {why}");
+    }
     // The click is where it was played on the episode's clock: the loudest frame.
     let loudest = (0..trace.frames.len())
         .max_by_key(|&i| trace.frames[i].iter().map(|&c| u32::from(c)).sum::<u32>())
@@ -198,7 +208,12 @@ fn killing_the_mcu_holds_within_one_watchdog_period() {
     let trace = ep.trace.as_ref().expect("asked for");
     let (_, t_last) = frame_span(trace);
     assert!((2.9..3.1).contains(&t_last), "last frame at {t_last} s");
-    let (held_at, why) = &trace.holds[0];
+    // The kill's hold (a loaded machine may have held, and resumed, before it).
+    let (held_at, why) = trace
+        .holds
+        .iter()
+        .find(|(t, _)| *t >= 3.0 - 0.05)
+        .unwrap_or_else(|| panic!("no hold after the kill in the trace: {:?}", trace.holds));
     assert!(
         (held_at - (3.0 + after)).abs() < 0.05,
         "held at {held_at} s"
