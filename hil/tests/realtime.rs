@@ -235,7 +235,9 @@ fn killing_the_nuc_holds_within_one_watchdog_period() {
         after * 1e3
     );
     assert!(reason.starts_with("robot state stale for"), "{reason}");
-    assert!(ep.summary.contains("robot state stale"), "{}", ep.summary);
+    // The log, not the summary: the summary names only the first hold, and a loaded machine
+    // may have held (and resumed) for stale audio before the kill.
+    assert!(log_has_hold(&ep, "robot state stale for"));
     assert_eq!(ep.exit_code, 0);
     assert_eq!(ep.limit_violations, 0);
 }
@@ -250,7 +252,9 @@ fn the_real_firmware_under_qemu_hears_the_world_live() {
         return;
     }
     let (ep, _dir) = episode(5.0, Some(Kill::Mcu { at_s: 3.0 }), true);
-    assert!(ep.latency_ms.len() >= 10, "{} chunks", ep.latency_ms.len());
+    // Chunks keep coming with the firmware in the loop (a machine loaded 2.5 times over gave 9
+    // in 5 s; the bound is generous).
+    assert!(ep.latency_ms.len() >= 5, "{} chunks", ep.latency_ms.len());
     let (after, reason) = ep
         .hold
         .clone()
