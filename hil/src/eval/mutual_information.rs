@@ -261,15 +261,39 @@ mod tests {
         )
     }
 
-    /// A d-dimensional z and a scalar outcome y = w·z + noise at signal-to-noise ratio `snr`:
-    /// (written as √snr · w·z + noise) I = ½ ln(1 + snr), the shape of Table IV's question (many dimensions, one outcome).
-    fn embedding_and_outcome(n: usize, d: usize, snr: f64, seed: u64) -> (Samples, Samples, f64) {
+    /// How a test embedding's variance spreads over its axes.
+    #[derive(Clone, Copy)]
+    enum Spectrum {
+        /// Unit variance on every axis; the outcome reads all of them (w = 1/√d).
+        Flat,
+        /// σ_c = 0.85^c, as a learned embedding's spectrum decays; the outcome reads the two
+        /// leading axes.
+        Decaying,
+    }
+
+    /// A d-dimensional z and a scalar outcome y = √snr · u + noise, with u a unit-variance
+    /// read-out of z: I = ½ ln(1 + snr), the shape of Table IV's question (many dimensions,
+    /// one outcome).
+    fn embedding_and_outcome(
+        n: usize,
+        d: usize,
+        snr: f64,
+        seed: u64,
+        spectrum: Spectrum,
+    ) -> (Samples, Samples, f64) {
         let mut rng = SplitMix64::new(seed);
         let (mut zs, mut ys) = (Vec::new(), Vec::new());
         for _ in 0..n {
-            let z: Vec<f64> = rng.normals(d).into_iter().map(f64::from).collect();
-            // w = 1/√d on every axis, so w·z has unit variance.
-            let signal = z.iter().sum::<f64>() / (d as f64).sqrt();
+            let mut z: Vec<f64> = rng.normals(d).into_iter().map(f64::from).collect();
+            let signal = match spectrum {
+                Spectrum::Flat => z.iter().sum::<f64>() / (d as f64).sqrt(),
+                Spectrum::Decaying => (z[0] + z[1]) / 2f64.sqrt(),
+            };
+            if let Spectrum::Decaying = spectrum {
+                for (c, v) in z.iter_mut().enumerate() {
+                    *v *= 0.85f64.powi(c as i32);
+                }
+            }
             let noise = rng.normals(1)[0] as f64;
             zs.push(z);
             ys.push(snr.sqrt() * signal + noise);
@@ -281,28 +305,8 @@ mod tests {
         )
     }
 
-    /// A d-dimensional embedding whose variance decays along its axes (σ_c = 0.85^c, as a
-    /// learned embedding's spectrum does), and an outcome carried by its two leading axes.
     fn decaying_embedding(n: usize, d: usize, snr: f64, seed: u64) -> (Samples, Samples, f64) {
-        let mut rng = SplitMix64::new(seed);
-        let (mut zs, mut ys) = (Vec::new(), Vec::new());
-        for _ in 0..n {
-            let z: Vec<f64> = rng
-                .normals(d)
-                .into_iter()
-                .enumerate()
-                .map(|(c, v)| v as f64 * 0.85f64.powi(c as i32))
-                .collect();
-            let signal = (z[0] + z[1] / 0.85) / 2f64.sqrt();
-            let noise = rng.normals(1)[0] as f64;
-            zs.push(z);
-            ys.push(snr.sqrt() * signal + noise);
-        }
-        (
-            Samples::from_rows(&zs).unwrap(),
-            Samples::scalars(&ys).unwrap(),
-            0.5 * (1.0 + snr).ln(),
-        )
+        embedding_and_outcome(n, d, snr, seed, Spectrum::Decaying)
     }
 
     fn check(label: &str, estimate: f64, truth: f64, tolerance: f64) {
@@ -332,7 +336,7 @@ mod tests {
             check(label, ksg_of(&case), case.2, tolerance);
         }
         // In four dimensions it starts to under-read large MI (by 10 % at 0.8 nats).
-        let case = embedding_and_outcome(2000, 4, 4.0, 6);
+        let case = embedding_and_outcome(2000, 4, 4.0, 6, Spectrum::Flat);
         check("4-D z, snr 4", ksg_of(&case), case.2, 0.12 * case.2);
         // In eight dimensions much more, as its authors report: why Table IV reduces z first.
         let case = correlated_pairs(2000, 8, 0.9, 5);
@@ -387,7 +391,7 @@ mod tests {
     }
     #[test]
     fn a_constant_outcome_carries_no_information() {
-        let (z, _, _) = embedding_and_outcome(500, 8, 1.0, 10);
+        let (z, _, _) = embedding_and_outcome(500, 8, 1.0, 10, Spectrum::Flat);
         let y = Samples::scalars(&[2.5; 500]).unwrap();
         let estimate = estimate(&z, &y).unwrap().nats;
         assert!(estimate.abs() < 0.05, "tied outcomes read {estimate}");
