@@ -19,6 +19,11 @@ pub trait Actor {
     fn act(&mut self, obs: &Observation, privileged: &Privileged) -> Pose;
     /// True once the actor has finished its task.
     fn done(&self) -> bool;
+    /// True once the actor has stopped without finishing it (a policy that failed to answer):
+    /// the episode ends there and counts as a failure, never as a finished episode.
+    fn gave_up(&self) -> bool {
+        false
+    }
 }
 
 /// The scripted actors (the experts and the diagnostic controllers; `--controller NAME`).

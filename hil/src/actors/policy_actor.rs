@@ -73,7 +73,7 @@ pub struct PolicyActor<'p> {
     since_plan: usize,
     last_target: Option<Pose>,
     /// The policy failed: the controller holds its last target.
-    done: bool,
+    gave_up: bool,
     stats: PolicyStats,
 }
 
@@ -108,7 +108,7 @@ impl<'p> PolicyActor<'p> {
             plan: Vec::new(),
             since_plan: 0,
             last_target: None,
-            done: false,
+            gave_up: false,
             stats: PolicyStats::default(),
         })
     }
@@ -176,7 +176,7 @@ impl Actor for PolicyActor<'_> {
         let hold = self
             .last_target
             .unwrap_or_else(|| Pose::from_vec10(&obs.state));
-        if self.done {
+        if self.gave_up {
             return hold;
         }
         let expected = self.window.shape().n_points;
@@ -185,19 +185,19 @@ impl Actor for PolicyActor<'_> {
                 "the simulator's clouds have {} points, the policy takes {expected}",
                 obs.point_cloud.len()
             ));
-            self.done = true;
+            self.gave_up = true;
             return hold;
         }
         if self.plan.is_empty() || self.since_plan >= self.settings.replan_every {
             if let Err(e) = self.replan() {
                 tracing::warn!(error = %e, step = obs.step, "policy failed; holding");
                 self.stats.error = Some(e.to_string());
-                self.done = true;
+                self.gave_up = true;
                 return hold;
             }
         }
         let Some(action) = self.plan.pop() else {
-            self.done = true;
+            self.gave_up = true;
             return hold;
         };
         self.since_plan += 1;
@@ -206,8 +206,13 @@ impl Actor for PolicyActor<'_> {
         target
     }
 
+    /// A policy never finishes its task by itself (the episode's rule decides).
     fn done(&self) -> bool {
-        self.done
+        false
+    }
+
+    fn gave_up(&self) -> bool {
+        self.gave_up
     }
 }
 

@@ -883,6 +883,35 @@ mod tests {
         assert!(text.contains(r#""error":"avp run failed""#), "{text}");
     }
 
+    /// A policy that stops answering ends its episode early, and that episode is a failure: it
+    /// never scores as a finished one, whatever the cup holds when it stopped.
+    #[test]
+    fn a_policy_that_gives_up_fails_its_episode() {
+        avp_models::set_num_threads(1);
+        let dir = tempfile::tempdir().unwrap();
+        tiny_checkpoint(dir.path(), FusionKind::Hierarchical);
+        let policy = load_policy(dir.path(), "cpu").unwrap();
+        let spec = pour_spec(12);
+        let mut actor = PolicyActor::new(&policy, settings_for(&spec, 1)).unwrap();
+        // Clouds of another size than the policy takes: it gives up at the first step.
+        let mut world = World::new(spec, policy.config().n_points + 1);
+        let ran = run_loop(
+            &mut world,
+            &mut actor,
+            Ending::for_task(spec.task),
+            false,
+            None,
+        );
+        assert!(actor.stats().error.is_some());
+        assert!(ran.n_steps <= 1, "ended at once: {} steps", ran.n_steps);
+        assert!(ran.timed_out);
+        assert!(ran.verdict.failed());
+        let as_if_finished = Verdict::new(ran.verdict.outcome, false);
+        assert!(!as_if_finished.failed(), "the cup alone would not fail it");
+        // A failure scores at least the worst unspilled pour (nothing poured), never better.
+        assert!(ran.verdict.score() >= as_if_finished.score());
+    }
+
     #[test]
     fn untrained_tiny_policy_runs_a_pouring_episode_and_exports_to_f16() {
         avp_models::set_num_threads(1);

@@ -32,7 +32,8 @@ pub const CABINET_FAILURE_S: f64 = 0.3 * DOOR * 100.0 * (std::f64::consts::PI / 
 pub struct Verdict {
     /// The task's state at the end (after settling).
     pub outcome: Outcome,
-    /// The controller had not finished when the task's time limit cut it off.
+    /// The episode was cut off before it ended: by the task's time limit, or by a policy that
+    /// gave up (stopped answering).
     pub timed_out: bool,
 }
 

@@ -138,6 +138,10 @@ pub trait Setting {
     fn finished(&self) -> bool {
         false
     }
+    /// Whether it ended it by giving up (a policy failed): scored as a failure.
+    fn gave_up(&self) -> bool {
+        false
+    }
 }
 
 /// What [`run_closed_loop`] did.
@@ -145,7 +149,8 @@ pub trait Setting {
 pub struct LoopEnd {
     /// Physics ticks run, settling excluded.
     pub ticks: u64,
-    /// The time limit stopped an episode that had not ended.
+    /// The episode was cut off: the time limit stopped it, or its actor gave up, before its
+    /// rule or its actor ended it.
     pub timed_out: bool,
     /// The outcome after settling.
     pub verdict: Verdict,
@@ -169,7 +174,8 @@ pub fn run_closed_loop(world: &mut World, setting: &mut dyn Setting, ending: End
         setting.ran(world, tick, &command);
         tick += per_command;
     }
-    let finished = setting.finished();
+    // An actor that gave up ended the loop but not its task: cut off, like a time-out.
+    let finished = setting.finished() && !setting.gave_up();
     LoopEnd {
         ticks: tick,
         timed_out: !(episode.done() || finished),
@@ -235,7 +241,11 @@ impl Setting for Direct<'_> {
     }
 
     fn finished(&self) -> bool {
-        self.controller.done()
+        self.controller.done() || self.controller.gave_up()
+    }
+
+    fn gave_up(&self) -> bool {
+        self.controller.gave_up()
     }
 }
 
@@ -308,7 +318,7 @@ pub struct Ran {
     pub steps: Vec<StepRecord>,
     /// Control steps run.
     pub n_steps: usize,
-    /// The time limit stopped a controller that had not finished.
+    /// Cut off: the time limit stopped it, or its actor gave up.
     pub timed_out: bool,
     /// The outcome after [`SETTLE_S`] of settling.
     pub verdict: Verdict,
