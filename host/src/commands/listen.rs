@@ -69,6 +69,8 @@ pub struct ListenSummary {
     pub edge_frames_dropped: Option<u32>,
     /// Frames whose edge time mapped after their arrival (stamped at arrival instead).
     pub future_frames: u64,
+    /// Frames a clock refit would have stamped before the frame ahead of them (held at its time).
+    pub frames_held_back: u64,
     /// Pongs that answered no ping in flight, or out of the round-trip bound (ignored).
     pub pongs_ignored: u64,
     /// Mid-run changes of the edge's DSP description.
@@ -101,6 +103,7 @@ impl ListenSummary {
             clock_residual_ms: None,
             edge_frames_dropped: None,
             future_frames: 0,
+            frames_held_back: 0,
             pongs_ignored: 0,
             dsp_changes: counters.dsp_changes,
         }
@@ -207,6 +210,7 @@ fn serial_summary(elapsed: Duration, state: &crate::edge_link::LinkState) -> Lis
     .with_clock(state.clock_estimate());
     summary.reconnects = state.stats.reconnects;
     summary.future_frames = state.stats.future_frames;
+    summary.frames_held_back = state.stats.frames_held_back;
     summary.pongs_ignored = state.stats.pongs_unmatched + state.stats.pongs_out_of_bounds;
     summary.edge_frames_dropped = state.heartbeat.as_ref().map(|h| h.frames_dropped);
     summary

@@ -3,7 +3,9 @@
 //!
 //! Rules the reader keeps:
 //! - A frame's host time is its clock-mapped edge time, capped at the time it was read (an
-//!   edge clock ahead of the map is counted in [`LinkStats::future_frames`]).
+//!   edge clock ahead of the map is counted in [`LinkStats::future_frames`]), and never
+//!   earlier than the frame before it (a refit of the clock map that moves it back is counted
+//!   in [`LinkStats::frames_held_back`]): readers search the ring by host time.
 //! - Only pongs that answer a ping in flight, within [`MAX_RTT_US`], enter the clock map.
 //! - An edge reboot (its numbering restarts, or its clock falls more than
 //!   [`REBOOT_BACKSTEP_US`] behind the map) restarts the clock map.
@@ -210,6 +212,9 @@ pub struct LinkStats {
     pub last_frame_host_us: Option<u64>,
     /// Frames whose mapped edge time was later than their arrival (stamped at arrival).
     pub future_frames: u64,
+    /// Frames whose mapped edge time fell before the previous frame's host time, after a refit
+    /// of the clock map (stamped at the previous frame's time).
+    pub frames_held_back: u64,
     /// Pongs that answered no ping in flight (ignored).
     pub pongs_unmatched: u64,
     /// Pongs whose round trip was out of bounds (ignored).
@@ -665,6 +670,24 @@ fn rebooted(state: &mut LinkState, how: &str) {
     );
 }
 
+/// `t_host_us`, or the previous frame's host time if a refit of the clock map put it earlier.
+/// Both are at most their frame's arrival, so the bound by arrival still holds.
+fn monotone_stamp(state: &mut LinkState, t_host_us: u64) -> u64 {
+    let previous = state.ring.latest().map_or(0, |f| f.t_host_us);
+    if t_host_us < previous {
+        state.stats.frames_held_back += 1;
+        if state.stats.frames_held_back.is_power_of_two() {
+            tracing::warn!(
+                behind_us = previous - t_host_us,
+                count = state.stats.frames_held_back,
+                "edge frame mapped before the previous one: stamped at the previous one's time"
+            );
+        }
+        return previous;
+    }
+    t_host_us
+}
+
 /// Applies one event to the state.
 fn apply(
     state: &mut LinkState,
@@ -714,8 +737,9 @@ fn apply(
                     );
                 }
             }
+            let t_host_us = monotone_stamp(state, mapped.min(t_rx_us));
             state.ring.push(TimedFrame {
-                t_host_us: mapped.min(t_rx_us),
+                t_host_us,
                 t_rx_us,
                 frame,
             });
@@ -768,4 +792,47 @@ fn apply(
 /// `--port auto`: the one attached avp board, by USB vendor and product id.
 pub fn find_board() -> Result<String, LinkError> {
     Discovery::Usb.find_one().map(|c| c.path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use avp_protocol::N_MELS;
+
+    fn frame(seq: u32, t_edge_us: u64) -> EdgeEvent {
+        EdgeEvent::Frame(super::super::session::FrameRecord {
+            seq,
+            t_edge_us,
+            mel_q: [0; N_MELS],
+            mel_db: [0.0; N_MELS],
+            onset_strength: 0.0,
+            onset_us: None,
+            dsp_epoch: 0,
+        })
+    }
+
+    #[test]
+    fn a_clock_refit_that_moves_the_map_back_never_steps_frame_times_back() {
+        let mut state = LinkState::new(100, "pty".into());
+        let mut pings = PingTracker::default();
+        // Edge clock 1 s ahead of the host's.
+        state.clock.add(1_000_000, 1_000_000, 100);
+        apply(&mut state, &mut pings, frame(0, 2_000_000), 1_001_000);
+        apply(&mut state, &mut pings, frame(1, 2_010_000), 1_011_000);
+        // A refit now says the edge is 50 ms further ahead: the next frame would map 40 ms
+        // before the one already stamped.
+        state.clock.add(1_011_000, 1_050_000, 50);
+        apply(&mut state, &mut pings, frame(2, 2_020_000), 1_021_000);
+        apply(&mut state, &mut pings, frame(3, 2_100_000), 1_101_000);
+        let times: Vec<u64> = (0..4)
+            .map(|i| state.ring.window_until(u64::MAX, 4)[i].t_host_us)
+            .collect();
+        assert!(times.windows(2).all(|w| w[0] <= w[1]), "{times:?}");
+        assert_eq!(state.stats.frames_held_back, 1, "{times:?}");
+        assert!(state
+            .ring
+            .window_until(u64::MAX, 4)
+            .iter()
+            .all(|f| f.t_host_us <= f.t_rx_us));
+    }
 }
