@@ -675,14 +675,13 @@ fn rebooted(state: &mut LinkState, how: &str) {
 fn monotone_stamp(state: &mut LinkState, t_host_us: u64) -> u64 {
     let previous = state.ring.latest().map_or(0, |f| f.t_host_us);
     if t_host_us < previous {
+        // Routine: each pong refits the map, and a refit moves it by a millisecond or two.
         state.stats.frames_held_back += 1;
-        if state.stats.frames_held_back.is_power_of_two() {
-            tracing::warn!(
-                behind_us = previous - t_host_us,
-                count = state.stats.frames_held_back,
-                "edge frame mapped before the previous one: stamped at the previous one's time"
-            );
-        }
+        tracing::debug!(
+            behind_us = previous - t_host_us,
+            count = state.stats.frames_held_back,
+            "edge frame mapped before the previous one: stamped at the previous one's time"
+        );
         return previous;
     }
     t_host_us
