@@ -371,8 +371,11 @@ fn each_fault_on_its_own_is_survived_and_accounted_for() {
 fn edge_clock_drift_is_measured() {
     let _one = one_at_a_time();
     let clock = run_faults("drift=300", 10).expect("pongs arrived");
+    // Generous: each 1 s bucket's offset is good to half its shortest round trip, and a loaded
+    // machine's round trips of a few ms over a 10 s fit move the slope by ~100 ppm (361.8 read
+    // beside a build). The bound still tells 300 ppm from none.
     assert!(
-        (clock.drift_ppm - 300.0).abs() < 60.0,
+        (clock.drift_ppm - 300.0).abs() < 150.0,
         "drift estimate {} ppm for 300 injected",
         clock.drift_ppm
     );
