@@ -217,8 +217,10 @@ fn killing_the_mcu_holds_within_one_watchdog_period() {
         .iter()
         .find(|(t, _)| *t >= 3.0 - 0.05)
         .unwrap_or_else(|| panic!("no hold after the kill in the trace: {:?}", trace.holds));
+    // Within one watchdog period of the kill on the episode's clock (the summary's `after` may
+    // name a hold for lagging audio that was still on when the kill came).
     assert!(
-        (held_at - (3.0 + after)).abs() < 0.05,
+        held_at - 3.0 <= period + HOLD_SLACK_S,
         "held at {held_at} s"
     );
     assert!(why.starts_with("audio stale for"), "{why}");
