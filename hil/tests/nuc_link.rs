@@ -181,12 +181,14 @@ fn nuc_watchdog_holds_50_ms_after_the_last_setpoint_and_refuses_far_resumes() {
         "the NUC never held"
     );
     let held = stopped.elapsed();
+    // Generous both ways: on a loaded machine our clock read after the last send can come late,
+    // and the emulated NUC's 1 kHz ticks catch up in a burst after it was descheduled (48.0 ms
+    // read beside a build). The 50 ms rule itself is tested in core.rs, the hold's latency by
+    // `avp-hil bench realtime`.
     assert!(
-        held >= Duration::from_millis(50),
+        held >= Duration::from_millis(40),
         "held after {held:?}: too early"
     );
-    // Generous: scheduling on a loaded machine adds latency; the 50 ms rule itself is tested
-    // in core.rs, and the hold's latency measured by `hil/tests/realtime.rs`.
     assert!(held < Duration::from_secs(1), "held after {held:?}");
     assert!(link
         .latest()
