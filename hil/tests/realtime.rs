@@ -208,9 +208,10 @@ fn killing_the_mcu_holds_within_one_watchdog_period() {
     // The trace: frames stop at the kill, and the hold is on the episode's clock.
     let trace = ep.trace.as_ref().expect("asked for");
     let (_, t_last) = frame_span(trace);
-    // Generous: on a loaded machine the kill comes a little late and frames already in the pipe
-    // arrive after it (3.116 s read beside a build).
-    assert!((2.8..3.3).contains(&t_last), "last frame at {t_last} s");
+    // Generous: on a loaded machine the kill comes late and frames already in the pipe arrive
+    // after it (3.116 s read beside a build, 3.345 s beside a release build and the demo).
+    // Frames that did not stop would run to the episode's end, 5 s.
+    assert!((2.8..3.8).contains(&t_last), "last frame at {t_last} s");
     // The kill's hold (a loaded machine may have held, and resumed, before it).
     let (held_at, why) = trace
         .holds
