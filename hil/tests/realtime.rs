@@ -148,8 +148,12 @@ fn a_pouring_episode_runs_through_avp_run_within_the_limits() {
         assert!(why.contains(" stale for "), "hold at {t} s: {why}");
     }
     for (t, why) in &trace.refused {
-        // "all N executed actions are stale", or "holding: … stale for …".
-        assert!(why.contains("stale"), "chunk at {t} s refused: {why}");
+        // "all N executed actions are stale", "holding: … stale for …", or a chunk answered
+        // after the episode's Ctrl-C ("holding: stop requested by Ctrl-C").
+        assert!(
+            why.contains("stale") || why.contains("stop requested"),
+            "chunk at {t} s refused: {why}"
+        );
     }
     // The click is where it was played on the episode's clock: the loudest frame.
     let loudest = (0..trace.frames.len())
