@@ -133,12 +133,12 @@ pub trait Setting {
     fn command(&mut self, world: &mut World, tick: u64) -> Command;
     /// After the world has run the command that began at `tick`.
     fn ran(&mut self, _world: &mut World, _tick: u64, _command: &Command) {}
-    /// Whether the controller has ended the episode itself (a scripted controller finished, a
-    /// policy failed).
+    /// Whether the controller has finished its task and so ended the episode (a scripted
+    /// controller's last phase).
     fn finished(&self) -> bool {
         false
     }
-    /// Whether it ended it by giving up (a policy failed): scored as a failure.
+    /// Whether it ended the episode by giving up (a policy failed): scored as cut off.
     fn gave_up(&self) -> bool {
         false
     }
@@ -164,7 +164,11 @@ pub fn run_closed_loop(world: &mut World, setting: &mut dyn Setting, ending: End
     let dt = 1.0 / PHYSICS_HZ as f64;
     let per_command = u64::from(setting.command_ticks().max(1));
     let mut tick = 0u64;
-    while !episode.out_of_time(tick as f64 * dt) && !episode.done() && !setting.finished() {
+    while !(episode.out_of_time(tick as f64 * dt)
+        || episode.done()
+        || setting.finished()
+        || setting.gave_up())
+    {
         let command = setting.command(world, tick);
         world.set_target(command.executed);
         world.step(per_command as f64 / PHYSICS_HZ as f64);
@@ -175,7 +179,7 @@ pub fn run_closed_loop(world: &mut World, setting: &mut dyn Setting, ending: End
         tick += per_command;
     }
     // An actor that gave up ended the loop but not its task: cut off, like a time-out.
-    let finished = setting.finished() && !setting.gave_up();
+    let finished = setting.finished();
     LoopEnd {
         ticks: tick,
         timed_out: !(episode.done() || finished),
@@ -241,7 +245,7 @@ impl Setting for Direct<'_> {
     }
 
     fn finished(&self) -> bool {
-        self.controller.done() || self.controller.gave_up()
+        self.controller.done()
     }
 
     fn gave_up(&self) -> bool {
