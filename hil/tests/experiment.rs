@@ -139,3 +139,58 @@ fn a_killed_quick_run_resumes_and_writes_every_table() {
     assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
     assert!(stderr.contains("another budget"), "{stderr}");
 }
+
+#[test]
+fn a_run_folder_carried_without_its_stores_and_policies_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let first = dir.path().join("first");
+    // The two collections and the first training.
+    let ran = experiment(&first, "1")
+        .args(["--max-cells", "3"])
+        .output()
+        .unwrap();
+    assert!(
+        ran.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ran.stderr)
+    );
+
+    // What a commit carries: the run record and the finished cells, no data/ and no train/.
+    let carried = dir.path().join("carried");
+    std::fs::create_dir_all(carried.join("cells")).unwrap();
+    std::fs::copy(first.join("run.json"), carried.join("run.json")).unwrap();
+    let before = finished_cells(&first);
+    for name in before.keys() {
+        std::fs::copy(
+            first.join("cells").join(name),
+            carried.join("cells").join(name),
+        )
+        .unwrap();
+    }
+
+    // The next cell evaluates the policy trained in the first folder.
+    let next = experiment(&carried, "1")
+        .args(["--max-cells", "1"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&next.stderr);
+    assert!(next.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("pour: the demonstrations are not here; collecting them again"),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains("train-pour-pc_state-s0: the policy is not here; training it again"),
+        "{stderr}"
+    );
+    let after = finished_cells(&carried);
+    assert!(
+        after.contains_key("eval-pour-pc_state-s0-i.json"),
+        "{after:?}"
+    );
+    // The collections were held to their records, not rewritten.
+    for name in ["collect-pour.json", "collect-cabinet.json"] {
+        assert_eq!(after[name].0, before[name].0, "{name}");
+    }
+    assert!(carried.join("train/pour-pc_state-s0/policy").exists());
+}

@@ -8,15 +8,16 @@ use avp_edge::quant::onset_strength_from_u16;
 use avp_hil::actors::actor::Actor;
 use avp_hil::actors::expert::PourExpert;
 use avp_hil::actors::policy_actor::PolicyActor;
-use avp_hil::eval::policy_eval::fixtures::{pour_spec, tiny_checkpoint};
+use avp_hil::eval::policy_eval::fixtures::{pour_spec, tiny_checkpoint_with};
 use avp_hil::eval::policy_eval::{load_policy, settings_for};
 use avp_hil::loops::host_loop::{audio_sample, robot_state};
 use avp_hil::sim::world::{Observation, StepAudio, World, CONTROL_HZ, FRAMES_PER_STEP};
-use avp_host::motion::Seconds;
+use avp_host::motion::{Seconds, TimedActions, CONTROL_PERIOD};
 use avp_host::run::{History, ObservationLayout, Sample, TimedCloud};
 use avp_models::policy::Observation as PolicyObservation;
 use avp_models::train::{SequenceSampler, TrainData};
-use avp_models::{FusionKind, PolicyConfig};
+use avp_models::window::StateInput;
+use avp_models::FusionKind;
 
 /// One recorded control step: what the simulator observed, the wire frames behind its audio,
 /// and the measured pose behind its state.
@@ -69,16 +70,20 @@ fn record(n: usize, n_points: usize) -> Vec<Recorded> {
         .collect()
 }
 
-/// The episode as a training store holds it.
-fn train_data(steps: &[Recorded], n_points: usize) -> TrainData {
+/// The episode as a training store holds it, read for a policy with `input`.
+fn train_data(steps: &[Recorded], n_points: usize, input: StateInput) -> TrainData {
+    let measured: Vec<f32> = steps.iter().flat_map(|s| s.obs.state).collect();
+    let action: Vec<f32> = steps.iter().flat_map(|s| s.action).collect();
+    let episodes = [0..steps.len()];
     TrainData {
         n_points,
         point_cloud: steps
             .iter()
             .flat_map(|s| s.obs.point_cloud.iter().flatten().copied())
             .collect(),
-        state: steps.iter().flat_map(|s| s.obs.state).collect(),
-        action: steps.iter().flat_map(|s| s.action).collect(),
+        state_dim: input.width(),
+        state: input.rows(&measured, &action, &episodes),
+        action,
         audio_mel: steps
             .iter()
             .flat_map(|s| s.obs.audio.mel_q.iter().flatten().copied())
@@ -125,17 +130,25 @@ fn same(a: &PolicyObservation, b: &PolicyObservation, what: &str) {
 
 #[test]
 fn training_evaluation_and_the_host_build_identical_policy_inputs() {
+    identical_inputs(StateInput::Measured);
+}
+
+#[test]
+fn with_the_commanded_pose_too() {
+    identical_inputs(StateInput::MeasuredAndCommanded);
+}
+
+fn identical_inputs(input: StateInput) {
     avp_models::set_num_threads(1);
-    let cfg = PolicyConfig::tiny();
     let dir = tempfile::tempdir().unwrap();
-    tiny_checkpoint(dir.path(), FusionKind::Hierarchical);
+    let cfg = tiny_checkpoint_with(dir.path(), input, FusionKind::Hierarchical);
     let policy = load_policy(dir.path(), "cpu").unwrap();
     let shape = policy.observation_shape();
     assert!(shape.uses_audio);
     // More frames per window than the first step has, so the start is padded.
     assert!(shape.audio_frames > FRAMES_PER_STEP);
     let steps = record(12, cfg.n_points);
-    let data = train_data(&steps, cfg.n_points);
+    let data = train_data(&steps, cfg.n_points, input);
     let sampler = SequenceSampler::new(&data, &cfg);
     let m = policy.manifest();
     let mut ctl = PolicyActor::new(&policy, settings_for(&pour_spec(21), 1)).unwrap();
@@ -143,8 +156,14 @@ fn training_evaluation_and_the_host_build_identical_policy_inputs() {
     assert!(sampler.len() >= 8, "{} windows", sampler.len());
     // Window `k` starts at step k − (N_o − 1): its newest observation is step k.
     for (k, step) in steps.iter().enumerate().take(sampler.len()) {
-        ctl.push(&step.obs);
+        let before = k.checked_sub(1).map(|j| &steps[j].action);
+        ctl.push(&step.obs, before);
         feed(&mut history, k, step);
+        if let Some(a) = before {
+            // The host's controller commanded it at the step before, stamped with that step.
+            let t = Seconds(step_time(k - 1));
+            history.push_commanded(&TimedActions::uniform(t, CONTROL_PERIOD, &[*a]));
+        }
         let eval: PolicyObservation = ctl.policy_observation().unwrap();
         let train = sampler.observation(&data, k, true);
         let host = history.observation(Seconds(step_time(k))).unwrap();
@@ -163,7 +182,15 @@ fn training_evaluation_and_the_host_build_identical_policy_inputs() {
     // The first window repeats step 0 and pads its audio with step 0's first frame.
     let first = sampler.observation(&data, 0, true);
     let (t, mels) = (shape.audio_frames, shape.n_mels);
-    assert_eq!(first.state[..10], first.state[10..]);
+    let w = input.width();
+    assert_eq!(first.state[..w], first.state[w..]);
+    if input == StateInput::MeasuredAndCommanded {
+        // Step 0 was told to stay; step 1's command is step 0's action.
+        assert_eq!(first.state[..10], first.state[10..20]);
+        let second = sampler.observation(&data, 1, true);
+        assert_eq!(second.state[w + 10..], steps[0].action);
+        assert_ne!(second.state[w..w + 10], second.state[w + 10..]);
+    }
     let oldest = &first.mel_db[..mels];
     let pad = t - FRAMES_PER_STEP;
     assert!((0..=pad).all(|f| &first.mel_db[f * mels..(f + 1) * mels] == oldest));

@@ -187,6 +187,7 @@ fn layout() -> ObservationLayout {
         n_mels: 64,
         n_points: 1,
         uses_audio: true,
+        state_input: avp_models::window::StateInput::Measured,
         step: CONTROL_PERIOD,
     }
 }

@@ -60,6 +60,7 @@ fn the_window_is_the_last_frames_at_or_before_each_step() {
         n_mels: 64,
         n_points: 1,
         uses_audio: true,
+        state_input: avp_models::window::StateInput::Measured,
         step: CONTROL_PERIOD,
     };
     let mut h = History::new(layout);

@@ -15,7 +15,7 @@ use crate::policy::{Observation, Policy};
 use crate::policy_net::{parameter_count, PolicyNet};
 use crate::rng::SplitMix64;
 use crate::train::{BatchSource, StepTimes, TrainData, Trainer};
-use avp_dataset::{ACTION_DIM, FRAMES_PER_STEP, N_MELS, STATE_DIM};
+use avp_dataset::{ACTION_DIM, FRAMES_PER_STEP, N_MELS};
 
 #[derive(Debug, Clone)]
 pub struct BenchOptions {
@@ -241,7 +241,7 @@ fn synthetic_data(cfg: &PolicyConfig, episodes: usize, steps_per_episode: usize)
             .collect()
     };
     let point_cloud = uniform(steps * cfg.n_points * 3, -0.5, 0.5);
-    let state = uniform(steps * STATE_DIM, -1.0, 1.0);
+    let state = uniform(steps * cfg.state_dim, -1.0, 1.0);
     let action = uniform(steps * ACTION_DIM, -1.0, 1.0);
     let audio_mel = uniform(steps * FRAMES_PER_STEP * N_MELS, 0.0, 192.0)
         .into_iter()
@@ -250,6 +250,7 @@ fn synthetic_data(cfg: &PolicyConfig, episodes: usize, steps_per_episode: usize)
     TrainData {
         n_points: cfg.n_points,
         point_cloud,
+        state_dim: cfg.state_dim,
         state,
         action,
         audio_mel,

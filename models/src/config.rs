@@ -4,6 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::ModelError;
+use crate::window::StateInput;
 
 /// How the three modality embeddings are fused into the U-Net's global condition.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -310,6 +311,27 @@ impl PolicyConfig {
             ));
         }
         Ok(())
+    }
+
+    /// What the state input holds: 10 values per step are the measured pose, 20 the measured
+    /// and the commanded pose ([`StateInput`]).
+    pub fn state_input(&self) -> Result<StateInput, ModelError> {
+        StateInput::of_width(self.state_dim).ok_or_else(|| {
+            ModelError::BadConfig(format!(
+                "state_dim {} is neither the measured pose ({}) nor measured and commanded ({})",
+                self.state_dim,
+                StateInput::Measured.width(),
+                StateInput::MeasuredAndCommanded.width()
+            ))
+        })
+    }
+
+    /// This configuration with another state input.
+    pub fn with_state_input(self, input: StateInput) -> Self {
+        Self {
+            state_dim: input.width(),
+            ..self
+        }
     }
 
     /// (name, value, least, most) of every scalar size.

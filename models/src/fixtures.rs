@@ -7,6 +7,7 @@ use std::path::Path;
 use crate::checkpoint::{self, Manifest};
 use crate::normaliser::LimitsNormaliser;
 use crate::policy_net::PolicyNet;
+use crate::window::StateInput;
 use crate::{CheckpointError, FusionKind, PolicyConfig};
 
 /// A `PolicyConfig::tiny` checkpoint with weights drawn from `seed` and `norm` as both
@@ -17,11 +18,28 @@ pub fn random_tiny_checkpoint(
     norm: LimitsNormaliser,
     seed: i64,
 ) -> Result<PolicyConfig, CheckpointError> {
-    let cfg = PolicyConfig::tiny();
+    random_tiny_checkpoint_with(dir, StateInput::Measured, fusion, norm, seed)
+}
+
+/// [`random_tiny_checkpoint`] for a policy whose state input is `input` (a commanded pose
+/// shares the action's limits).
+pub fn random_tiny_checkpoint_with(
+    dir: &Path,
+    input: StateInput,
+    fusion: FusionKind,
+    norm: LimitsNormaliser,
+    seed: i64,
+) -> Result<PolicyConfig, CheckpointError> {
+    let cfg = PolicyConfig::tiny().with_state_input(input);
     tch::manual_seed(seed);
     let vs = tch::nn::VarStore::new(tch::Device::Cpu);
     let _net = PolicyNet::new(&vs.root(), &cfg, fusion);
-    let manifest = Manifest::new(&cfg, fusion, norm.clone(), norm);
+    let repeat = |v: &[f64]| v.iter().cycle().take(input.width()).copied().collect();
+    let state_norm = LimitsNormaliser {
+        min: repeat(&norm.min),
+        max: repeat(&norm.max),
+    };
+    let manifest = Manifest::new(&cfg, fusion, norm, state_norm);
     checkpoint::save(dir, &manifest, &vs, &[])?;
     Ok(cfg)
 }

@@ -33,13 +33,16 @@ use crate::policy_net::{parameter_count, ObsTensors, PolicyNet};
 use crate::rng::SplitMix64;
 use crate::state_encoder::StateEncoder;
 use crate::window::{ObservationWindow, WindowStep};
-use avp_dataset::{ReplayBuffer, ACTION_DIM, FRAMES_PER_STEP, N_MELS, STATE_DIM};
+use avp_dataset::{ReplayBuffer, ACTION_DIM, FRAMES_PER_STEP, N_MELS};
 
 /// A replay buffer held in memory, ready for sampling.
 #[derive(Debug, Clone)]
 pub struct TrainData {
     pub n_points: usize,
     pub point_cloud: Vec<f32>,
+    /// Values per row of `state` (the policy's [`StateInput`]: measured, or measured and
+    /// commanded).
+    pub state_dim: usize,
     pub state: Vec<f32>,
     pub action: Vec<f32>,
     /// Quantised wire frames, steps × FRAMES_PER_STEP × N_MELS (empty when not loaded).
@@ -62,23 +65,24 @@ impl TrainData {
                 cfg.n_points
             )));
         }
-        if cfg.state_dim != STATE_DIM
-            || cfg.action_dim != ACTION_DIM
-            || (with_audio && cfg.n_mels != N_MELS)
-        {
+        let input = cfg.state_input()?;
+        if cfg.action_dim != ACTION_DIM || (with_audio && cfg.n_mels != N_MELS) {
             return Err(ModelError::BadConfig(
-                "state/action/mel widths differ from the dataset layout".into(),
+                "action/mel widths differ from the dataset layout".into(),
             ));
         }
         let rows = 0..buf.n_steps();
-        let episodes = (0..buf.n_episodes())
+        let episodes: Vec<Range<usize>> = (0..buf.n_episodes())
             .filter_map(|i| buf.episode_range(i))
             .collect();
+        let action = buf.read_action(rows.clone())?;
+        let state = input.rows(&buf.read_state(rows.clone())?, &action, &episodes);
         Ok(Self {
             n_points: buf.n_points(),
             point_cloud: buf.read_point_cloud(rows.clone())?,
-            state: buf.read_state(rows.clone())?,
-            action: buf.read_action(rows.clone())?,
+            state_dim: input.width(),
+            state,
+            action,
             audio_mel: if with_audio {
                 buf.read_audio_mel(rows)?
             } else {
@@ -91,7 +95,7 @@ impl TrainData {
     }
 
     pub fn n_steps(&self) -> usize {
-        self.state.len() / STATE_DIM
+        self.action.len() / ACTION_DIM
     }
 }
 
@@ -146,7 +150,7 @@ impl SequenceSampler {
             audio_frames: self.audio_frames,
             n_mels: N_MELS,
             n_points: data.n_points,
-            state_dim: STATE_DIM,
+            state_dim: data.state_dim,
             uses_audio: with_audio,
         })
     }
@@ -164,7 +168,7 @@ impl SequenceSampler {
         let rows = window.steps(newest, ep.start..=ep.end.saturating_sub(1));
         let cloud = data.n_points * 3;
         let steps = rows.map(|r| WindowStep {
-            state: &data.state[r * STATE_DIM..(r + 1) * STATE_DIM],
+            state: &data.state[r * data.state_dim..(r + 1) * data.state_dim],
             point_cloud: &data.point_cloud[r * cloud..(r + 1) * cloud],
             newest_frame: r * FRAMES_PER_STEP + FRAMES_PER_STEP - 1,
         });
@@ -239,7 +243,7 @@ impl SequenceSampler {
                 Tensor::from_slice(&mel_db).view([b, n, self.audio_frames as i64, N_MELS as i64])
             }),
             points: Tensor::from_slice(&points).view([b, n, data.n_points as i64, 3]),
-            state: Tensor::from_slice(&state).view([b, n, STATE_DIM as i64]),
+            state: Tensor::from_slice(&state).view([b, n, data.state_dim as i64]),
         };
         (
             obs,
@@ -487,7 +491,7 @@ impl<'a> BatchSource<'a> {
         Ok(Self {
             data,
             sampler,
-            state_norm: LimitsNormaliser::fit(&data.state, STATE_DIM),
+            state_norm: LimitsNormaliser::fit(&data.state, data.state_dim),
             action_norm: LimitsNormaliser::fit(&data.action, ACTION_DIM),
             cfg: cfg.clone(),
             with_audio,
@@ -919,7 +923,7 @@ pub fn pretrain_audio(opts: &PretrainOptions) -> Result<(f64, f64), ModelError> 
     cfg.validate()?;
     crate::reuse_freed_memory();
     let data = TrainData::load(&opts.data, cfg, true)?;
-    let state_norm = LimitsNormaliser::fit(&data.state, STATE_DIM);
+    let state_norm = LimitsNormaliser::fit(&data.state, data.state_dim);
     let action_norm = LimitsNormaliser::fit(&data.action, ACTION_DIM);
     let mut one_step = cfg.clone();
     one_step.n_obs = 1;
@@ -944,7 +948,9 @@ pub fn pretrain_audio(opts: &PretrainOptions) -> Result<(f64, f64), ModelError> 
             .ok_or_else(|| ModelError::Training("no audio in batch".into()))?;
         let loss = ae.loss(
             &mel.to_device(opts.device),
-            &obs.state.view([b, STATE_DIM as i64]).to_device(opts.device),
+            &obs.state
+                .view([b, data.state_dim as i64])
+                .to_device(opts.device),
         );
         let value = loss.double_value(&[]);
         if !value.is_finite() {

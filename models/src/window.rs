@@ -14,11 +14,78 @@
 //! - Each step's audio is the T frames ending with that step's newest frame
 //!   ([`ObservationWindow::frames`]), padded at the start by repeating the oldest frame held.
 //! - Audio in dB as dequantised from the wire, empty for a policy without audio; clouds N × 3;
-//!   states in the 10-D layout.
+//!   states as [`StateInput`] lays them out.
 
 use std::ops::RangeInclusive;
 
+use avp_protocol::layout::STATE_DIM;
+
 use crate::policy::{Observation, ObservationShape};
+
+/// What a policy's robot-state input holds at each step: the measured pose (the 10-D layout),
+/// or the measured pose and beside it the pose commanded at the step before (libfranka's
+/// `O_T_EE_d`: what the arm was last told to reach; in a store, the previous row's action).
+/// The commanded pose tells a policy how far a push it is ramping has got, which the measured
+/// pose of a door stalled in its gasket does not.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StateInput {
+    Measured,
+    MeasuredAndCommanded,
+}
+
+impl StateInput {
+    /// The input of a policy whose state has `state_dim` values (10 or 20).
+    pub fn of_width(state_dim: usize) -> Option<Self> {
+        match state_dim {
+            STATE_DIM => Some(Self::Measured),
+            w if w == 2 * STATE_DIM => Some(Self::MeasuredAndCommanded),
+            _ => None,
+        }
+    }
+
+    /// Values per step.
+    pub fn width(self) -> usize {
+        match self {
+            Self::Measured => STATE_DIM,
+            Self::MeasuredAndCommanded => 2 * STATE_DIM,
+        }
+    }
+
+    /// Appends a step's state to `out`: `measured`, then, for [`Self::MeasuredAndCommanded`],
+    /// `commanded`, or the measured pose again where nothing was commanded yet (an episode's
+    /// first step: the arm was told to stay where it is).
+    pub fn push(self, measured: &[f32], commanded: Option<&[f32]>, out: &mut Vec<f32>) {
+        out.extend_from_slice(measured);
+        if self == Self::MeasuredAndCommanded {
+            out.extend_from_slice(commanded.unwrap_or(measured));
+        }
+    }
+
+    /// A store's state rows as the policy reads them: `measured` (10 per row) with, for
+    /// [`Self::MeasuredAndCommanded`], each row's previous action (`action`, 10 per row) within
+    /// its episode beside it.
+    pub fn rows(
+        self,
+        measured: &[f32],
+        action: &[f32],
+        episodes: &[std::ops::Range<usize>],
+    ) -> Vec<f32> {
+        if self == Self::Measured {
+            return measured.to_vec();
+        }
+        fn row(v: &[f32], r: usize) -> &[f32] {
+            &v[r * STATE_DIM..(r + 1) * STATE_DIM]
+        }
+        let mut out = Vec::with_capacity(measured.len() * 2);
+        for ep in episodes {
+            for r in ep.clone() {
+                let commanded = (r > ep.start).then(|| row(action, r - 1));
+                self.push(row(measured, r), commanded, &mut out);
+            }
+        }
+        out
+    }
+}
 
 /// One observation step of a history, as the window reads it.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -129,6 +196,33 @@ mod tests {
             state_dim: 1,
             uses_audio,
         })
+    }
+
+    #[test]
+    fn the_commanded_pose_is_the_previous_action_of_the_same_episode() {
+        let row = |v: f32| [v; STATE_DIM];
+        let measured: Vec<f32> = [1.0, 2.0, 3.0, 4.0].iter().flat_map(|&v| row(v)).collect();
+        let action: Vec<f32> = [10.0, 20.0, 30.0, 40.0]
+            .iter()
+            .flat_map(|&v| row(v))
+            .collect();
+        let episodes = [0..2, 2..4];
+        let rows = StateInput::MeasuredAndCommanded.rows(&measured, &action, &episodes);
+        let firsts: Vec<(f32, f32)> = rows
+            .chunks(2 * STATE_DIM)
+            .map(|r| (r[0], r[STATE_DIM]))
+            .collect();
+        // An episode's first row was told to stay; the next row's command is the action before.
+        assert_eq!(firsts, [(1.0, 1.0), (2.0, 10.0), (3.0, 3.0), (4.0, 30.0)]);
+        assert_eq!(
+            StateInput::Measured.rows(&measured, &action, &episodes),
+            measured
+        );
+        assert_eq!(
+            StateInput::of_width(20),
+            Some(StateInput::MeasuredAndCommanded)
+        );
+        assert_eq!(StateInput::of_width(11), None);
     }
 
     #[test]

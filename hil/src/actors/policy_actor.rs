@@ -1,8 +1,9 @@
 //! A learned policy ([`avp_models::policy::Policy`]) as an [`Actor`]: the fast experimental
 //! path for closed-loop evaluation of a checkpoint in the simulator ([`crate::eval::policy_eval`]).
 //!
-//! Each control step it keeps the observation (the 10-D measured state, the point cloud and the
-//! ten wire frames of the step) and, every `replan_every` steps or when its plan runs out, asks
+//! Each control step it keeps the observation (the 10-D measured state — and, for a policy that
+//! reads it, the target it commanded the step before —, the point cloud and the ten wire frames
+//! of the step) and, every `replan_every` steps or when its plan runs out, asks
 //! the policy for a chunk from the last N_o steps, cut from that history by
 //! [`avp_models::window::ObservationWindow`] exactly as training cuts its windows
 //! (`avp_models::train::SequenceSampler`): each step's audio is the T wire frames that end with
@@ -25,7 +26,7 @@ use std::time::Instant;
 
 use avp_models::audio_encoder::dequantise_db;
 use avp_models::policy::{Observation as PolicyObservation, Policy};
-use avp_models::window::{ObservationWindow, WindowStep};
+use avp_models::window::{ObservationWindow, StateInput, WindowStep};
 use avp_models::ModelError;
 
 use crate::actors::actor::Actor;
@@ -56,7 +57,8 @@ pub struct PolicyStats {
 
 /// One observation step as the policy sees it.
 struct Step {
-    state: [f32; POSE_DIM],
+    /// The measured pose, and for a policy that reads it the pose commanded the step before.
+    state: Vec<f32>,
     cloud: Vec<f32>,
 }
 
@@ -64,6 +66,7 @@ struct Step {
 pub struct PolicyActor<'p> {
     policy: &'p Policy,
     window: ObservationWindow,
+    state_input: StateInput,
     settings: PolicySettings,
     steps: Vec<Step>,
     /// Every wire frame of the episode, oldest first.
@@ -83,10 +86,11 @@ impl<'p> PolicyActor<'p> {
     pub fn new(policy: &'p Policy, settings: PolicySettings) -> Result<Self, ModelError> {
         let shape = policy.observation_shape();
         let c = policy.config();
-        if shape.state_dim != POSE_DIM || c.action_dim != POSE_DIM {
+        let state_input = c.state_input()?;
+        if c.action_dim != POSE_DIM {
             return Err(ModelError::BadConfig(format!(
-                "policy has state/action widths {}/{}, the simulator's are {POSE_DIM}",
-                shape.state_dim, c.action_dim
+                "policy has {}-D actions, the simulator's are {POSE_DIM}-D",
+                c.action_dim
             )));
         }
         if shape.uses_audio && shape.n_mels != avp_edge::N_MELS {
@@ -99,6 +103,7 @@ impl<'p> PolicyActor<'p> {
         Ok(Self {
             policy,
             window: ObservationWindow::new(shape),
+            state_input,
             settings: PolicySettings {
                 replan_every: settings.replan_every.clamp(1, c.n_action_exec.max(1)),
                 ..settings
@@ -118,10 +123,14 @@ impl<'p> PolicyActor<'p> {
         &self.stats
     }
 
-    /// Appends a simulator observation to the history (what [`Actor::act`] does first).
-    pub fn push(&mut self, obs: &Observation) {
+    /// Appends a simulator observation to the history, with the target commanded the step
+    /// before (None at an episode's first step), as [`Actor::act`] does first.
+    pub fn push(&mut self, obs: &Observation, commanded: Option<&[f32; POSE_DIM]>) {
+        let mut state = Vec::with_capacity(self.state_input.width());
+        let commanded = commanded.map(|c| c.as_slice());
+        self.state_input.push(&obs.state, commanded, &mut state);
         self.steps.push(Step {
-            state: obs.state,
+            state,
             cloud: obs.point_cloud.iter().flatten().copied().collect(),
         });
         self.frames.extend_from_slice(&obs.audio.mel_q);
@@ -172,7 +181,8 @@ impl Actor for PolicyActor<'_> {
     }
 
     fn act(&mut self, obs: &Observation, _privileged: &Privileged) -> Pose {
-        self.push(obs);
+        let commanded = self.last_target.map(|p| p.to_vec10());
+        self.push(obs, commanded.as_ref());
         let hold = self
             .last_target
             .unwrap_or_else(|| Pose::from_vec10(&obs.state));
@@ -227,13 +237,17 @@ pub fn replay_observations(
     let mut actor = PolicyActor::new(policy, settings)?;
     let mut out = Vec::with_capacity(steps.len());
     for (k, s) in steps.iter().enumerate() {
-        actor.push(&Observation {
-            step: k,
-            time_s: k as f64 / f64::from(crate::sim::world::CONTROL_HZ),
-            state: s.state,
-            point_cloud: s.point_cloud.clone(),
-            audio: s.audio,
-        });
+        let commanded = k.checked_sub(1).map(|j| &steps[j].action);
+        actor.push(
+            &Observation {
+                step: k,
+                time_s: k as f64 / f64::from(crate::sim::world::CONTROL_HZ),
+                state: s.state,
+                point_cloud: s.point_cloud.clone(),
+                audio: s.audio,
+            },
+            commanded,
+        );
         // After a push the history has a newest step, so there is an observation.
         out.extend(actor.policy_observation());
     }

@@ -765,7 +765,7 @@ pub fn first_chunk_deviation(a: &Policy, b: &Policy) -> Result<f64, ModelError> 
     let mut world = World::new(spec, a.config().n_points);
     let obs = world.observe(0);
     let mut ctl = PolicyActor::new(a, settings_for(&spec, 1))?;
-    ctl.push(&obs);
+    ctl.push(&obs, None);
     let o = ctl
         .policy_observation()
         .ok_or_else(|| ModelError::BadConfig("no observation".into()))?;
@@ -782,8 +782,9 @@ pub fn first_chunk_deviation(a: &Policy, b: &Policy) -> Result<f64, ModelError> 
 pub mod fixtures {
     use std::path::Path;
 
-    use avp_models::fixtures::random_tiny_checkpoint;
+    use avp_models::fixtures::random_tiny_checkpoint_with;
     use avp_models::normaliser::LimitsNormaliser;
+    use avp_models::window::StateInput;
     use avp_models::{FusionKind, PolicyConfig};
 
     use crate::actors::actor::Actor;
@@ -824,6 +825,11 @@ pub mod fixtures {
     /// For tests and smoke runs: an untrained tiny checkpoint whose normalisers span the first
     /// expert steps (so its random actions stay near the start pose).
     pub fn tiny_checkpoint(dir: &Path, fusion: FusionKind) -> PolicyConfig {
+        tiny_checkpoint_with(dir, StateInput::Measured, fusion)
+    }
+
+    /// [`tiny_checkpoint`] for a policy whose state input is `input`.
+    pub fn tiny_checkpoint_with(dir: &Path, input: StateInput, fusion: FusionKind) -> PolicyConfig {
         let (_, actions) = expert_steps(pour_spec(5), PolicyConfig::tiny().n_points, 20);
         let flat: Vec<f32> = actions.iter().flatten().copied().collect();
         let mut norm = LimitsNormaliser::fit(&flat, 10);
@@ -837,7 +843,7 @@ pub mod fixtures {
         }
         norm.min[9] = norm.min[9].clamp(0.0, 1.0);
         norm.max[9] = norm.max[9].clamp(0.0, 1.0);
-        random_tiny_checkpoint(dir, fusion, norm, 3).expect("tiny checkpoint saved")
+        random_tiny_checkpoint_with(dir, input, fusion, norm, 3).expect("tiny checkpoint saved")
     }
 }
 

@@ -8,6 +8,10 @@
 //! (a training or a collection that was cut off resumes from its own checkpoint), so the run
 //! can span as many sittings as it takes; the tables are rewritten from the finished cells
 //! after every cell, so a half-done run already shows its first figures.
+//!
+//! Only `run.json`, `cells/` and the tables need to travel for a run to go on elsewhere: a
+//! store or a policy a pending cell needs and the folder lacks is made again by its own cell's
+//! recipe (a store from the same seeds is the same store, and is checked against its record).
 
 pub mod latents;
 pub mod plan;
@@ -321,18 +325,21 @@ impl RunDir {
         let start = Instant::now();
         let mut result = match *cell {
             Cell::Collect { task } => self.collect(task, budget, threads)?,
-            Cell::Train { task, fusion, seed } => self.train(task, fusion, seed, budget, device)?,
+            Cell::Train { task, fusion, seed } => {
+                self.ensure_data(task, budget, threads)?;
+                self.train(task, fusion, seed, budget, device)?
+            }
             Cell::Eval {
                 task,
                 fusion,
                 seed,
                 container,
             } => {
-                let policy = self.training(task, fusion, seed).join("policy");
+                let policy = self.ensure_policy(task, fusion, seed, budget, device, threads)?;
                 evaluate(&policy, task, container, budget, device, threads)?
             }
             Cell::Mi { task, fusion, seed } => {
-                let policy = self.training(task, fusion, seed).join("policy");
+                let policy = self.ensure_policy(task, fusion, seed, budget, device, threads)?;
                 mutual_information(&policy, task, budget, device)?
             }
         };
@@ -344,6 +351,67 @@ impl RunDir {
             | CellResult::Mi { seconds: s, .. } => *s = seconds,
         }
         Ok(result)
+    }
+
+    /// Makes sure a training finds its demonstrations. A run folder carried to another machine
+    /// keeps its records (`run.json`, `cells/`) but not its stores, so a store recorded as
+    /// collected is collected again — same seeds, so the same store — and held to its record.
+    fn ensure_data(&self, task: TaskKind, budget: &Budget, threads: usize) -> Result<(), HilError> {
+        let recorded = self.finished(&Cell::Collect { task })?;
+        let Some(CellResult::Collect {
+            episodes,
+            steps,
+            failures,
+            ..
+        }) = recorded
+        else {
+            return Ok(());
+        };
+        if self.data(task).exists() {
+            return Ok(());
+        }
+        eprintln!("{task}: the demonstrations are not here; collecting them again");
+        let again = self.collect(task, budget, threads)?;
+        match again {
+            CellResult::Collect {
+                episodes: e,
+                steps: s,
+                failures: f,
+                ..
+            } if (e, s, f) == (episodes, steps, failures) => Ok(()),
+            other => Err(HilError::Runtime(format!(
+                "{task}: the demonstrations collected again differ from the run's record \
+                 ({episodes} episodes, {steps} steps, {failures} failed; now {other:?}): the \
+                 simulator changed since the run began, so start another --out"
+            ))),
+        }
+    }
+
+    /// The trained policy an evaluation reads, trained again when the run folder came without
+    /// it (its training cell's record is replaced by the new training's).
+    fn ensure_policy(
+        &self,
+        task: TaskKind,
+        fusion: FusionKind,
+        seed: u64,
+        budget: &Budget,
+        device: &str,
+        threads: usize,
+    ) -> Result<PathBuf, HilError> {
+        let policy = self.training(task, fusion, seed).join("policy");
+        let cell = Cell::Train { task, fusion, seed };
+        if policy.exists() || self.finished(&cell)?.is_none() {
+            return Ok(policy);
+        }
+        eprintln!("{}: the policy is not here; training it again", cell.id());
+        let start = Instant::now();
+        self.ensure_data(task, budget, threads)?;
+        let mut result = self.train(task, fusion, seed, budget, device)?;
+        if let CellResult::Train { seconds, .. } = &mut result {
+            *seconds = start.elapsed().as_secs_f64();
+        }
+        self.record(&cell, &result)?;
+        Ok(policy)
     }
 
     fn collect(
@@ -388,7 +456,9 @@ impl RunDir {
         budget: &Budget,
         device: &str,
     ) -> Result<CellResult, HilError> {
-        let config = PolicyConfig::by_name(&budget.config).map_err(model_error)?;
+        let config = PolicyConfig::by_name(&budget.config)
+            .map_err(model_error)?
+            .with_state_input(budget.state_input(task));
         let mut opts = TrainOptions::new(
             self.data(task),
             config,

@@ -1,6 +1,7 @@
 //! What an experiment runs: its budget (the same for every variant) and its cells, in the order
 //! that gives every table a first figure as early as possible (one training seed after another).
 
+use avp_models::window::StateInput;
 use avp_models::FusionKind;
 use serde::{Deserialize, Serialize};
 
@@ -38,6 +39,9 @@ pub struct Budget {
     /// DART noise of the demonstrations, per task (the recipe's).
     pub pour_noise: f64,
     pub cabinet_noise: f64,
+    /// Whether the cabinet's policies read the commanded pose beside the measured one (the
+    /// recipe's: a push ramped against a stalled door is not in the measured pose).
+    pub cabinet_commanded_pose: bool,
     /// Points per cloud.
     pub points: usize,
     /// Policy configuration (`small`, or `tiny` for `--quick`).
@@ -62,6 +66,7 @@ impl Budget {
             demos: 100,
             pour_noise: 1.0,
             cabinet_noise: 0.5,
+            cabinet_commanded_pose: true,
             points: 256,
             config: "small".into(),
             steps: 1500,
@@ -87,6 +92,14 @@ impl Budget {
             mi_episodes: 1,
             max_episode_s: Some(1.0),
             ..Self::full()
+        }
+    }
+
+    /// What a task's policies read as their state.
+    pub fn state_input(&self, task: TaskKind) -> StateInput {
+        match task {
+            TaskKind::Cabinet if self.cabinet_commanded_pose => StateInput::MeasuredAndCommanded,
+            _ => StateInput::Measured,
         }
     }
 

@@ -11,6 +11,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use avp_models::train::{self, PretrainOptions, TrainOptions};
+use avp_models::window::StateInput;
 use avp_models::{FusionKind, PolicyConfig};
 
 use crate::BadInput;
@@ -29,6 +30,10 @@ pub struct Args {
     /// Override the configuration's audio spectral branch: mean_max or positional.
     #[arg(long)]
     pub audio_spectral: Option<String>,
+    /// Give the policy, beside each step's measured pose, the pose commanded at the step
+    /// before (libfranka's O_T_EE_d; in the store, the previous row's action).
+    #[arg(long)]
+    pub commanded_pose: bool,
     /// Output folder (policy/ and checkpoints/ go inside).
     #[arg(long)]
     pub out: PathBuf,
@@ -70,6 +75,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut config = PolicyConfig::by_name(&args.config)?;
     if let Some(name) = &args.audio_spectral {
         config.audio_spectral = name.parse()?;
+    }
+    if args.commanded_pose {
+        config = config.with_state_input(StateInput::MeasuredAndCommanded);
     }
     let fusion: FusionKind = args.fusion.parse()?;
     let device = avp_models::policy::parse_device(&args.device)?;

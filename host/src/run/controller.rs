@@ -411,6 +411,10 @@ impl Controller {
             .supervisor
             .submit_chunk(&timed)
             .map_err(Rejection::from);
+        if result.is_ok() {
+            // What the arm is now told, for a policy that reads its commanded pose.
+            self.history.push_commanded(&timed);
+        }
         (timed, result)
     }
 
@@ -589,6 +593,7 @@ mod tests {
                 n_mels: 64,
                 n_points: 4,
                 uses_audio: false,
+                state_input: avp_models::window::StateInput::Measured,
                 step: CONTROL_PERIOD,
             },
             inference_budget: Seconds(0.1),

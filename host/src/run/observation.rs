@@ -14,7 +14,11 @@
 //! - **point cloud**: the newest cloud at or before `s`.
 //! - **robot state**: the newest state at or before `s`, as the 10-D layout of the root
 //!   ARCHITECTURE.md ("Contracts"): position, the first two columns of the rotation matrix,
-//!   closure.
+//!   closure. A policy that also reads the commanded pose
+//!   ([`StateInput::MeasuredAndCommanded`]) gets beside it the target the controller had
+//!   commanded for the step before (the newest accepted target stamped at or before
+//!   `s − 50 ms`, as a store's row reads its previous row's action), or the measured pose
+//!   where nothing was commanded yet.
 //!
 //! A step whose time the history cannot serve yet (no frame, cloud or state at or before it:
 //! the first 100 ms of a run, or of the audio after a restart) repeats the first step that it
@@ -32,11 +36,11 @@
 use std::collections::VecDeque;
 
 use avp_models::policy::{Observation, ObservationShape};
-use avp_models::window::{ObservationWindow, WindowStep};
+use avp_models::window::{ObservationWindow, StateInput, WindowStep};
 use avp_protocol::nuc_link::{ErrorFlags, RobotMode};
 
 use crate::edge_link::TimedFrame;
-use crate::motion::{Action, Pose, Seconds, ACTION_DIM, CONTROL_PERIOD};
+use crate::motion::{Action, Pose, Seconds, TimedAction, TimedActions, CONTROL_PERIOD};
 
 /// A preprocessed point cloud: N points, robot base frame, metres.
 #[derive(Debug, Clone, PartialEq)]
@@ -104,6 +108,8 @@ pub struct ObservationLayout {
     pub n_points: usize,
     /// Whether the policy reads audio at all.
     pub uses_audio: bool,
+    /// What each step's state holds.
+    pub state_input: StateInput,
     /// Time between observation steps (100 ms).
     pub step: Seconds,
 }
@@ -117,6 +123,8 @@ impl ObservationLayout {
             n_mels: shape.n_mels,
             n_points: shape.n_points,
             uses_audio: shape.uses_audio,
+            // A width that is neither is refused by the policy itself, chunk by chunk.
+            state_input: StateInput::of_width(shape.state_dim).unwrap_or(StateInput::Measured),
             step: CONTROL_PERIOD,
         }
     }
@@ -128,7 +136,7 @@ impl ObservationLayout {
             audio_frames: self.audio_frames,
             n_mels: self.n_mels,
             n_points: self.n_points,
-            state_dim: ACTION_DIM,
+            state_dim: self.state_input.width(),
             uses_audio: self.uses_audio,
         })
     }
@@ -168,12 +176,17 @@ pub struct History {
     audio_restarts: u64,
     clouds: VecDeque<TimedCloud>,
     states: VecDeque<TimedState>,
+    /// The targets of the accepted chunks, a newer chunk's replacing the older's from its
+    /// first stamp on.
+    commanded: VecDeque<TimedAction>,
 }
 
 /// Clouds kept: a few control steps' worth.
 const CLOUDS_KEPT: usize = 16;
 /// Robot states kept: 2 s at 1 kHz, far more than N_o steps reach back.
 const STATES_KEPT: usize = 2000;
+/// Commanded targets kept: a few chunks' worth.
+const COMMANDED_KEPT: usize = 64;
 
 impl History {
     /// Empty histories for `layout`.
@@ -185,6 +198,7 @@ impl History {
             audio_restarts: 0,
             clouds: VecDeque::new(),
             states: VecDeque::new(),
+            commanded: VecDeque::new(),
         }
     }
 
@@ -215,6 +229,27 @@ impl History {
             Sample::Cloud(c) => insert_sorted(&mut self.clouds, c, |c| c.t.0, CLOUDS_KEPT),
             Sample::Robot(s) => insert_sorted(&mut self.states, s, |s| s.t.0, STATES_KEPT),
         }
+    }
+
+    /// Records the targets of an accepted chunk: from its first stamp on they replace what an
+    /// older chunk had commanded.
+    pub fn push_commanded(&mut self, targets: &TimedActions) {
+        let Some(first) = targets.actions.first() else {
+            return;
+        };
+        let keep = self.commanded.partition_point(|a| a.t.0 < first.t.0 - 1e-6);
+        self.commanded.truncate(keep);
+        self.commanded.extend(targets.actions.iter().copied());
+        let excess = self.commanded.len().saturating_sub(COMMANDED_KEPT);
+        self.commanded.drain(..excess);
+    }
+
+    /// The target commanded for the step before `s`: the newest stamped at or before
+    /// `s` − half a step.
+    pub fn commanded_before(&self, s: Seconds) -> Option<&Action> {
+        let until = s.0 - self.layout.step.0 / 2.0;
+        let n = self.commanded.partition_point(|a| a.t.0 <= until);
+        n.checked_sub(1).map(|i| &self.commanded[i].action)
     }
 
     /// Forgets every audio frame: the next window starts with the next frame, padded as at
@@ -304,8 +339,11 @@ impl History {
             if cloud.points.len() != l.n_points {
                 return Err(NotReady::CloudSize);
             }
-            let state = self.state_at(s, t).ok_or(NotReady::RobotState)?;
-            steps.push((state.vector(), cloud, newest_frame));
+            let measured = self.state_at(s, t).ok_or(NotReady::RobotState)?.vector();
+            let mut state = Vec::with_capacity(l.state_input.width());
+            let commanded = self.commanded_before(s).map(|a| a.as_slice());
+            l.state_input.push(&measured, commanded, &mut state);
+            steps.push((state, cloud, newest_frame));
         }
         let steps = steps.iter().map(|(state, cloud, newest_frame)| WindowStep {
             state,
@@ -369,6 +407,7 @@ fn at_or_before_index<T, K: PartialOrd>(
 mod tests {
     use super::*;
     use crate::edge_link::FrameRecord;
+    use crate::motion::ACTION_DIM;
     use nalgebra::{UnitQuaternion, Vector3};
 
     fn layout() -> ObservationLayout {
@@ -378,6 +417,7 @@ mod tests {
             n_mels: 64,
             n_points: 2,
             uses_audio: true,
+            state_input: StateInput::Measured,
             step: CONTROL_PERIOD,
         }
     }
@@ -471,6 +511,24 @@ mod tests {
         assert_eq!(obs.mel_db[0], 0.0, "padded with the oldest");
         assert_eq!(obs.point_cloud, [2.0; 12]);
         assert_eq!((obs.state[0], obs.state[10]), (0.5, 0.5));
+    }
+
+    #[test]
+    fn a_newer_chunk_replaces_what_was_commanded_from_its_first_stamp_on() {
+        let mut h = History::new(layout());
+        let chunk = |t0: f64, x: f32| {
+            let a: Vec<Action> = (0..3).map(|k| [x + k as f32; ACTION_DIM]).collect();
+            TimedActions::uniform(Seconds(t0), CONTROL_PERIOD, &a)
+        };
+        assert!(h.commanded_before(Seconds(1.0)).is_none());
+        h.push_commanded(&chunk(1.0, 10.0)); // 10 @ 1.0, 11 @ 1.1, 12 @ 1.2
+        h.push_commanded(&chunk(1.1, 20.0)); // 20 @ 1.1, 21 @ 1.2, 22 @ 1.3
+        let at = |t: f64| h.commanded_before(Seconds(t)).map(|a| a[0]);
+        // Nothing was commanded half a step before 1.0; the step before 1.1 was told 10.
+        assert_eq!(at(1.04), None);
+        assert_eq!(at(1.1), Some(10.0));
+        assert_eq!(at(1.2), Some(20.0));
+        assert_eq!(at(1.4), Some(22.0));
     }
 
     #[test]

@@ -216,6 +216,7 @@ impl Recorder {
             n_mels: N_MELS,
             n_points,
             uses_audio,
+            state_input: avp_models::window::StateInput::Measured,
             step: CONTROL_PERIOD,
         };
         let resumed = writer.n_episodes() as u64;
