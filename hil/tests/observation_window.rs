@@ -74,7 +74,7 @@ fn record(n: usize, n_points: usize) -> Vec<Recorded> {
 fn train_data(steps: &[Recorded], n_points: usize, input: StateInput) -> TrainData {
     let measured: Vec<f32> = steps.iter().flat_map(|s| s.obs.state).collect();
     let action: Vec<f32> = steps.iter().flat_map(|s| s.action).collect();
-    let episodes = [0..steps.len()];
+    let episodes: Vec<std::ops::Range<usize>> = std::iter::once(0..steps.len()).collect();
     TrainData {
         n_points,
         point_cloud: steps
@@ -88,7 +88,7 @@ fn train_data(steps: &[Recorded], n_points: usize, input: StateInput) -> TrainDa
             .iter()
             .flat_map(|s| s.obs.audio.mel_q.iter().flatten().copied())
             .collect(),
-        episodes: std::iter::once(0..steps.len()).collect(),
+        episodes,
         fingerprint: String::new(),
         path: String::new(),
     }
