@@ -138,6 +138,11 @@ fn with_the_commanded_pose_too() {
     identical_inputs(StateInput::MeasuredAndCommanded);
 }
 
+#[test]
+fn with_the_push_offset_too() {
+    identical_inputs(StateInput::MeasuredAndPushOffset);
+}
+
 fn identical_inputs(input: StateInput) {
     avp_models::set_num_threads(1);
     let dir = tempfile::tempdir().unwrap();

@@ -314,14 +314,16 @@ impl PolicyConfig {
     }
 
     /// What the state input holds: 10 values per step are the measured pose, 20 the measured
-    /// and the commanded pose ([`StateInput`]).
+    /// and the commanded pose, 11 the measured pose and the push offset ([`StateInput`]).
     pub fn state_input(&self) -> Result<StateInput, ModelError> {
         StateInput::of_width(self.state_dim).ok_or_else(|| {
             ModelError::BadConfig(format!(
-                "state_dim {} is neither the measured pose ({}) nor measured and commanded ({})",
+                "state_dim {} is not the measured pose ({}), measured and commanded ({}) or \
+                 measured and push offset ({})",
                 self.state_dim,
                 StateInput::Measured.width(),
-                StateInput::MeasuredAndCommanded.width()
+                StateInput::MeasuredAndCommanded.width(),
+                StateInput::MeasuredAndPushOffset.width()
             ))
         })
     }

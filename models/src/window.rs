@@ -27,20 +27,45 @@ use crate::policy::{Observation, ObservationShape};
 /// `O_T_EE_d`: what the arm was last told to reach; in a store, the previous row's action).
 /// The commanded pose tells a policy how far a push it is ramping has got, which the measured
 /// pose of a door stalled in its gasket does not.
+///
+/// [`Self::MeasuredAndPushOffset`] keeps of the commanded pose only how far its position lies
+/// from the measured one (m): the impedance's force over its stiffness, which a Panda's
+/// external-force estimate (`O_F_ext_hat_K`) also reports. It says how hard the arm pushes but
+/// not which way it is going, so a policy cannot read its own last action back from it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum StateInput {
     Measured,
     MeasuredAndCommanded,
+    MeasuredAndPushOffset,
+}
+
+impl std::str::FromStr for StateInput {
+    type Err = crate::ModelError;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "measured" => Ok(Self::Measured),
+            "commanded" => Ok(Self::MeasuredAndCommanded),
+            "push_offset" => Ok(Self::MeasuredAndPushOffset),
+            _ => Err(crate::ModelError::UnknownName {
+                what: "state input",
+                name: s.to_string(),
+                known: "measured, commanded, push_offset".into(),
+            }),
+        }
+    }
 }
 
 impl StateInput {
-    /// The input of a policy whose state has `state_dim` values (10 or 20).
+    /// The input of a policy whose state has `state_dim` values (10, 20 or 11).
     pub fn of_width(state_dim: usize) -> Option<Self> {
-        match state_dim {
-            STATE_DIM => Some(Self::Measured),
-            w if w == 2 * STATE_DIM => Some(Self::MeasuredAndCommanded),
-            _ => None,
-        }
+        [
+            Self::Measured,
+            Self::MeasuredAndCommanded,
+            Self::MeasuredAndPushOffset,
+        ]
+        .into_iter()
+        .find(|s| s.width() == state_dim)
     }
 
     /// Values per step.
@@ -48,16 +73,23 @@ impl StateInput {
         match self {
             Self::Measured => STATE_DIM,
             Self::MeasuredAndCommanded => 2 * STATE_DIM,
+            Self::MeasuredAndPushOffset => STATE_DIM + 1,
         }
     }
 
-    /// Appends a step's state to `out`: `measured`, then, for [`Self::MeasuredAndCommanded`],
-    /// `commanded`, or the measured pose again where nothing was commanded yet (an episode's
-    /// first step: the arm was told to stay where it is).
+    /// Appends a step's state to `out`: `measured`, then `commanded` (or how far its position
+    /// lies from the measured one); where nothing was commanded yet (an episode's first step)
+    /// the measured pose stands for it: the arm was told to stay where it is.
     pub fn push(self, measured: &[f32], commanded: Option<&[f32]>, out: &mut Vec<f32>) {
         out.extend_from_slice(measured);
-        if self == Self::MeasuredAndCommanded {
-            out.extend_from_slice(commanded.unwrap_or(measured));
+        let commanded = commanded.unwrap_or(measured);
+        match self {
+            Self::Measured => {}
+            Self::MeasuredAndCommanded => out.extend_from_slice(commanded),
+            Self::MeasuredAndPushOffset => {
+                let d2: f32 = (0..3).map(|i| (commanded[i] - measured[i]).powi(2)).sum();
+                out.push(d2.sqrt());
+            }
         }
     }
 
@@ -73,10 +105,11 @@ impl StateInput {
         if self == Self::Measured {
             return measured.to_vec();
         }
+        let rows = measured.len() / STATE_DIM;
         fn row(v: &[f32], r: usize) -> &[f32] {
             &v[r * STATE_DIM..(r + 1) * STATE_DIM]
         }
-        let mut out = Vec::with_capacity(measured.len() * 2);
+        let mut out = Vec::with_capacity(rows * self.width());
         for ep in episodes {
             for r in ep.clone() {
                 let commanded = (r > ep.start).then(|| row(action, r - 1));
@@ -218,11 +251,22 @@ mod tests {
             StateInput::Measured.rows(&measured, &action, &episodes),
             measured
         );
+        let offsets: Vec<f32> = StateInput::MeasuredAndPushOffset
+            .rows(&measured, &action, &episodes)
+            .chunks(STATE_DIM + 1)
+            .map(|r| r[STATE_DIM])
+            .collect();
+        let d = 3f32.sqrt();
+        assert_eq!(offsets, [0.0, 8.0 * d, 0.0, 26.0 * d]);
         assert_eq!(
             StateInput::of_width(20),
             Some(StateInput::MeasuredAndCommanded)
         );
-        assert_eq!(StateInput::of_width(11), None);
+        assert_eq!(
+            StateInput::of_width(11),
+            Some(StateInput::MeasuredAndPushOffset)
+        );
+        assert_eq!(StateInput::of_width(12), None);
     }
 
     #[test]

@@ -458,7 +458,7 @@ impl RunDir {
     ) -> Result<CellResult, HilError> {
         let config = PolicyConfig::by_name(&budget.config)
             .map_err(model_error)?
-            .with_state_input(budget.state_input(task));
+            .with_state_input(budget.state_input(task).map_err(model_error)?);
         let mut opts = TrainOptions::new(
             self.data(task),
             config,

@@ -2,7 +2,7 @@
 //! that gives every table a first figure as early as possible (one training seed after another).
 
 use avp_models::window::StateInput;
-use avp_models::FusionKind;
+use avp_models::{FusionKind, ModelError};
 use serde::{Deserialize, Serialize};
 
 use crate::sim::container::ContainerId;
@@ -39,9 +39,10 @@ pub struct Budget {
     /// DART noise of the demonstrations, per task (the recipe's).
     pub pour_noise: f64,
     pub cabinet_noise: f64,
-    /// Whether the cabinet's policies read the commanded pose beside the measured one (the
-    /// recipe's: a push ramped against a stalled door is not in the measured pose).
-    pub cabinet_commanded_pose: bool,
+    /// What the cabinet's policies read beside the measured pose (`measured`, `commanded`,
+    /// `push_offset`): the recipe's push offset, as a push ramped against a stalled door is not
+    /// in the measured pose.
+    pub cabinet_state_input: String,
     /// Points per cloud.
     pub points: usize,
     /// Policy configuration (`small`, or `tiny` for `--quick`).
@@ -66,7 +67,7 @@ impl Budget {
             demos: 100,
             pour_noise: 1.0,
             cabinet_noise: 0.5,
-            cabinet_commanded_pose: true,
+            cabinet_state_input: "push_offset".into(),
             points: 256,
             config: "small".into(),
             steps: 1500,
@@ -96,10 +97,10 @@ impl Budget {
     }
 
     /// What a task's policies read as their state.
-    pub fn state_input(&self, task: TaskKind) -> StateInput {
+    pub fn state_input(&self, task: TaskKind) -> Result<StateInput, ModelError> {
         match task {
-            TaskKind::Cabinet if self.cabinet_commanded_pose => StateInput::MeasuredAndCommanded,
-            _ => StateInput::Measured,
+            TaskKind::Cabinet => self.cabinet_state_input.parse(),
+            TaskKind::Pour => Ok(StateInput::Measured),
         }
     }
 

@@ -30,10 +30,12 @@ pub struct Args {
     /// Override the configuration's audio spectral branch: mean_max or positional.
     #[arg(long)]
     pub audio_spectral: Option<String>,
-    /// Give the policy, beside each step's measured pose, the pose commanded at the step
-    /// before (libfranka's O_T_EE_d; in the store, the previous row's action).
-    #[arg(long)]
-    pub commanded_pose: bool,
+    /// What the policy reads as the robot's state: measured (the pose), commanded (beside it
+    /// the pose commanded the step before, libfranka's O_T_EE_d; in a store the previous row's
+    /// action) or push_offset (beside it only how far that commanded position lies from the
+    /// measured one).
+    #[arg(long, default_value = "measured")]
+    pub state_input: String,
     /// Output folder (policy/ and checkpoints/ go inside).
     #[arg(long)]
     pub out: PathBuf,
@@ -76,9 +78,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(name) = &args.audio_spectral {
         config.audio_spectral = name.parse()?;
     }
-    if args.commanded_pose {
-        config = config.with_state_input(StateInput::MeasuredAndCommanded);
-    }
+    config = config.with_state_input(args.state_input.parse::<StateInput>()?);
     let fusion: FusionKind = args.fusion.parse()?;
     let device = avp_models::policy::parse_device(&args.device)?;
     if let Some(n) = args.threads {
