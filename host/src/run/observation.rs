@@ -14,8 +14,8 @@
 //! - **point cloud**: the newest cloud at or before `s`.
 //! - **robot state**: the newest state at or before `s`, as the 10-D layout of the root
 //!   ARCHITECTURE.md ("Contracts"): position, the first two columns of the rotation matrix,
-//!   closure. A policy that also reads the commanded pose
-//!   ([`StateInput::MeasuredAndCommanded`]) gets beside it the target the controller had
+//!   closure. A policy that also reads the commanded pose ([`StateInput`]: the pose, or only
+//!   how far it lies from the measured one) gets beside it the target the controller had
 //!   commanded for the step before (the newest accepted target stamped at or before
 //!   `s − 50 ms`, as a store's row reads its previous row's action), or the measured pose
 //!   where nothing was commanded yet.
@@ -123,7 +123,7 @@ impl ObservationLayout {
             n_mels: shape.n_mels,
             n_points: shape.n_points,
             uses_audio: shape.uses_audio,
-            // A width that is neither is refused by the policy itself, chunk by chunk.
+            // Any other width is refused by the policy itself, chunk by chunk.
             state_input: StateInput::of_width(shape.state_dim).unwrap_or(StateInput::Measured),
             step: CONTROL_PERIOD,
         }
