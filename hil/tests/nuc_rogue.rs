@@ -478,6 +478,9 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_genuine_session() {
                 forged_recovers[0].clone(),
             ])
             .collect();
+        // Counted from the pause: the watchdog (50 ms) may hold while the wait below makes sure
+        // the link has been quiet for 50 ms.
+        let holds_at_pause = nuc.stats().watchdog_holds;
         paused.store(true, Ordering::SeqCst);
         // The streamer sends under the lock: once it is free, no setpoint follows.
         drop(genuine.lock().unwrap());
@@ -568,7 +571,7 @@ fn a_rogue_sender_never_moves_the_arm_nor_stops_the_genuine_session() {
         assert_eq!(after.setpoints_applied, before.setpoints_applied);
         assert!(after.ticks_at_drain_limit > before.ticks_at_drain_limit);
         // The watchdog held within its period, by the NUC's clock and by the host's.
-        assert_eq!(after.watchdog_holds, before.watchdog_holds + 1);
+        assert_eq!(after.watchdog_holds, holds_at_pause + 1);
         let nuc_ms = after.watchdog_hold_after_us as f64 / 1e3;
         let g = genuine.lock().unwrap();
         let host_ms = (g.held_at.unwrap() - g.last_sent.unwrap()).as_secs_f64() * 1e3;
