@@ -259,6 +259,8 @@ impl PolicyConfig {
                 return bad(format!("{name} = {value} must be between {lo} and {hi}"));
             }
         }
+        // The host builds each step's state from its width: no other width has a meaning.
+        self.state_input()?;
         if !(1..=MAX_LEVELS).contains(&self.down_dims.len()) {
             return bad(format!(
                 "down_dims has {} levels, expected 1 to {MAX_LEVELS}",

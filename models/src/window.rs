@@ -57,15 +57,16 @@ impl std::str::FromStr for StateInput {
 }
 
 impl StateInput {
+    /// Every state input.
+    pub const ALL: [Self; 3] = [
+        Self::Measured,
+        Self::MeasuredAndCommanded,
+        Self::MeasuredAndPushOffset,
+    ];
+
     /// The input of a policy whose state has `state_dim` values (10, 20 or 11).
     pub fn of_width(state_dim: usize) -> Option<Self> {
-        [
-            Self::Measured,
-            Self::MeasuredAndCommanded,
-            Self::MeasuredAndPushOffset,
-        ]
-        .into_iter()
-        .find(|s| s.width() == state_dim)
+        Self::ALL.into_iter().find(|s| s.width() == state_dim)
     }
 
     /// Values per step.

@@ -90,6 +90,11 @@ fn hostile_manifests_are_one_line_errors() {
             "state_dim = 0",
             Box::new(|m| m["config"]["state_dim"] = json!(0)),
         ),
+        // Within the bound, but no state the host can build.
+        (
+            "state_dim = 13",
+            Box::new(|m| m["config"]["state_dim"] = json!(13)),
+        ),
         (
             "short normaliser",
             Box::new(|m| m["action_normaliser"]["max"] = json!(vec![1.0; 3])),
@@ -158,4 +163,18 @@ fn the_parameter_bound_holds_for_every_fusion() {
         }
     }
     assert!(PolicyConfig::dp3().parameter_bound() <= MAX_PARAMETERS as u128);
+}
+
+/// Only the state widths the host can build validate: 13 values per step mean nothing.
+#[test]
+fn a_state_width_the_host_cannot_build_is_refused() {
+    for input in avp_models::window::StateInput::ALL {
+        PolicyConfig::tiny().with_state_input(input).validate().unwrap();
+    }
+    let odd = PolicyConfig {
+        state_dim: 13,
+        ..PolicyConfig::tiny()
+    };
+    let err = odd.validate().unwrap_err();
+    assert!(err.is_bad_input() && err.to_string().contains("state_dim 13"), "{err}");
 }

@@ -706,7 +706,7 @@ fn checkpoint_dir(path: &Path) -> PathBuf {
 
 /// Writes the checkpoint at `src` to `dst` with f16 weights (the loader copies them into the
 /// f32 network) and a manifest whose sha256 matches; then loads both and compares their first
-/// chunk on a simulated pouring observation.
+/// chunks ([`first_chunk_deviation`]).
 pub fn export_f16(src: &Path, dst: &Path, overwrite: bool) -> Result<ExportReport, HilError> {
     let src = checkpoint_dir(src);
     let cerr = |e: avp_models::CheckpointError| model_error(e.into());
@@ -755,27 +755,33 @@ pub fn export_f16(src: &Path, dst: &Path, overwrite: bool) -> Result<ExportRepor
     })
 }
 
-/// Largest difference between two policies' first chunks of a pouring episode (seed 0, cup i).
+/// Largest difference between two policies' first chunks, over the first observation of a
+/// pouring episode and of a cabinet episode (seed 0): a checkpoint does not say its task.
 pub fn first_chunk_deviation(a: &Policy, b: &Policy) -> Result<f64, ModelError> {
-    let spec = EpisodeSpec {
-        task: TaskKind::Pour,
-        container: ContainerId::I,
-        seed: 0,
-    };
-    let mut world = World::new(spec, a.config().n_points);
-    let obs = world.observe(0);
-    let mut ctl = PolicyActor::new(a, settings_for(&spec, 1))?;
-    ctl.push(&obs, None);
-    let o = ctl
-        .policy_observation()
-        .ok_or_else(|| ModelError::BadConfig("no observation".into()))?;
-    let (ca, cb) = (a.act(&o, 7)?, b.act(&o, 7)?);
-    Ok(ca
-        .actions
-        .iter()
-        .zip(&cb.actions)
-        .map(|(x, y)| (x - y).abs() as f64)
-        .fold(0.0, f64::max))
+    let mut most = 0.0f64;
+    for task in [TaskKind::Pour, TaskKind::Cabinet] {
+        let spec = EpisodeSpec {
+            task,
+            container: ContainerId::I,
+            seed: 0,
+        };
+        let mut world = World::new(spec, a.config().n_points);
+        let obs = world.observe(0);
+        let mut ctl = PolicyActor::new(a, settings_for(&spec, 1))?;
+        ctl.push(&obs, None);
+        let o = ctl
+            .policy_observation()
+            .ok_or_else(|| ModelError::BadConfig("no observation".into()))?;
+        let (ca, cb) = (a.act(&o, 7)?, b.act(&o, 7)?);
+        let deviation = ca
+            .actions
+            .iter()
+            .zip(&cb.actions)
+            .map(|(x, y)| (x - y).abs() as f64)
+            .fold(0.0, f64::max);
+        most = most.max(deviation);
+    }
+    Ok(most)
 }
 
 /// Test support: the first expert steps of a pouring episode and tiny checkpoints.

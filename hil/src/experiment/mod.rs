@@ -466,14 +466,14 @@ impl RunDir {
             self.training(task, fusion, seed),
         );
         opts.device = avp_models::policy::parse_device(device).map_err(model_error)?;
-        opts.steps = budget.steps;
+        opts.steps = budget.steps(task);
         opts.seed = seed;
         // Continues from the newest checkpoint when a sitting cut the training off.
         opts.resume = true;
         opts.batch_size = budget.batch_size;
         opts.lr = budget.lr;
         opts.warmup_steps = budget.warmup_steps;
-        opts.checkpoint_every = (budget.steps / 6).max(1);
+        opts.checkpoint_every = (opts.steps / 6).max(1);
         opts.progress = false;
         let report = train::train(&opts).map_err(model_error)?;
         Ok(CellResult::Train {

@@ -47,8 +47,11 @@ pub struct Budget {
     pub points: usize,
     /// Policy configuration (`small`, or `tiny` for `--quick`).
     pub config: String,
-    /// Optimisation steps, batch, peak learning rate and warm-up: the same for every variant.
-    pub steps: u64,
+    /// Optimisation steps per task, batch, peak learning rate and warm-up: the same for every
+    /// variant. The cabinet gets more steps: at the pour's budget every cabinet variant failed
+    /// every episode, so its table could not separate methods.
+    pub pour_steps: u64,
+    pub cabinet_steps: u64,
     pub batch_size: usize,
     pub lr: f64,
     pub warmup_steps: u64,
@@ -61,7 +64,7 @@ pub struct Budget {
 }
 
 impl Budget {
-    /// The full run: about 9 hours on a 2-core machine for both tasks with K = 3.
+    /// The full run: about 9 to 10 hours on a 2-core machine for both tasks with K = 3.
     pub fn full() -> Self {
         Self {
             demos: 100,
@@ -70,7 +73,8 @@ impl Budget {
             cabinet_state_input: "push_offset".into(),
             points: 256,
             config: "small".into(),
-            steps: 1500,
+            pour_steps: 1500,
+            cabinet_steps: 4000,
             batch_size: 32,
             lr: 3e-4,
             warmup_steps: 150,
@@ -86,7 +90,8 @@ impl Budget {
             demos: 2,
             points: 32,
             config: "tiny".into(),
-            steps: 2,
+            pour_steps: 2,
+            cabinet_steps: 2,
             batch_size: 2,
             warmup_steps: 1,
             episodes: 1,
@@ -101,6 +106,14 @@ impl Budget {
         match task {
             TaskKind::Cabinet => self.cabinet_state_input.parse(),
             TaskKind::Pour => Ok(StateInput::Measured),
+        }
+    }
+
+    /// Optimisation steps of a task's trainings.
+    pub fn steps(&self, task: TaskKind) -> u64 {
+        match task {
+            TaskKind::Pour => self.pour_steps,
+            TaskKind::Cabinet => self.cabinet_steps,
         }
     }
 
@@ -154,11 +167,16 @@ impl Cell {
 
     /// The stage, for timings and the ETA.
     pub fn stage(&self) -> &'static str {
+        use TaskKind::{Cabinet, Pour};
         match self {
-            Cell::Collect { .. } => "collect",
-            Cell::Train { .. } => "train",
-            Cell::Eval { .. } => "eval",
-            Cell::Mi { .. } => "mutual information",
+            Cell::Collect { task: Pour } => "collect pour",
+            Cell::Collect { task: Cabinet } => "collect cabinet",
+            Cell::Train { task: Pour, .. } => "train pour",
+            Cell::Train { task: Cabinet, .. } => "train cabinet",
+            Cell::Eval { task: Pour, .. } => "eval pour",
+            Cell::Eval { task: Cabinet, .. } => "eval cabinet",
+            Cell::Mi { task: Pour, .. } => "mutual information pour",
+            Cell::Mi { task: Cabinet, .. } => "mutual information cabinet",
         }
     }
 }

@@ -502,7 +502,7 @@ fn header(md: &mut String, spec: &RunSpec, cells: &[Cell], find: Lookup) -> Resu
         "# avp experiment: the paper's tables on the simulated tasks\n\n\
          {finished} of {} cells finished. Training seeds K = {}. The same budget for every \
          variant: config `{}`, {} demonstrations per task (DART noise {} pour, {} cabinet), \
-         state input: pour `measured`, cabinet `{}`; {} points, {} steps of batch {} (AdamW, peak lr {}, {} warm-up steps); {} held-out episodes \
+         state input: pour `measured`, cabinet `{}`; {} points, {} (pour) and {} (cabinet) steps of batch {} (AdamW, peak lr {}, {} warm-up steps); {} held-out episodes \
          (seeds from 100) per training seed and container, through the host's controller in \
          virtual time; {} rollouts per training seed for Table IV.\n",
         cells.len(),
@@ -513,7 +513,8 @@ fn header(md: &mut String, spec: &RunSpec, cells: &[Cell], find: Lookup) -> Resu
         b.cabinet_noise,
         b.cabinet_state_input,
         b.points,
-        b.steps,
+        b.pour_steps,
+        b.cabinet_steps,
         b.batch_size,
         b.lr,
         b.warmup_steps,

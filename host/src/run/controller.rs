@@ -463,6 +463,7 @@ impl Controller {
         match (self.last_hold.is_some(), hold) {
             (false, Some(reason)) => {
                 self.stats.holds += 1;
+                self.history.forget_commanded();
                 tracing::warn!("robot holds: {reason}");
                 self.events.push(Event::Hold { t: now, reason });
             }
@@ -499,6 +500,7 @@ impl Controller {
             supervisor.stop_handle().request(cause);
         }
         self.supervisor = supervisor;
+        self.history.forget_commanded();
         self.last_re_anchor = Some(self.last_step);
         self.stats.re_anchors += 1;
         tracing::warn!("the NUC refused to resume from its hold: re-anchored at the measured pose");
@@ -736,5 +738,19 @@ mod tests {
         assert!(c.plan(Seconds(0.2)).is_none(), "no inference while holding");
         let events = c.drain_events();
         assert!(events.iter().any(|e| matches!(e, Event::Hold { .. })));
+    }
+
+    #[test]
+    fn a_hold_forgets_what_was_commanded() {
+        let mut c = controller();
+        feed(&mut c, 0.0);
+        let r = c.plan(Seconds(0.0)).unwrap();
+        assert!(c.deliver(Seconds(0.01), r.id, Ok(&chunk(0.6))).result.is_ok());
+        let told = |c: &Controller| c.history().commanded_before(Seconds(0.3)).map(|a| a[0]);
+        assert_eq!(told(&c), Some(0.6));
+        // Robot state stops: the watchdog holds the arm where it is.
+        c.step(Seconds(0.06));
+        assert!(c.hold_reason().is_some());
+        assert_eq!(told(&c), None, "a held arm was not told to go to 0.6");
     }
 }

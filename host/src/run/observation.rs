@@ -123,7 +123,7 @@ impl ObservationLayout {
             n_mels: shape.n_mels,
             n_points: shape.n_points,
             uses_audio: shape.uses_audio,
-            // Any other width is refused by the policy itself, chunk by chunk.
+            // A checkpoint of any other width is refused at load (`PolicyConfig::validate`).
             state_input: StateInput::of_width(shape.state_dim).unwrap_or(StateInput::Measured),
             step: CONTROL_PERIOD,
         }
@@ -242,6 +242,12 @@ impl History {
         self.commanded.extend(targets.actions.iter().copied());
         let excess = self.commanded.len().saturating_sub(COMMANDED_KEPT);
         self.commanded.drain(..excess);
+    }
+
+    /// Forgets what was commanded: after a hold or a re-anchor the arm was told to stay where
+    /// it is, so the next windows read the measured pose (as an episode's first step does).
+    pub fn forget_commanded(&mut self) {
+        self.commanded.clear();
     }
 
     /// The target commanded for the step before `s`: the newest stamped at or before
