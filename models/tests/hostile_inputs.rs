@@ -169,12 +169,18 @@ fn the_parameter_bound_holds_for_every_fusion() {
 #[test]
 fn a_state_width_the_host_cannot_build_is_refused() {
     for input in avp_models::window::StateInput::ALL {
-        PolicyConfig::tiny().with_state_input(input).validate().unwrap();
+        PolicyConfig::tiny()
+            .with_state_input(input)
+            .validate()
+            .unwrap();
     }
     let odd = PolicyConfig {
         state_dim: 13,
         ..PolicyConfig::tiny()
     };
     let err = odd.validate().unwrap_err();
-    assert!(err.is_bad_input() && err.to_string().contains("state_dim 13"), "{err}");
+    assert!(
+        err.is_bad_input() && err.to_string().contains("state_dim 13"),
+        "{err}"
+    );
 }

@@ -745,7 +745,10 @@ mod tests {
         let mut c = controller();
         feed(&mut c, 0.0);
         let r = c.plan(Seconds(0.0)).unwrap();
-        assert!(c.deliver(Seconds(0.01), r.id, Ok(&chunk(0.6))).result.is_ok());
+        assert!(c
+            .deliver(Seconds(0.01), r.id, Ok(&chunk(0.6)))
+            .result
+            .is_ok());
         let told = |c: &Controller| c.history().commanded_before(Seconds(0.3)).map(|a| a[0]);
         assert_eq!(told(&c), Some(0.6));
         // Robot state stops: the watchdog holds the arm where it is.
