@@ -200,7 +200,8 @@ impl Setting for HostSetting<'_> {
             return;
         }
         if let Some(tr) = self.trace.as_mut() {
-            let measured = world.measured_state();
+            // What the host measured last; drawing a new measurement would change the episode.
+            let measured = world.last_measured_state();
             tr.step(
                 tick_time(tick).0 - T0_S,
                 &command.target,
@@ -344,6 +345,31 @@ mod tests {
         let (b, trace_b) = episode(&mut policy, 0.0);
         assert_eq!(a.controller, b.controller);
         assert_eq!(trace_a, trace_b, "same seed, same episode");
+    }
+
+    #[test]
+    fn tracing_an_episode_does_not_change_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut policy = tiny_policy(dir.path());
+        let mut run = |trace: bool| {
+            let mut world = World::new(pour_spec(4), policy.config().n_points);
+            let s = HostLoopSettings {
+                trace,
+                ..settings(0.0)
+            };
+            let ep = run_episode(&mut policy, &mut world, &s).expect("episode runs");
+            // Where the arm ended, and the sensor noise still to come.
+            (ep, world.robot_pose(), world.measured_state())
+        };
+        let (plain, plain_end, plain_next) = run(false);
+        let (traced, traced_end, traced_next) = run(true);
+        assert!(traced.trace.is_some_and(|t| !t.steps.is_empty()));
+        assert_eq!(plain.controller, traced.controller);
+        assert_eq!(
+            plain_end, traced_end,
+            "the picture shows the table's episode"
+        );
+        assert_eq!(plain_next, traced_next);
     }
 
     #[test]

@@ -614,7 +614,7 @@ impl Session {
         let mut world = lock(&self.world);
         let commanded = world.target();
         if let Some(tr) = self.trace.as_mut() {
-            let measured = world.measured_state();
+            let measured = world.last_measured_state();
             tr.sample(t, &commanded, &measured, &world.privileged());
         }
         commanded

@@ -71,6 +71,8 @@ pub struct Robot {
     target: Pose,
     /// When something holds the end effector (a grasped handle), where it actually is.
     held_at: Option<Vector3<f64>>,
+    /// The newest measurement handed out (the true start pose before the first).
+    last_measured: Pose,
     rng: SimRng,
 }
 
@@ -87,6 +89,7 @@ impl Robot {
             closure: start.closure,
             target: start,
             held_at: None,
+            last_measured: start,
             rng,
         }
     }
@@ -162,11 +165,18 @@ impl Robot {
         let dp = Vector3::new(r.normal(), r.normal(), r.normal()) * n.position;
         let dr = Vector3::new(r.normal(), r.normal(), r.normal()) * n.rotation;
         let closure = (p.closure + r.normal() * n.closure).clamp(0.0, 1.0);
-        Pose::new(
+        self.last_measured = Pose::new(
             p.position + dp,
             UnitQuaternion::from_scaled_axis(dr) * p.orientation,
             closure,
-        )
+        );
+        self.last_measured
+    }
+
+    /// The newest measurement [`Robot::measured`] handed out, without drawing noise: what an
+    /// observer that must not change the episode (a trace) reads.
+    pub fn last_measured(&self) -> Pose {
+        self.last_measured
     }
 }
 

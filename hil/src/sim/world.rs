@@ -195,6 +195,12 @@ impl World {
         self.robot.measured()
     }
 
+    /// The newest measured state handed out, without drawing its noise (so reading it does not
+    /// change the episode).
+    pub fn last_measured_state(&self) -> Pose {
+        self.robot.last_measured()
+    }
+
     /// The true robot pose.
     pub fn robot_pose(&self) -> Pose {
         self.robot.pose()
