@@ -611,7 +611,7 @@ impl Session {
 
     /// The commanded pose at episode time `t` (s), for the done rule; traced if asked.
     fn watch(&mut self, t: f64) -> Pose {
-        let mut world = lock(&self.world);
+        let world = lock(&self.world);
         let commanded = world.target();
         if let Some(tr) = self.trace.as_mut() {
             let measured = world.last_measured_state();
