@@ -143,6 +143,7 @@ fn collect_bench(args: &BenchArgs) -> Result<String, HilError> {
         controller: ScriptedActor::Expert,
         points: 1024,
         threads: args.threads,
+        dagger: None,
         noise: 0.0,
     };
     let summary = collect::run(&cargs);

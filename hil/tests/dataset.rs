@@ -24,6 +24,7 @@ fn args(task: TaskKind, out: PathBuf, episodes: usize) -> CollectArgs {
         controller: ScriptedActor::Expert,
         points: POINTS,
         threads: Some(2),
+        dagger: None,
         noise: 0.0,
     }
 }

@@ -33,6 +33,7 @@ fn recoveries(noise: f64) -> (usize, usize) {
         controller: ScriptedActor::Expert,
         points: 64,
         threads: Some(2),
+        dagger: None,
         noise,
     })
     .unwrap();

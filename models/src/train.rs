@@ -53,8 +53,41 @@ pub struct TrainData {
 }
 
 impl TrainData {
-    /// Read the whole store. Audio is read only when `with_audio`.
-    pub fn load(path: &Path, cfg: &PolicyConfig, with_audio: bool) -> Result<Self, ModelError> {
+    /// Read whole stores, one after the other (a DAgger store beside the expert's, say).
+    /// Audio is read only when `with_audio`. The fingerprint of several stores joins theirs.
+    pub fn load(
+        paths: &[PathBuf],
+        cfg: &PolicyConfig,
+        with_audio: bool,
+    ) -> Result<Self, ModelError> {
+        let (first, rest) = paths
+            .split_first()
+            .ok_or_else(|| ModelError::BadConfig("no replay buffer to train on".into()))?;
+        let mut data = Self::load_one(first, cfg, with_audio)?;
+        for path in rest {
+            data.append(Self::load_one(path, cfg, with_audio)?);
+        }
+        Ok(data)
+    }
+
+    /// Appends `other`'s episodes after these.
+    fn append(&mut self, other: Self) {
+        let offset = self.n_steps();
+        self.episodes.extend(
+            other
+                .episodes
+                .into_iter()
+                .map(|r| r.start + offset..r.end + offset),
+        );
+        self.point_cloud.extend(other.point_cloud);
+        self.state.extend(other.state);
+        self.action.extend(other.action);
+        self.audio_mel.extend(other.audio_mel);
+        self.fingerprint = format!("{}+{}", self.fingerprint, other.fingerprint);
+        self.path = format!("{}, {}", self.path, other.path);
+    }
+
+    fn load_one(path: &Path, cfg: &PolicyConfig, with_audio: bool) -> Result<Self, ModelError> {
         let buf = ReplayBuffer::open(path)?;
         if buf.n_points() != cfg.n_points {
             return Err(ModelError::BadConfig(format!(
@@ -359,7 +392,8 @@ pub fn learning_rate(base: f64, step: u64, warmup: u64, total: u64) -> f64 {
 /// Everything `avp train` takes.
 #[derive(Debug, Clone)]
 pub struct TrainOptions {
-    pub data: PathBuf,
+    /// The replay buffers, read one after the other.
+    pub data: Vec<PathBuf>,
     pub config: PolicyConfig,
     pub fusion: FusionKind,
     pub out: PathBuf,
@@ -380,15 +414,15 @@ pub struct TrainOptions {
 }
 
 impl TrainOptions {
-    /// Defaults for the given data, configuration, fusion and output folder.
+    /// Defaults for the given stores, configuration, fusion and output folder.
     pub fn new(
-        data: impl Into<PathBuf>,
+        data: Vec<PathBuf>,
         config: PolicyConfig,
         fusion: FusionKind,
         out: impl Into<PathBuf>,
     ) -> Self {
         Self {
-            data: data.into(),
+            data,
             config,
             fusion,
             out: out.into(),
@@ -905,7 +939,7 @@ impl AudioAutoencoder {
 /// Options of the audio pre-training.
 #[derive(Debug, Clone)]
 pub struct PretrainOptions {
-    pub data: PathBuf,
+    pub data: Vec<PathBuf>,
     pub config: PolicyConfig,
     pub out_file: PathBuf,
     pub device: Device,

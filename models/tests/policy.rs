@@ -290,7 +290,12 @@ fn write_store(path: &Path, cfg: &PolicyConfig, episodes: &[usize]) {
 }
 
 fn tiny_options(data: &Path, out: &Path, steps: u64) -> TrainOptions {
-    let mut o = TrainOptions::new(data, PolicyConfig::tiny(), FusionKind::Hierarchical, out);
+    let mut o = TrainOptions::new(
+        vec![data.to_path_buf()],
+        PolicyConfig::tiny(),
+        FusionKind::Hierarchical,
+        out,
+    );
     o.steps = steps;
     o.batch_size = 4;
     o.warmup_steps = 2;
@@ -316,13 +321,36 @@ fn observation(policy: &Policy, k: f32) -> Observation {
 }
 
 #[test]
+fn several_stores_train_as_one_after_the_other() {
+    let _serial = init();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = PolicyConfig::tiny();
+    let (a, b) = (dir.path().join("a.zarr"), dir.path().join("b.zarr"));
+    write_store(&a, &cfg, &[10, 12]);
+    write_store(&b, &cfg, &[9]);
+    let one = TrainData::load(std::slice::from_ref(&a), &cfg, true).unwrap();
+    let both = TrainData::load(&[a, b.clone()], &cfg, true).unwrap();
+    assert_eq!(both.episodes, vec![0..10, 10..22, 22..31]);
+    assert_eq!(both.n_steps(), 31);
+    assert_eq!(&both.action[..one.action.len()], &one.action[..]);
+    assert_eq!(both.audio_mel.len(), 31 * one.audio_mel.len() / 22);
+    // The fingerprint, which a resumed training is held to, names both stores.
+    let b_alone = TrainData::load(std::slice::from_ref(&b), &cfg, true).unwrap();
+    assert_eq!(
+        both.fingerprint,
+        format!("{}+{}", one.fingerprint, b_alone.fingerprint)
+    );
+    assert!(TrainData::load(&[], &cfg, true).is_err());
+}
+
+#[test]
 fn sampler_pads_by_repeating_episode_edges() {
     let _serial = init();
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("d.zarr");
     let cfg = PolicyConfig::tiny();
     write_store(&data, &cfg, &[10, 12]);
-    let d = TrainData::load(&data, &cfg, true).unwrap();
+    let d = TrainData::load(std::slice::from_ref(&data), &cfg, true).unwrap();
     let sampler = SequenceSampler::new(&d, &cfg);
     // starts from -(N_o-1) to L - H + N_a - 1: 10 - 8 + 3 + 1 + 1 = 7 and 9 windows.
     assert_eq!(sampler.len(), 7 + 9);
@@ -834,7 +862,7 @@ fn audio_pretraining_learns_and_loads_into_the_policy() {
     write_store(&data, &PolicyConfig::tiny(), &[20, 20]);
     let file = dir.path().join("audio.safetensors");
     let (first, last) = train::pretrain_audio(&train::PretrainOptions {
-        data: data.clone(),
+        data: vec![data.clone()],
         config: PolicyConfig::tiny(),
         out_file: file.clone(),
         device: Device::Cpu,

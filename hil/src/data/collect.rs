@@ -14,9 +14,11 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
 use crate::actors::actor::ScriptedActor;
+use crate::actors::policy_actor::PolicyActor;
 use crate::error::HilError;
 use crate::eval::diagnose::Stats;
-use crate::loops::episode::{run_noisy_episode, EpisodeResult};
+use crate::eval::policy_eval::{model_error, settings_for, PolicyPool};
+use crate::loops::episode::{run_dagger_episode, run_noisy_episode, EpisodeResult};
 use crate::loops::parallel::{default_threads, episode_seed, ordered_map};
 use crate::sim::container::ContainerId;
 use crate::sim::task::{Outcome, TaskKind};
@@ -60,6 +62,12 @@ pub struct CollectArgs {
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// DAgger: this policy (a checkpoint folder) acts and the expert labels every step,
+    /// taking over from the first step the policy strays from its label, so the store holds
+    /// the states the policy leads the robot into with the expert's corrections; train on it
+    /// beside the expert's own demonstrations (`avp train --data A --data B`).
+    #[arg(long)]
+    pub dagger: Option<PathBuf>,
 }
 
 /// What a finished collection reports.
@@ -189,13 +197,22 @@ fn check_resumed(args: &CollectArgs, done: usize) -> Result<(), HilError> {
             )));
         }
     }
-    // A store without sidecars was collected without noise.
-    let noise = read_sidecar(&partial, 0)?.map_or(0.0, |s| s.noise);
+    // A store without sidecars was collected without noise or a learner.
+    let first = read_sidecar(&partial, 0)?;
+    let noise = first.as_ref().map_or(0.0, |s| s.noise);
     if noise != args.noise {
         return Err(HilError::BadInput(format!(
             "{}: was collected with --noise {noise}, not {}",
             partial.display(),
             args.noise
+        )));
+    }
+    let learner = first.and_then(|s| s.learner);
+    if learner != learner_name(args) {
+        return Err(HilError::BadInput(format!(
+            "{}: was collected with another --dagger policy ({})",
+            partial.display(),
+            learner.as_deref().unwrap_or("none")
         )));
     }
     if buf.n_points() != args.points {
@@ -207,6 +224,11 @@ fn check_resumed(args: &CollectArgs, done: usize) -> Result<(), HilError> {
         )));
     }
     Ok(())
+}
+
+/// The DAgger learner a sidecar names: the policy's path as given.
+fn learner_name(args: &CollectArgs) -> Option<String> {
+    args.dagger.as_ref().map(|p| p.display().to_string())
 }
 
 /// The container name recorded for an episode.
@@ -260,6 +282,12 @@ pub struct Sidecar {
     pub trace_name: TraceName,
     /// The decisive state at each step.
     pub trace: Vec<f64>,
+    /// The DAgger learner (`--dagger`), if one acted.
+    #[serde(default)]
+    pub learner: Option<String>,
+    /// The first steps the learner acted in, the expert only labelling them.
+    #[serde(default)]
+    pub learner_steps: usize,
 }
 
 /// The outcome's details (a JSON object of the task's fields).
@@ -293,7 +321,7 @@ pub enum TraceName {
 }
 
 /// The simulator's record of episode `index` of `r`.
-pub fn sidecar(index: usize, r: &EpisodeResult, noise: f64) -> Sidecar {
+pub fn sidecar(index: usize, r: &EpisodeResult, noise: f64, learner: Option<String>) -> Sidecar {
     let (trace_name, outcome) = match r.verdict.outcome {
         Outcome::Pour(p) => (
             TraceName::AirColumnM,
@@ -329,6 +357,8 @@ pub fn sidecar(index: usize, r: &EpisodeResult, noise: f64) -> Sidecar {
         outcome,
         trace_name,
         trace: r.steps.iter().map(|s| s.trace).collect(),
+        learner,
+        learner_steps: r.learner_steps,
     }
 }
 
@@ -362,8 +392,37 @@ fn remove_stale_temporaries(dir: &Path) -> Result<(), HilError> {
     Ok(())
 }
 
+/// The DAgger learner's copies, checked against the clouds the store records.
+fn learner_pool(path: &Path, points: usize, threads: usize) -> Result<PolicyPool<'_>, HilError> {
+    if threads > 1 {
+        // Episodes run in parallel: one libtorch thread each.
+        avp_models::set_num_threads(1);
+    }
+    let pool = PolicyPool::new(path, "cpu")?;
+    let n = pool.with(|p| p.config().n_points)?;
+    if n != points {
+        return Err(HilError::BadInput(format!(
+            "{}: the policy takes clouds of {n} points, not --points {points}",
+            path.display()
+        )));
+    }
+    Ok(pool)
+}
+
 /// Runs the collection.
 pub fn run(args: &CollectArgs) -> Result<CollectSummary, HilError> {
+    let threads = args.threads.unwrap_or_else(default_threads).max(1);
+    if args.dagger.is_some() && args.controller != ScriptedActor::Expert {
+        return Err(HilError::BadInput(
+            "--dagger needs the expert as --controller (it labels the policy's steps)".into(),
+        ));
+    }
+    // Loaded before the store is touched, so a policy that cannot serve leaves nothing behind.
+    let learner = args
+        .dagger
+        .as_deref()
+        .map(|path| learner_pool(path, args.points, threads))
+        .transpose()?;
     let mut writer = open_writer(args)?;
     let done = writer.n_episodes();
     check_resumed(args, done)?;
@@ -375,7 +434,6 @@ pub fn run(args: &CollectArgs) -> Result<CollectSummary, HilError> {
     }
     remove_stale_temporaries(&sidecars)?;
     let todo = args.episodes.saturating_sub(done);
-    let threads = args.threads.unwrap_or_else(default_threads).max(1);
     tracing::info!(task = %args.task, container = %args.container, todo, done, threads, "collecting");
     let bar = ProgressBar::new(args.episodes as u64).with_position(done as u64);
     bar.set_style(
@@ -392,16 +450,35 @@ pub fn run(args: &CollectArgs) -> Result<CollectSummary, HilError> {
     ));
     let start = Instant::now();
     let (mut metrics, mut failures, mut steps) = (Vec::new(), 0usize, 0usize);
-    let simulate = |k: usize| {
+    let simulate = |k: usize| -> Result<EpisodeResult, HilError> {
         let i = done + k;
         let spec = EpisodeSpec {
             task: args.task,
             container: args.container,
             seed: episode_seed(args.seed, i),
         };
-        run_noisy_episode(spec, args.controller, args.points, true, args.noise)
+        let Some(pool) = &learner else {
+            return Ok(run_noisy_episode(
+                spec,
+                args.controller,
+                args.points,
+                true,
+                args.noise,
+            ));
+        };
+        pool.with(|policy| {
+            let mut actor =
+                PolicyActor::new(policy, settings_for(&spec, 1)).map_err(model_error)?;
+            Ok(run_dagger_episode(
+                spec,
+                args.points,
+                args.noise,
+                &mut actor,
+            ))
+        })?
     };
     ordered_map(todo, threads, simulate, |k, r| -> Result<(), HilError> {
+        let r = r?;
         let i = done + k;
         let ep = to_dataset_episode(&r, args.points)?;
         let meta = EpisodeMeta {
@@ -412,7 +489,7 @@ pub fn run(args: &CollectArgs) -> Result<CollectSummary, HilError> {
         };
         // Durable before the episode is published, so a finished episode has its sidecar.
         let side = sidecar_path(&partial, i);
-        let text = serde_json::to_vec(&sidecar(i, &r, args.noise))
+        let text = serde_json::to_vec(&sidecar(i, &r, args.noise, learner_name(args)))
             .map_err(|e| HilError::Runtime(format!("episode {i}: {e}")))?;
         avp_dataset::durable::write_atomic(&side, &text).map_err(|e| HilError::io(&side, e))?;
         writer.append_episode(&ep, &meta)?;
@@ -453,6 +530,8 @@ mod tests {
             outcome,
             trace_name,
             trace: vec![0.0, 0.5, 1.0],
+            learner: None,
+            learner_steps: 0,
         }
     }
 

@@ -167,6 +167,44 @@ pub fn load_policy(path: &Path, device: &str) -> Result<Policy, HilError> {
     })
 }
 
+/// Copies of one checkpoint for episodes on several threads: an episode borrows a spare copy,
+/// or loads another when every copy is in use, and gives it back.
+pub struct PolicyPool<'a> {
+    path: &'a Path,
+    device: &'a str,
+    spare: Mutex<Vec<Policy>>,
+}
+
+impl<'a> PolicyPool<'a> {
+    /// A pool holding the checkpoint at `path` once (loaded now, so a bad path fails first).
+    pub fn new(path: &'a Path, device: &'a str) -> Result<Self, HilError> {
+        let first = load_policy(path, device)?;
+        Ok(Self {
+            path,
+            device,
+            spare: Mutex::new(vec![first]),
+        })
+    }
+
+    /// Runs `f` with a copy of the policy to itself.
+    pub fn with<R>(&self, f: impl FnOnce(&mut Policy) -> R) -> Result<R, HilError> {
+        let spare = self
+            .spare
+            .lock()
+            .map_err(|_| HilError::Runtime("policy pool poisoned".into()))?
+            .pop();
+        let mut policy = match spare {
+            Some(p) => p,
+            None => load_policy(self.path, self.device)?,
+        };
+        let result = f(&mut policy);
+        if let Ok(mut spare) = self.spare.lock() {
+            spare.push(policy);
+        }
+        Ok(result)
+    }
+}
+
 /// Runs `episodes` episodes (seeds as `collect`/`diagnose` with `seed`) of the checkpoint at
 /// `path` on `threads` threads, each with its own copy of the policy; results in episode order.
 #[allow(clippy::too_many_arguments)]
@@ -180,26 +218,16 @@ pub fn evaluate(
     mode: LoopMode,
     threads: usize,
 ) -> Result<Vec<PolicyEpisode>, HilError> {
-    let first = load_policy(path, device)?;
-    let pool = Mutex::new(vec![first]);
+    let pool = PolicyPool::new(path, device)?;
     let run = |i: usize| -> Result<PolicyEpisode, HilError> {
-        let spare = pool
-            .lock()
-            .map_err(|_| HilError::Runtime("policy pool poisoned".into()))?
-            .pop();
-        let policy = match spare {
-            Some(p) => p,
-            None => load_policy(path, device)?,
-        };
         let spec = EpisodeSpec {
             task,
             container,
             seed: episode_seed(seed, i),
         };
-        let mut policy = policy;
-        let result = match mode {
+        pool.with(|policy| match mode {
             LoopMode::Direct { replan_every } => run_policy_episode(
-                &policy,
+                policy,
                 spec,
                 settings_for(&spec, replan_every),
                 Ending::for_task(spec.task),
@@ -211,12 +239,8 @@ pub fn evaluate(
                 replan_every,
                 trace,
                 max_s,
-            } => run_host_episode(&mut policy, spec, latency, replan_every, trace, max_s),
-        };
-        if let Ok(mut p) = pool.lock() {
-            p.push(policy);
-        }
-        result
+            } => run_host_episode(policy, spec, latency, replan_every, trace, max_s),
+        })?
     };
     let mut out = Vec::with_capacity(episodes);
     ordered_map(episodes, threads, run, |i, r| -> Result<(), HilError> {

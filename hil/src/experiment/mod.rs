@@ -439,6 +439,7 @@ impl RunDir {
             points: budget.points,
             noise: budget.noise(task),
             threads: Some(threads),
+            dagger: None,
         })?;
         Ok(CellResult::Collect {
             episodes: summary.episodes,
@@ -460,7 +461,7 @@ impl RunDir {
             .map_err(model_error)?
             .with_state_input(budget.state_input(task).map_err(model_error)?);
         let mut opts = TrainOptions::new(
-            self.data(task),
+            vec![self.data(task)],
             config,
             fusion,
             self.training(task, fusion, seed),

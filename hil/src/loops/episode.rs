@@ -20,7 +20,7 @@ use crate::data::injection::Injector;
 use crate::eval::score::Verdict;
 use crate::loops::episode_end::{DoneRule, EpisodeEnd};
 use crate::sim::pose::Pose;
-use crate::sim::task::TaskKind;
+use crate::sim::task::{Privileged, TaskKind};
 use crate::sim::world::{EpisodeSpec, Observation, StepAudio, World, PHYSICS_HZ, TICKS_PER_STEP};
 
 /// Longest episode (s) before the controller is cut off.
@@ -193,6 +193,7 @@ pub fn run_closed_loop(world: &mut World, setting: &mut dyn Setting, ending: End
 pub struct Direct<'a> {
     controller: &'a mut dyn Actor,
     injector: Option<&'a mut Injector>,
+    learner: Option<Learner<'a>>,
     record: bool,
     steps: Vec<StepRecord>,
 }
@@ -207,10 +208,73 @@ impl<'a> Direct<'a> {
         Self {
             controller,
             injector,
+            learner: None,
             record,
             steps: Vec::new(),
         }
     }
+
+    /// The same loop with `learner` acting while the controller only labels ([`Learner`]).
+    pub fn with_learner(mut self, learner: &'a mut dyn Actor) -> Self {
+        self.learner = Some(Learner::new(learner));
+        self
+    }
+
+    /// The first steps the learner acted in (0 without one).
+    pub fn learner_steps(&self) -> usize {
+        self.learner.as_ref().map_or(0, |l| l.steps)
+    }
+}
+
+/// How far a learner's target may stray from the controller's label before the controller
+/// takes over: position (m), and closure (0 open … 1 closed). About twice the spread of the
+/// committed policies' targets around the expert's on its own path, so a take-over marks a
+/// decision, not jitter.
+pub const TAKEOVER_M: f64 = 0.02;
+pub const TAKEOVER_CLOSURE: f64 = 0.2;
+
+/// DAgger's learner in a [`Direct`] loop (Ross et al., AISTATS 2011, with the expert gating
+/// of HG-DAgger, Kelly et al., ICRA 2019): the learner acts and the controller, an expert,
+/// only labels, until the learner's target strays from the label by more than
+/// [`TAKEOVER_M`] or [`TAKEOVER_CLOSURE`] (or the learner gives up); from that step on the
+/// expert acts too. The record keeps the expert's label at every step, so the states the
+/// learner led the robot into are labelled with what the expert would do there, and the rest
+/// of the episode shows the recovery.
+struct Learner<'a> {
+    actor: &'a mut dyn Actor,
+    /// Steps it acted in, from the first.
+    steps: usize,
+    took_over: bool,
+}
+
+impl<'a> Learner<'a> {
+    fn new(actor: &'a mut dyn Actor) -> Self {
+        Self {
+            actor,
+            steps: 0,
+            took_over: false,
+        }
+    }
+
+    /// The target to execute this step: the learner's while it agrees with `label`.
+    fn act(&mut self, obs: &Observation, privileged: &Privileged, label: &Pose) -> Pose {
+        if self.took_over {
+            return *label;
+        }
+        let own = self.actor.act(obs, privileged);
+        if self.actor.gave_up() || strays(&own, label) {
+            self.took_over = true;
+            return *label;
+        }
+        self.steps += 1;
+        own
+    }
+}
+
+/// Whether `own` lies farther from `label` than a learner may stray.
+fn strays(own: &Pose, label: &Pose) -> bool {
+    (own.position - label.position).norm() > TAKEOVER_M
+        || (own.closure - label.closure).abs() > TAKEOVER_CLOSURE
 }
 
 impl Setting for Direct<'_> {
@@ -225,10 +289,14 @@ impl Setting for Direct<'_> {
         let action = self.controller.act(&obs, &privileged);
         let trace = world.trace_value();
         tracing::debug!(step = n, trace, "episode");
+        let acted = match self.learner.as_mut() {
+            Some(learner) => learner.act(&obs, &privileged, &action),
+            None => action,
+        };
         let executed = self
             .injector
             .as_deref_mut()
-            .map_or(action, |inj| inj.perturb(&action));
+            .map_or(acted, |inj| inj.perturb(&acted));
         if self.record {
             self.steps.push(StepRecord {
                 state: obs.state,
@@ -239,7 +307,7 @@ impl Setting for Direct<'_> {
             });
         }
         Command {
-            target: action,
+            target: acted,
             executed,
         }
     }
@@ -274,6 +342,9 @@ pub struct EpisodeResult {
     pub n_steps: usize,
     /// The steps, when recorded.
     pub steps: Vec<StepRecord>,
+    /// The first steps a DAgger learner acted in, the controller only labelling them
+    /// ([`run_dagger_episode`]; 0 otherwise).
+    pub learner_steps: usize,
 }
 
 /// Runs `controller` on a fresh world for `spec`; `record` keeps every step (clouds included).
@@ -296,22 +367,45 @@ pub fn run_noisy_episode(
     record: bool,
     noise: f64,
 ) -> EpisodeResult {
+    run_labelled_episode(spec, kind, n_points, record, noise, None)
+}
+
+/// A DAgger episode, recorded: `learner` acts and the expert labels every step, taking over
+/// once the learner strays ([`Direct::with_learner`]); `noise` perturbs what the robot is told,
+/// as in [`run_noisy_episode`].
+pub fn run_dagger_episode(
+    spec: EpisodeSpec,
+    n_points: usize,
+    noise: f64,
+    learner: &mut dyn Actor,
+) -> EpisodeResult {
+    let kind = ScriptedActor::Expert;
+    run_labelled_episode(spec, kind, n_points, true, noise, Some(learner))
+}
+
+fn run_labelled_episode(
+    spec: EpisodeSpec,
+    kind: ScriptedActor,
+    n_points: usize,
+    record: bool,
+    noise: f64,
+    learner: Option<&mut dyn Actor>,
+) -> EpisodeResult {
     let mut controller = kind.build(spec.task, spec.seed);
     let mut world = World::new(spec, n_points);
     let mut injector = Injector::new(noise, spec.task, spec.seed);
-    let ran = run_loop(
-        &mut world,
-        controller.as_mut(),
-        Ending::time_limit(),
-        record,
-        Some(&mut injector),
-    );
+    let mut direct = Direct::new(controller.as_mut(), record, Some(&mut injector));
+    if let Some(learner) = learner {
+        direct = direct.with_learner(learner);
+    }
+    let ran = run_direct(&mut world, direct, Ending::time_limit());
     EpisodeResult {
         spec,
         controller: kind,
         verdict: ran.verdict,
         n_steps: ran.n_steps,
         steps: ran.steps,
+        learner_steps: ran.learner_steps,
     }
 }
 
@@ -326,6 +420,8 @@ pub struct Ran {
     pub timed_out: bool,
     /// The outcome after [`SETTLE_S`] of settling.
     pub verdict: Verdict,
+    /// The first steps a learner acted in ([`Direct::learner_steps`]).
+    pub learner_steps: usize,
 }
 
 /// The [`Direct`] closed loop on an existing world, ending as `ending` says or when the
@@ -338,9 +434,13 @@ pub fn run_loop(
     record: bool,
     injector: Option<&mut Injector>,
 ) -> Ran {
-    let mut direct = Direct::new(controller, record, injector);
+    run_direct(world, Direct::new(controller, record, injector), ending)
+}
+
+fn run_direct(world: &mut World, mut direct: Direct<'_>, ending: Ending) -> Ran {
     let end = run_closed_loop(world, &mut direct, ending);
     Ran {
+        learner_steps: direct.learner_steps(),
         steps: direct.steps,
         n_steps: (end.ticks / u64::from(TICKS_PER_STEP)) as usize,
         timed_out: end.timed_out,

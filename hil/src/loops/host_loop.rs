@@ -303,6 +303,8 @@ fn observe_world(
 mod tests {
     use super::*;
     use crate::eval::policy_eval::fixtures::{pour_spec, tiny_checkpoint};
+    use crate::sim::task::TaskKind;
+    use crate::sim::world::EpisodeSpec;
     use avp_models::FusionKind;
 
     fn tiny_policy(dir: &std::path::Path) -> Policy {
@@ -345,6 +347,35 @@ mod tests {
         let (b, trace_b) = episode(&mut policy, 0.0);
         assert_eq!(a.controller, b.controller);
         assert_eq!(trace_a, trace_b, "same seed, same episode");
+    }
+
+    #[test]
+    fn the_safety_box_holds_every_start_with_room_to_push() {
+        // Both loops keep the arm in this box. The realtime loop once used the bare camera
+        // crop instead, whose edge (x = 0.47 m) is where the closed door's handle starts: a
+        // start measured a tenth of a millimetre out was refused, and the push through the
+        // gasket was clipped.
+        const MARGIN_M: f64 = 0.02;
+        for task in [TaskKind::Pour, TaskKind::Cabinet] {
+            for seed in 0..50 {
+                let spec = EpisodeSpec {
+                    task,
+                    container: crate::sim::container::ContainerId::I,
+                    seed,
+                };
+                let world = World::new(spec, 16);
+                let ws = robot_workspace(&world).unwrap();
+                let p = world.robot_pose().position;
+                for i in 0..3 {
+                    assert!(
+                        ws.min()[i] + MARGIN_M <= p[i] && p[i] + MARGIN_M <= ws.max()[i],
+                        "{task} seed {seed}: start {p:?} within {MARGIN_M} m of the box {:?}–{:?}",
+                        ws.min(),
+                        ws.max()
+                    );
+                }
+            }
+        }
     }
 
     #[test]

@@ -44,6 +44,7 @@ use crate::error::HilError;
 use crate::eval::episode_trace::EpisodeTrace;
 use crate::eval::score::Verdict;
 use crate::loops::episode::{noise_seed, Ending, Episode};
+use crate::loops::host_loop::robot_workspace;
 use crate::loops::realtime_trace::TraceRecorder;
 use crate::sim::pose::Pose;
 use crate::sim::task::TaskKind;
@@ -348,20 +349,6 @@ impl RobotModel for WorldArm {
     }
 }
 
-/// The end effector's workspace for a task whose camera crops to `crop`: the crop within
-/// the default workspace (above its floor), if that still holds the start pose; else the
-/// default box.
-fn task_workspace(crop: &WorkspaceBox, start: &Pose) -> Workspace {
-    let default = Workspace::default();
-    let min: [f64; 3] = std::array::from_fn(|i| f64::from(crop.min[i]).max(default.min()[i]));
-    let max: [f64; 3] = std::array::from_fn(|i| f64::from(crop.max[i]).min(default.max()[i]));
-    let inside = (0..3).all(|i| (min[i]..=max[i]).contains(&start.position[i]));
-    match Workspace::new(min, max) {
-        Ok(w) if inside => w,
-        _ => default,
-    }
-}
-
 /// What the loop hands to [`Session::finish`].
 struct Ran {
     /// Host time (ours, µs) of the first setpoint and of the end of the episode.
@@ -407,7 +394,8 @@ impl Session {
         let mut world = World::new(spec, n_points);
         world.record_audio();
         let crop = world.workspace();
-        let workspace = task_workspace(&crop, &world.robot_pose());
+        // The box the virtual-time host loop keeps the arm in, so both loops hold it alike.
+        let workspace = robot_workspace(&world)?;
         let world = Arc::new(Mutex::new(world));
         let received = Arc::new(Mutex::new(Vec::new()));
         let mic = LivePcm::new();

@@ -18,9 +18,10 @@ use crate::BadInput;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Replay buffer (Zarr v2, DP3 layout) to train on.
-    #[arg(long)]
-    pub data: PathBuf,
+    /// Replay buffer (Zarr v2, DP3 layout) to train on; repeat it to train on several, read
+    /// one after the other (a DAgger store beside the expert's).
+    #[arg(long, required = true)]
+    pub data: Vec<PathBuf>,
     /// Fusion: pc_state, concat, maniwav, hierarchical, bbfm_only, imm_only.
     #[arg(long, default_value = "hierarchical")]
     pub fusion: String,
@@ -73,6 +74,12 @@ pub struct Args {
     pub quiet: bool,
 }
 
+/// The stores trained on, for messages.
+fn data_names(data: &[PathBuf]) -> String {
+    let names: Vec<String> = data.iter().map(|p| p.display().to_string()).collect();
+    names.join(", ")
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
     let mut config = PolicyConfig::by_name(&args.config)?;
     if let Some(name) = &args.audio_spectral {
@@ -104,7 +111,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
         audio_pretrained = Some(out_file);
     }
-    let mut opts = TrainOptions::new(&args.data, config, fusion, &args.out);
+    let mut opts = TrainOptions::new(args.data.clone(), config, fusion, &args.out);
     opts.device = device;
     opts.steps = args.steps;
     opts.seed = args.seed;
@@ -117,7 +124,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     opts.progress = !args.quiet;
     // A damaged or hostile store or checkpoint is bad input: exit code 2.
     let report = train::train(&opts).map_err(|e| {
-        let message = format!("training on {}: {e}", args.data.display());
+        let message = format!("training on {}: {e}", data_names(&args.data));
         if e.is_bad_input() {
             BadInput::msg(message)
         } else {
