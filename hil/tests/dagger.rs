@@ -136,6 +136,25 @@ fn collect_with_dagger_names_its_learner_and_refuses_what_cannot_be_labelled() {
         );
     }
 
+    // A store whose collection is continued must keep its learner: a finished one moved to
+    // PATH.partial reads as an interrupted run of two episodes.
+    let moved = dir.path().join("resumed.zarr");
+    std::fs::rename(&out, collect::partial_path(&moved)).unwrap();
+    let resume = |dagger: Option<std::path::PathBuf>| {
+        collect::run(&CollectArgs {
+            episodes: 3,
+            resume: true,
+            dagger,
+            ..args(moved.clone(), &policy)
+        })
+    };
+    let e = resume(None).unwrap_err();
+    assert!(
+        matches!(&e, HilError::BadInput(m) if m.contains("another --dagger policy")),
+        "{e}"
+    );
+    assert_eq!(resume(Some(policy.clone())).unwrap().newly_collected, 1);
+
     let bad = |a: CollectArgs, says: &str| {
         let e = collect::run(&a).unwrap_err();
         assert!(
