@@ -59,12 +59,21 @@ fn pour() -> EpisodeSpec {
     }
 }
 
-/// Runs one realtime episode of `spec` with a tiny random policy around its start pose.
+/// Runs one realtime pouring episode with a tiny random policy around its start pose.
 fn episode(max_s: f64, kill: Option<Kill>, qemu: bool) -> (RealtimeEpisode, tempfile::TempDir) {
+    episode_of(pour(), max_s, kill, qemu)
+}
+
+/// [`episode`] of `spec`.
+fn episode_of(
+    spec: EpisodeSpec,
+    max_s: f64,
+    kill: Option<Kill>,
+    qemu: bool,
+) -> (RealtimeEpisode, tempfile::TempDir) {
     let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     avp_models::set_num_threads(1);
     let dir = tempfile::tempdir().unwrap();
-    let spec = pour();
     let start = World::new(spec, 32).robot_pose();
     let policy = realtime::random_policy(dir.path(), &start, 3).unwrap();
     let opts = RealtimeOptions {
@@ -164,6 +173,21 @@ fn a_pouring_episode_runs_through_avp_run_within_the_limits() {
 }
 
 /// The world was sampled every 100 ms of episode time from its start to its end.
+#[test]
+fn a_cabinet_episode_starting_on_the_camera_crop_edge_runs() {
+    // The demo's episode 9: its handle starts at x = 0.46999 m, on the camera crop's edge
+    // (0.47), and its first measurement lies 0.07 mm beyond it. When the realtime loop used the
+    // bare crop as the safety box, `avp run` refused to start here.
+    let spec = EpisodeSpec {
+        task: TaskKind::Cabinet,
+        container: ContainerId::I,
+        seed: avp_hil::loops::parallel::episode_seed(100, 9),
+    };
+    let (ep, _dir) = episode_of(spec, 2.0, None, false);
+    assert_eq!(ep.exit_code, 0, "avp run: {}", ep.summary);
+    assert_eq!(ep.limit_violations, 0);
+}
+
 fn assert_steps_at_10_hz(trace: &avp_hil::eval::episode_trace::EpisodeTrace, duration_s: f64) {
     let t: Vec<f64> = trace.steps.iter().map(|s| s.t_s).collect();
     assert_eq!(t[0], 0.0);

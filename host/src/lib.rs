@@ -30,3 +30,52 @@ impl BadInput {
         Self::msg(error.to_string())
     }
 }
+
+/// The one line `avp` prints for an error: its context chain with each cause once. A
+/// `thiserror` variant that shows its source in its own message (`"cannot start: {0}"` over a
+/// `#[from]` field) would otherwise print that source twice.
+pub fn error_line(error: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in error.chain() {
+        let text = cause.to_string();
+        if line.contains(&text) {
+            continue;
+        }
+        if !line.is_empty() {
+            line.push_str(": ");
+        }
+        line.push_str(&text);
+    }
+    line.replace('\n', " ")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("the starting position is outside the workspace")]
+    struct Outside;
+
+    #[derive(Debug, thiserror::Error)]
+    enum Run {
+        #[error("cannot start: {0}")]
+        Start(#[from] Outside),
+    }
+
+    #[test]
+    fn an_error_line_names_each_cause_once() {
+        let e = anyhow::Error::new(Run::from(Outside)).context("avp run");
+        assert_eq!(
+            format!("{e:#}"),
+            "avp run: cannot start: the starting position is outside the workspace: \
+             the starting position is outside the workspace"
+        );
+        assert_eq!(
+            error_line(&e),
+            "avp run: cannot start: the starting position is outside the workspace"
+        );
+        let chained = anyhow::anyhow!("no such file").context("reading robot.toml");
+        assert_eq!(error_line(&chained), "reading robot.toml: no such file");
+    }
+}

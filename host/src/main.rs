@@ -24,7 +24,7 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) if is_broken_pipe(&e) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("avp: {e:#}");
+            eprintln!("avp: {}", avp_host::error_line(&e));
             ExitCode::from(if e.is::<BadInput>() { 2 } else { 1 })
         }
     }

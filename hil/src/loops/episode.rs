@@ -227,9 +227,12 @@ impl<'a> Direct<'a> {
 }
 
 /// How far a learner's target may stray from the controller's label before the controller
-/// takes over: position (m), and closure (0 open … 1 closed). About twice the spread of the
-/// committed policies' targets around the expert's on its own path, so a take-over marks a
-/// decision, not jitter.
+/// takes over: position (m), and closure (0 open … 1 closed). The cabinet expert's fast arc
+/// step is 0.9–1.4 cm at the handle (20–30°/s on a 0.27 m door), so a learner a step behind or
+/// ahead stays under 2 cm, one going the other way at speed (1.9–2.8 cm) mostly does not, and
+/// letting go never stays under 0.2 of closure for long. 5 cm let the learner lead the
+/// arm where the expert could not recover (40 of 100 DAgger episodes failed) and trained a
+/// worse policy (`assets/policy/cabinet_small/README.md`).
 pub const TAKEOVER_M: f64 = 0.02;
 pub const TAKEOVER_CLOSURE: f64 = 0.2;
 
