@@ -430,18 +430,23 @@ pub struct ExportArgs {
     /// Replace an existing output folder.
     #[arg(long)]
     pub overwrite: bool,
+    /// Tensors whose names start with one of these prefixes stay in f32 (comma-separated,
+    /// e.g. `unet.final,unet.step`: the layers a policy's decisions are most sensitive to).
+    #[arg(long, value_delimiter = ',')]
+    pub keep_f32: Vec<String>,
 }
 
 /// Runs `avp-hil policy …` and returns what to print.
 pub fn run_policy_command(args: &PolicyArgs) -> Result<String, HilError> {
     match &args.command {
         PolicyCommand::ExportF16(a) => {
-            let r = export_f16(&a.policy, &a.out, a.overwrite)?;
+            let r = export_f16(&a.policy, &a.out, a.overwrite, &a.keep_f32)?;
             Ok(format!(
-                "wrote {} ({} bytes of weights, {} tensors); first chunk differs from the f32 checkpoint by at most {:.2e} (robot units)\n",
+                "wrote {} ({} bytes of weights, {} tensors, {} kept in f32); first chunk differs from the f32 checkpoint by at most {:.2e} (robot units)\n",
                 a.out.display(),
                 r.bytes,
                 r.tensors,
+                r.kept_f32,
                 r.max_deviation
             ))
         }
@@ -714,6 +719,8 @@ fn push_json(out: &mut String, name: &str, eps: &[PolicyEpisode]) {
 pub struct ExportReport {
     pub bytes: u64,
     pub tensors: usize,
+    /// Tensors left in f32 (`--keep-f32`).
+    pub kept_f32: usize,
     /// Largest difference of the first chunk of a simulated pouring episode between the f32 and
     /// the f16 checkpoint (same noise), in robot units.
     pub max_deviation: f64,
@@ -729,9 +736,15 @@ fn checkpoint_dir(path: &Path) -> PathBuf {
 }
 
 /// Writes the checkpoint at `src` to `dst` with f16 weights (the loader copies them into the
-/// f32 network) and a manifest whose sha256 matches; then loads both and compares their first
-/// chunks ([`first_chunk_deviation`]).
-pub fn export_f16(src: &Path, dst: &Path, overwrite: bool) -> Result<ExportReport, HilError> {
+/// f32 network), except the tensors whose names start with one of `keep_f32`, and a manifest
+/// whose sha256 matches; then loads both and compares their first chunks
+/// ([`first_chunk_deviation`]).
+pub fn export_f16(
+    src: &Path,
+    dst: &Path,
+    overwrite: bool,
+    keep_f32: &[String],
+) -> Result<ExportReport, HilError> {
     let src = checkpoint_dir(src);
     let cerr = |e: avp_models::CheckpointError| model_error(e.into());
     let mut manifest = checkpoint::read_manifest(&src).map_err(cerr)?;
@@ -755,9 +768,18 @@ pub fn export_f16(src: &Path, dst: &Path, overwrite: bool) -> Result<ExportRepor
     std::fs::create_dir_all(dst).map_err(|e| HilError::io(dst, e))?;
     let mut names: Vec<&String> = tensors.keys().collect();
     names.sort();
+    let keep = |n: &str| keep_f32.iter().any(|p| n.starts_with(p.as_str()));
+    let kept_f32 = names.iter().filter(|n| keep(n)).count();
     let half: Vec<(String, tch::Tensor)> = names
         .iter()
-        .map(|n| ((*n).clone(), tensors[*n].to_kind(tch::Kind::Half)))
+        .map(|n| {
+            let kind = if keep(n) {
+                tch::Kind::Float
+            } else {
+                tch::Kind::Half
+            };
+            ((*n).clone(), tensors[*n].to_kind(kind))
+        })
         .collect();
     let out_weights = dst.join(WEIGHTS_FILE);
     checkpoint::write_tensors(&half, &out_weights).map_err(cerr)?;
@@ -775,6 +797,7 @@ pub fn export_f16(src: &Path, dst: &Path, overwrite: bool) -> Result<ExportRepor
     Ok(ExportReport {
         bytes,
         tensors: half.len(),
+        kept_f32,
         max_deviation,
     })
 }
@@ -982,14 +1005,39 @@ mod tests {
         );
 
         let half = dir.path().join("half");
-        let r = export_f16(&ckpt, &half, false).unwrap();
+        let r = export_f16(&ckpt, &half, false, &[]).unwrap();
         let full = std::fs::metadata(ckpt.join(WEIGHTS_FILE)).unwrap().len();
         assert!(r.bytes < full * 6 / 10, "{} vs {full} bytes", r.bytes);
         assert!(r.max_deviation < 5e-3, "{}", r.max_deviation);
         assert!(
-            export_f16(&ckpt, &half, false).is_err(),
+            export_f16(&ckpt, &half, false, &[]).is_err(),
             "refuses to overwrite"
         );
+        // Kept prefixes stay f32, byte for byte; the rest is halved.
+        let mixed = dir.path().join("mixed");
+        let keep = vec!["unet.final".to_string()];
+        let m = export_f16(&ckpt, &mixed, false, &keep).unwrap();
+        assert!(m.kept_f32 > 0 && m.kept_f32 < m.tensors, "{m:?}");
+        assert!(
+            m.bytes > r.bytes && m.bytes < full,
+            "{} {} {full}",
+            m.bytes,
+            r.bytes
+        );
+        let src = checkpoint::read_tensors(&ckpt.join(WEIGHTS_FILE), None).unwrap();
+        let out = checkpoint::read_tensors(&mixed.join(WEIGHTS_FILE), None).unwrap();
+        for (name, t) in &out {
+            let want = if name.starts_with("unet.final") {
+                tch::Kind::Float
+            } else {
+                tch::Kind::Half
+            };
+            assert_eq!(t.kind(), want, "{name}");
+            if want == tch::Kind::Float {
+                assert!(t.equal(&src[name]), "{name} changed");
+            }
+        }
+        assert!(m.max_deviation < 5e-3, "{m:?}");
 
         let rows = run_eval(&EvalArgs {
             policy: vec![half.clone()],
