@@ -172,7 +172,6 @@ fn a_pouring_episode_runs_through_avp_run_within_the_limits() {
     assert!((at - 6.0 * 0.4).abs() < 0.15, "click heard at {at} s");
 }
 
-/// The world was sampled every 100 ms of episode time from its start to its end.
 #[test]
 fn a_cabinet_episode_starting_on_the_camera_crop_edge_runs() {
     // The demo's episode 9: its handle starts at x = 0.46999 m, on the camera crop's edge
@@ -188,6 +187,7 @@ fn a_cabinet_episode_starting_on_the_camera_crop_edge_runs() {
     assert_eq!(ep.limit_violations, 0);
 }
 
+/// The world was sampled every 100 ms of episode time from its start to its end.
 fn assert_steps_at_10_hz(trace: &avp_hil::eval::episode_trace::EpisodeTrace, duration_s: f64) {
     let t: Vec<f64> = trace.steps.iter().map(|s| s.t_s).collect();
     assert_eq!(t[0], 0.0);

@@ -38,7 +38,8 @@ pub fn error_line(error: &anyhow::Error) -> String {
     let mut line = String::new();
     for cause in error.chain() {
         let text = cause.to_string();
-        if line.contains(&text) {
+        // thiserror's `{0}` puts the source last: only a repeat at the end is dropped.
+        if line.ends_with(&text) {
             continue;
         }
         if !line.is_empty() {

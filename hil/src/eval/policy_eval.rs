@@ -430,8 +430,8 @@ pub struct ExportArgs {
     /// Replace an existing output folder.
     #[arg(long)]
     pub overwrite: bool,
-    /// Tensors whose names start with one of these prefixes stay in f32 (comma-separated,
-    /// e.g. `unet.final,unet.step`: the layers a policy's decisions are most sensitive to).
+    /// Tensors whose names start with one of these prefixes stay in f32 (comma-separated;
+    /// `assets/policy/cabinet_small` keeps `unet.final,unet.step`, see its README).
     #[arg(long, value_delimiter = ',')]
     pub keep_f32: Vec<String>,
 }
