@@ -1,6 +1,6 @@
 //! Observation alignment on host time with real frames: the bench's MCU on a pty, the host's
 //! edge link mapping edge time to host time by its clock, and the observation history picking
-//! exactly the frames at or before each step.
+//! exactly the frames heard at or before each step.
 
 mod run_common;
 
@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 
 use avp_host::edge_link::{EdgeLink, LinkOptions, TimedFrame};
 use avp_host::motion::{Pose, Seconds, CONTROL_PERIOD};
+use avp_host::run::observation::heard_us;
 use avp_host::run::{History, ObservationLayout, Sample, TimedCloud, TimedState};
 use avp_protocol::nuc_link::{ErrorFlags, RobotMode};
 use nalgebra::{UnitQuaternion, Vector3};
@@ -67,18 +68,28 @@ fn the_window_is_the_last_frames_at_or_before_each_step() {
     for f in &frames {
         h.push(Sample::Audio(f.clone()));
     }
-    let t_last = Seconds::from_us(frames.last().unwrap().t_host_us);
+    // A frame joins the window once heard whole: its first sample's stamp plus the frame's
+    // 32 ms (its arrival is later, but for the clock fit's couple of milliseconds).
+    for f in late {
+        let early = (f.t_host_us + 32_000).saturating_sub(heard_us(f));
+        assert!(
+            early < 3_000,
+            "frame {} heard {early} µs early",
+            f.frame.seq
+        );
+    }
+    let t_last = Seconds::from_us(heard_us(frames.last().unwrap()));
     for k in 0..10 {
         // Step times between frames and exactly on one.
         let t = Seconds(t_last.0 - 0.0937 - 0.01 * k as f64);
         let t = if k == 0 {
-            Seconds::from_us(frames[frames.len() - 20].t_host_us)
+            Seconds::from_us(heard_us(&frames[frames.len() - 20]))
         } else {
             t
         };
         let want: Vec<u32> = frames
             .iter()
-            .filter(|f| f.t_host_us <= t.as_us())
+            .filter(|f| heard_us(f) <= t.as_us())
             .map(|f| f.frame.seq)
             .collect();
         let want = &want[want.len().saturating_sub(100)..];

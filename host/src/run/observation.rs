@@ -2,11 +2,15 @@
 //!
 //! Every sample carries the host time it was measured at: audio frames the host time of their
 //! first sample (the edge clock mapped by [`crate::edge_link::ClockMap`]), point clouds their
-//! capture time, robot states their arrival time. An observation for time `t` has N_o steps at
-//! `t − (N_o − 1 − k) · 100 ms`, oldest first, and for each step `s`:
+//! capture time, robot states their arrival time. A frame is *heard* [`FRAME_SPAN_US`] after
+//! its first sample, when its newest sample is: audio is placed in time by that, as a
+//! dataset's row holds the frames completed by the row's time (placing it by its first sample
+//! made every observation wait 32 ms for audio that training never waited for). An
+//! observation for time `t` has N_o steps at `t − (N_o − 1 − k) · 100 ms`, oldest first, and
+//! for each step `s`:
 //!
 //! - **audio**: the last T frames (T = the policy's window, 100 in the reference
-//!   configurations) whose host time is ≤ `s`, in dB as dequantised on the wire. Lost frames
+//!   configurations) heard at or before `s`, in dB as dequantised on the wire. Lost frames
 //!   are not invented: the window then reaches a little further back. When fewer than T frames
 //!   are held (the first second of a run), the window is padded at its start by repeating its
 //!   oldest frame, as Diffusion Policy pads the start of an episode by repeating the first
@@ -41,6 +45,17 @@ use avp_protocol::nuc_link::{ErrorFlags, RobotMode};
 
 use crate::edge_link::TimedFrame;
 use crate::motion::{Action, Pose, Seconds, TimedAction, TimedActions, CONTROL_PERIOD};
+
+/// How long an edge frame's analysis window lasts (µs): the 32 ms from its first sample to its
+/// newest.
+pub const FRAME_SPAN_US: u64 =
+    avp_edge::FRAME_LEN as u64 * 1_000_000 / avp_edge::SAMPLE_RATE_HZ as u64;
+
+/// When a frame has been heard whole: the host time of its newest sample, and never later than
+/// its arrival (a stamp that is off cannot place audio in the future).
+pub fn heard_us(f: &TimedFrame) -> u64 {
+    f.t_host_us.saturating_add(FRAME_SPAN_US).min(f.t_rx_us)
+}
 
 /// A preprocessed point cloud: N points, robot base frame, metres.
 #[derive(Debug, Clone, PartialEq)]
@@ -224,7 +239,7 @@ impl History {
                 }
                 self.audio_epoch = Some(epoch);
                 let cap = self.audio_kept();
-                insert_sorted(&mut self.audio, f, |f| f.t_host_us as f64, cap);
+                insert_sorted(&mut self.audio, f, |f| heard_us(f) as f64, cap);
             }
             Sample::Cloud(c) => insert_sorted(&mut self.clouds, c, |c| c.t.0, CLOUDS_KEPT),
             Sample::Robot(s) => insert_sorted(&mut self.states, s, |s| s.t.0, STATES_KEPT),
@@ -271,9 +286,9 @@ impl History {
         self.audio_restarts
     }
 
-    /// The newest frame's host time.
+    /// When the newest frame was heard (see [`heard_us`]).
     pub fn newest_audio(&self) -> Option<Seconds> {
-        self.audio.back().map(|f| Seconds::from_us(f.t_host_us))
+        self.audio.back().map(|f| Seconds::from_us(heard_us(f)))
     }
 
     /// The newest robot state.
@@ -286,23 +301,18 @@ impl History {
         self.clouds.back()
     }
 
-    /// Frames with host time in `(from, to]`, oldest first.
+    /// Frames heard in `(from, to]`, oldest first.
     pub fn frames_between(&self, from: Seconds, to: Seconds) -> Vec<&TimedFrame> {
         let (a, b) = (from.as_us(), to.as_us());
-        let start = self.audio.partition_point(|f| f.t_host_us <= a);
-        let end = self.audio.partition_point(|f| f.t_host_us <= b);
+        let start = self.audio.partition_point(|f| heard_us(f) <= a);
+        let end = self.audio.partition_point(|f| heard_us(f) <= b);
         self.audio.range(start..end.max(start)).collect()
     }
 
-    /// The position in the audio history of the newest frame at or before `s` (else of the
-    /// oldest, if at or before `fallback_until`).
+    /// The position in the audio history of the newest frame heard at or before `s` (else of
+    /// the oldest, if heard at or before `fallback_until`).
     fn newest_frame_at(&self, s: Seconds, fallback_until: Seconds) -> Option<usize> {
-        at_or_before_index(
-            &self.audio,
-            |f| f.t_host_us,
-            s.as_us(),
-            fallback_until.as_us(),
-        )
+        at_or_before_index(&self.audio, heard_us, s.as_us(), fallback_until.as_us())
     }
 
     /// The frames of the audio window for step time `s` (see the module doc), oldest first,
@@ -364,7 +374,7 @@ impl History {
     /// sample stamped at it).
     fn serves(&self, s: Seconds) -> bool {
         let s = s.as_us();
-        let audio = !self.layout.uses_audio || self.audio.front().is_some_and(|f| f.t_host_us <= s);
+        let audio = !self.layout.uses_audio || self.audio.front().is_some_and(|f| heard_us(f) <= s);
         audio
             && self.clouds.front().is_some_and(|c| c.t.as_us() <= s)
             && self.states.front().is_some_and(|x| x.t.as_us() <= s)
@@ -428,9 +438,10 @@ mod tests {
         }
     }
 
+    /// A frame heard at `t_us` (stamped, as the edge does, with its first sample).
     fn frame(seq: u32, t_us: u64) -> TimedFrame {
         TimedFrame {
-            t_host_us: t_us,
+            t_host_us: t_us.saturating_sub(FRAME_SPAN_US),
             t_rx_us: t_us,
             frame: FrameRecord {
                 seq,
@@ -471,6 +482,30 @@ mod tests {
         let w = h.audio_window(Seconds(0.5), Seconds(1.3)).unwrap();
         assert!(w.iter().all(|f| f.frame.seq == 0));
         assert!(h.audio_window(Seconds(0.5), Seconds(0.6)).is_none());
+    }
+
+    #[test]
+    fn a_frame_joins_the_window_when_its_newest_sample_is_heard() {
+        let mut h = History::new(layout());
+        // The edge stamps frames with their first sample: these span 1.000–1.032 s and
+        // 1.010–1.042 s.
+        for seq in 0..2 {
+            let first = 1_000_000 + u64::from(seq) * 10_000;
+            let mut f = frame(seq, first + FRAME_SPAN_US);
+            f.t_rx_us = first + FRAME_SPAN_US + 8_000; // the link's delay only adds
+            h.push(Sample::Audio(f));
+        }
+        assert_eq!(h.newest_audio(), Some(Seconds(1.042)));
+        assert!(h.audio_window(Seconds(1.031), Seconds(1.031)).is_none());
+        let last = |s: f64| {
+            h.audio_window(Seconds(s), Seconds(s)).unwrap()[99]
+                .frame
+                .seq
+        };
+        assert_eq!(last(1.032), 0);
+        assert_eq!(last(1.041), 0);
+        assert_eq!(last(1.042), 1);
+        assert_eq!(h.frames_between(Seconds(1.032), Seconds(1.05)).len(), 1);
     }
 
     #[test]

@@ -26,7 +26,7 @@ use avp_dataset::{
     DatasetError, Episode, EpisodeMeta, ReplayBufferWriter, Step, FRAMES_PER_STEP, N_MELS,
 };
 
-use super::observation::{History, NotReady, ObservationLayout, Sample};
+use super::observation::{heard_us, History, NotReady, ObservationLayout, Sample};
 use crate::motion::{Seconds, CONTROL_PERIOD};
 use crate::safety::WatchdogConfig;
 
@@ -132,7 +132,7 @@ fn audio_of_step(
     check_age(
         "audio",
         t,
-        Seconds::from_us(frames.last().unwrap_or(&filler).t_host_us),
+        Seconds::from_us(heard_us(frames.last().unwrap_or(&filler))),
         watchdog.audio,
     )?;
     let pad = FRAMES_PER_STEP - frames.len();

@@ -327,7 +327,7 @@ fn microphone(
             for frame in frames {
                 let timed = TimedFrame {
                     t_host_us: frame.t_edge_us,
-                    t_rx_us: frame.t_edge_us,
+                    t_rx_us: host_time::now_us(),
                     frame,
                 };
                 if tx.send(SourceEvent::Sample(Sample::Audio(timed))).is_err() {
