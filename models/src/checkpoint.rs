@@ -54,6 +54,9 @@ pub struct Manifest {
     /// The pre-trained audio encoder this run started from, if any.
     #[serde(default)]
     pub audio_pretrained: Option<String>,
+    /// The policy folder this run was fine-tuned from, if any.
+    #[serde(default)]
+    pub init_from: Option<String>,
 }
 
 impl Manifest {
@@ -78,6 +81,7 @@ impl Manifest {
             parameters: 0,
             weights_sha256: String::new(),
             audio_pretrained: None,
+            init_from: None,
         }
     }
 }

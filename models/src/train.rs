@@ -407,6 +407,10 @@ pub struct TrainOptions {
     pub checkpoint_every: u64,
     /// Audio (and proprioception) encoder weights from [`pretrain_audio`].
     pub audio_pretrained: Option<PathBuf>,
+    /// A trained policy folder to start from (fine-tuning): its weights (f16 ones widened) and
+    /// its normalisers, so the weights keep their meaning on data whose limits differ. The
+    /// optimiser starts afresh, on this run's schedule.
+    pub init_from: Option<PathBuf>,
     pub progress: bool,
     /// Stop (with a checkpoint) after this many steps of this invocation, e.g. to time-box a run;
     /// `--resume` continues it on the same schedule.
@@ -435,6 +439,7 @@ impl TrainOptions {
             warmup_steps: 500,
             checkpoint_every: 500,
             audio_pretrained: None,
+            init_from: None,
             progress: true,
             stop_after: None,
         }
@@ -532,6 +537,14 @@ impl<'a> BatchSource<'a> {
             batch_size,
             seed,
         })
+    }
+
+    /// Normalise with these limits instead of the data's own (a fine-tuned policy keeps its
+    /// starting point's).
+    pub fn with_normalisers(mut self, state: LimitsNormaliser, action: LimitsNormaliser) -> Self {
+        self.state_norm = state;
+        self.action_norm = action;
+        self
     }
 
     pub fn state_norm(&self) -> &LimitsNormaliser {
@@ -765,6 +778,32 @@ impl Trainer {
         ema::copy(&self.ema_vs, &self.vs)?;
         Ok(loaded)
     }
+
+    /// Start both stores from a trained policy folder's (EMA) weights; its manifest must be for
+    /// this configuration and fusion.
+    fn load_initial(&mut self, dir: &Path, manifest: &Manifest) -> Result<(), ModelError> {
+        let weights = dir.join(checkpoint::WEIGHTS_FILE);
+        let tensors = checkpoint::read_tensors(&weights, Some(&manifest.weights_sha256))?;
+        checkpoint::load_into(&self.vs, &tensors, &weights)?;
+        ema::copy(&self.ema_vs, &self.vs)?;
+        Ok(())
+    }
+}
+
+/// The manifest of `--init-from`'s policy, checked against this run's configuration and fusion.
+fn initial_manifest(dir: &Path, opts: &TrainOptions) -> Result<Manifest, ModelError> {
+    let m = checkpoint::read_manifest(dir)?;
+    if m.config != opts.config || m.fusion != opts.fusion {
+        return Err(ModelError::Training(format!(
+            "{}: the policy to start from is {} / {}, not {} / {}",
+            dir.display(),
+            m.config.name,
+            m.fusion,
+            opts.config.name,
+            opts.fusion
+        )));
+    }
+    Ok(m)
 }
 
 fn manifest_for(
@@ -784,6 +823,7 @@ fn manifest_for(
         .audio_pretrained
         .as_ref()
         .map(|p| p.display().to_string());
+    m.init_from = opts.init_from.as_ref().map(|p| p.display().to_string());
     m
 }
 
@@ -795,13 +835,18 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport, ModelError> {
     crate::reuse_freed_memory();
     let with_audio = opts.fusion.uses_audio();
     let data = TrainData::load(&opts.data, cfg, with_audio)?;
-    let source = BatchSource::new(&data, cfg, with_audio, opts.batch_size, opts.seed)?;
-    let (action_norm, state_norm) = (source.action_norm(), source.state_norm());
+    let mut source = BatchSource::new(&data, cfg, with_audio, opts.batch_size, opts.seed)?;
     let mut trainer = Trainer::new(cfg, opts.fusion, opts.device, opts.seed)?;
     trainer.opt.lr = opts.lr;
+    if let Some(dir) = &opts.init_from {
+        let m = initial_manifest(dir, opts)?;
+        trainer.load_initial(dir, &m)?;
+        source = source.with_normalisers(m.state_normaliser, m.action_normaliser);
+    }
     if let Some(p) = &opts.audio_pretrained {
         trainer.load_pretrained_encoders(p)?;
     }
+    let (action_norm, state_norm) = (source.action_norm(), source.state_norm());
     let params = parameter_count(&trainer.vs);
     let mut resumed_from = None;
     if opts.resume {

@@ -468,6 +468,48 @@ fn resumed_training_matches_an_uninterrupted_run() {
     }
 }
 
+#[test]
+fn fine_tuning_starts_from_the_policy_and_keeps_its_normalisers() {
+    let _serial = init();
+    let dir = tempfile::tempdir().unwrap();
+    let (first, second) = (dir.path().join("a.zarr"), dir.path().join("b.zarr"));
+    let cfg = PolicyConfig::tiny();
+    write_store(&first, &cfg, &[12, 15]);
+    write_store(&second, &cfg, &[20, 9, 14]); // other limits: episode 2 sits 2 cm lower
+    let base = dir.path().join("base");
+    train::train(&tiny_options(&first, &base, 3)).unwrap();
+    // With a zero learning rate a fine-tuning step changes nothing: the weights must be the
+    // starting policy's exactly, and its normalisers too, not the new store's.
+    let tuned = dir.path().join("tuned");
+    let mut opts = tiny_options(&second, &tuned, 1);
+    opts.lr = 0.0;
+    opts.init_from = Some(base.join("policy"));
+    train::train(&opts).unwrap();
+    let fresh = dir.path().join("fresh");
+    let mut fresh_opts = tiny_options(&second, &fresh, 1);
+    fresh_opts.lr = 0.0;
+    train::train(&fresh_opts).unwrap();
+    let load = |out: &Path| Policy::load_with(out, Device::Cpu, Precision::Reference).unwrap();
+    let (a, b, c) = (load(&base), load(&tuned), load(&fresh));
+    let obs = observation(&a, 0.5);
+    assert_eq!(a.act(&obs, 3).unwrap(), b.act(&obs, 3).unwrap());
+    assert_ne!(a.act(&obs, 3).unwrap(), c.act(&obs, 3).unwrap());
+    assert_eq!(b.manifest().state_normaliser, a.manifest().state_normaliser);
+    assert_ne!(c.manifest().state_normaliser, a.manifest().state_normaliser);
+    assert!(b
+        .manifest()
+        .init_from
+        .as_deref()
+        .unwrap()
+        .ends_with("policy"));
+    // A policy of another fusion cannot be the starting point.
+    let mut other = tiny_options(&second, &dir.path().join("other"), 1);
+    other.fusion = FusionKind::Concat;
+    other.init_from = Some(base.join("policy"));
+    let err = train::train(&other).unwrap_err().to_string();
+    assert!(err.contains("not tiny / concat"), "{err}");
+}
+
 fn trained_policy_dir(dir: &Path) -> std::path::PathBuf {
     let data = dir.join("d.zarr");
     write_store(&data, &PolicyConfig::tiny(), &[12]);

@@ -3,7 +3,7 @@
 //!
 //! ```text
 //! avp train --data pour.zarr --fusion hierarchical --config cpu --out runs/pour \
-//!           [--device cpu|cuda] [--steps N] [--seed S] [--resume]
+//!           [--device cpu|cuda] [--steps N] [--seed S] [--resume] [--init-from POLICY]
 //! ```
 //! The trained policy is `OUT/policy/` (what `Policy::load` takes); periodic checkpoints, with the
 //! optimiser state for `--resume`, are under `OUT/checkpoints/`.
@@ -63,6 +63,10 @@ pub struct Args {
     /// Start from pre-trained audio/proprioception encoder weights (safetensors).
     #[arg(long)]
     pub audio_pretrained: Option<PathBuf>,
+    /// Fine-tune: start from this trained policy folder's weights and normalisers (an f16
+    /// export is widened to f32), with a fresh optimiser on this run's schedule.
+    #[arg(long)]
+    pub init_from: Option<PathBuf>,
     /// Pre-train the audio encoder for this many steps first (writes OUT/audio_pretrain.safetensors).
     #[arg(long, default_value_t = 0)]
     pub pretrain_audio_steps: u64,
@@ -121,6 +125,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     opts.warmup_steps = args.warmup_steps;
     opts.checkpoint_every = args.checkpoint_every;
     opts.audio_pretrained = audio_pretrained;
+    opts.init_from = args.init_from.clone();
     opts.progress = !args.quiet;
     // A damaged or hostile store or checkpoint is bad input: exit code 2.
     let report = train::train(&opts).map_err(|e| {
