@@ -75,3 +75,6 @@ const _: () = assert!(
 pub const N_BINS: usize = FRAME_LEN / 2 + 1;
 /// Duration of one hop in microseconds (exact: 160 / 16 000 s = 10 ms).
 pub const HOP_US: u64 = 10_000;
+/// How long one analysis frame lasts in microseconds, its first sample to its last (32 ms): a
+/// frame stamped with its first sample is heard whole this much later.
+pub const FRAME_US: u64 = FRAME_LEN as u64 * 1_000_000 / SAMPLE_RATE_HZ as u64;

@@ -71,7 +71,7 @@ fn the_window_is_the_last_frames_at_or_before_each_step() {
     // A frame joins the window once heard whole: its first sample's stamp plus the frame's
     // 32 ms (its arrival is later, but for the clock fit's couple of milliseconds).
     for f in late {
-        let early = (f.t_host_us + 32_000).saturating_sub(heard_us(f));
+        let early = (f.t_host_us + avp_edge::FRAME_US).saturating_sub(heard_us(f));
         assert!(
             early < 3_000,
             "frame {} heard {early} µs early",

@@ -790,12 +790,17 @@ impl Trainer {
     }
 }
 
-/// The manifest of `--init-from`'s policy, checked against this run's configuration and fusion.
-fn initial_manifest(dir: &Path, opts: &TrainOptions) -> Result<Manifest, ModelError> {
+/// The manifest in `dir` (a checkpoint to resume, a policy to start from: `what`), refused
+/// unless it is for this run's configuration (state input included) and fusion.
+fn manifest_for_this_run(
+    dir: &Path,
+    what: &str,
+    opts: &TrainOptions,
+) -> Result<Manifest, ModelError> {
     let m = checkpoint::read_manifest(dir)?;
     if m.config != opts.config || m.fusion != opts.fusion {
         return Err(ModelError::Training(format!(
-            "{}: the policy to start from is {} / {}, not {} / {}",
+            "{}: {what} is for {} / {}, not {} / {}",
             dir.display(),
             m.config.name,
             m.fusion,
@@ -839,7 +844,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport, ModelError> {
     let mut trainer = Trainer::new(cfg, opts.fusion, opts.device, opts.seed)?;
     trainer.opt.lr = opts.lr;
     if let Some(dir) = &opts.init_from {
-        let m = initial_manifest(dir, opts)?;
+        let m = manifest_for_this_run(dir, "the policy to start from", opts)?;
         trainer.load_initial(dir, &m)?;
         source = source.with_normalisers(m.state_normaliser, m.action_normaliser);
     }
@@ -851,17 +856,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport, ModelError> {
     let mut resumed_from = None;
     if opts.resume {
         if let Some(dir) = checkpoint::latest_checkpoint(&opts.out) {
-            let m = checkpoint::read_manifest(&dir)?;
-            if m.config != *cfg || m.fusion != opts.fusion {
-                return Err(ModelError::Training(format!(
-                    "{}: checkpoint is for {} / {}, not {} / {}",
-                    dir.display(),
-                    m.config.name,
-                    m.fusion,
-                    cfg.name,
-                    opts.fusion
-                )));
-            }
+            let m = manifest_for_this_run(&dir, "checkpoint", opts)?;
             if m.dataset_fingerprint != data.fingerprint {
                 return Err(ModelError::Training(format!(
                     "{}: checkpoint was trained on other data ({})",

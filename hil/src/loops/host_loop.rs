@@ -17,7 +17,6 @@ use avp_edge::Features;
 use avp_host::edge_link::{FrameRecord, TimedFrame};
 use avp_host::motion::Seconds;
 use avp_host::run::inference::ActionSource;
-use avp_host::run::observation::FRAME_SPAN_US;
 use avp_host::run::{
     controller_config, Controller, ControllerStats, Event, RunConfig, Sample, TimedCloud,
     TimedState,
@@ -121,7 +120,7 @@ pub fn robot_state(t: Seconds, measured: &Pose) -> TimedState {
 /// stamped, as the edge stamps it, with its first sample's time (a frame's span earlier).
 pub fn audio_sample(f: &Features, t_us: u64) -> Sample {
     Sample::Audio(TimedFrame {
-        t_host_us: t_us.saturating_sub(FRAME_SPAN_US),
+        t_host_us: t_us.saturating_sub(avp_edge::FRAME_US),
         t_rx_us: t_us,
         frame: FrameRecord {
             seq: f.index,

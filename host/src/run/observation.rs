@@ -2,7 +2,7 @@
 //!
 //! Every sample carries the host time it was measured at: audio frames the host time of their
 //! first sample (the edge clock mapped by [`crate::edge_link::ClockMap`]), point clouds their
-//! capture time, robot states their arrival time. A frame is *heard* [`FRAME_SPAN_US`] after
+//! capture time, robot states their arrival time. A frame is *heard* [`avp_edge::FRAME_US`] after
 //! its first sample, when its newest sample is: audio is placed in time by that, as a
 //! dataset's row holds the frames completed by the row's time (placing it by its first sample
 //! made every observation wait 32 ms for audio that training never waited for). An
@@ -39,6 +39,7 @@
 
 use std::collections::VecDeque;
 
+use avp_edge::FRAME_US;
 use avp_models::policy::{Observation, ObservationShape};
 use avp_models::window::{ObservationWindow, StateInput, WindowStep};
 use avp_protocol::nuc_link::{ErrorFlags, RobotMode};
@@ -46,15 +47,10 @@ use avp_protocol::nuc_link::{ErrorFlags, RobotMode};
 use crate::edge_link::TimedFrame;
 use crate::motion::{Action, Pose, Seconds, TimedAction, TimedActions, CONTROL_PERIOD};
 
-/// How long an edge frame's analysis window lasts (µs): the 32 ms from its first sample to its
-/// newest.
-pub const FRAME_SPAN_US: u64 =
-    avp_edge::FRAME_LEN as u64 * 1_000_000 / avp_edge::SAMPLE_RATE_HZ as u64;
-
 /// When a frame has been heard whole: the host time of its newest sample, and never later than
 /// its arrival (a stamp that is off cannot place audio in the future).
 pub fn heard_us(f: &TimedFrame) -> u64 {
-    f.t_host_us.saturating_add(FRAME_SPAN_US).min(f.t_rx_us)
+    f.t_host_us.saturating_add(FRAME_US).min(f.t_rx_us)
 }
 
 /// A preprocessed point cloud: N points, robot base frame, metres.
@@ -441,7 +437,7 @@ mod tests {
     /// A frame heard at `t_us` (stamped, as the edge does, with its first sample).
     fn frame(seq: u32, t_us: u64) -> TimedFrame {
         TimedFrame {
-            t_host_us: t_us.saturating_sub(FRAME_SPAN_US),
+            t_host_us: t_us.saturating_sub(FRAME_US),
             t_rx_us: t_us,
             frame: FrameRecord {
                 seq,
@@ -491,8 +487,8 @@ mod tests {
         // 1.010–1.042 s.
         for seq in 0..2 {
             let first = 1_000_000 + u64::from(seq) * 10_000;
-            let mut f = frame(seq, first + FRAME_SPAN_US);
-            f.t_rx_us = first + FRAME_SPAN_US + 8_000; // the link's delay only adds
+            let mut f = frame(seq, first + FRAME_US);
+            f.t_rx_us = first + FRAME_US + 8_000; // the link's delay only adds
             h.push(Sample::Audio(f));
         }
         assert_eq!(h.newest_audio(), Some(Seconds(1.042)));
