@@ -237,12 +237,9 @@ impl Controller {
     /// Takes in one sensor sample (host-time stamped). An audio frame feeds the watchdog at
     /// its arrival: its stamp is the edge's word, its arrival the host's.
     pub fn observe(&mut self, sample: Sample) {
-        let mut t = sample.t();
+        let t = sample.t();
         let sensor = match &sample {
-            Sample::Audio(f) => {
-                t = Seconds::from_us(f.t_rx_us);
-                Sensor::Audio
-            }
+            Sample::Audio(_) => Sensor::Audio,
             Sample::Cloud(c) => {
                 if c.points.len() != self.config.layout.n_points {
                     self.stats.bad_clouds += 1;

@@ -96,10 +96,11 @@ pub enum Sample {
 }
 
 impl Sample {
-    /// Host time of the measurement.
+    /// Host time at which the sample reached the host: an audio frame's arrival (its stamp
+    /// is the edge's word, placed by [`heard_us`]), a cloud's or a state's own time.
     pub fn t(&self) -> Seconds {
         match self {
-            Sample::Audio(f) => Seconds::from_us(f.t_host_us),
+            Sample::Audio(f) => Seconds::from_us(f.t_rx_us),
             Sample::Cloud(c) => c.t,
             Sample::Robot(s) => s.t,
         }
