@@ -2,8 +2,8 @@
 //! fast mode of `avp-hil eval`.
 //!
 //! Every 1 ms tick of the simulated world feeds [`avp_host::run::Controller`] exactly what
-//! `avp run` would receive at the robot — the edge's feature frames (every 10 ms, stamped at
-//! the end of their hop), point clouds (every [`CLOUD_PERIOD_MS`] ms) and the measured robot
+//! `avp run` would receive at the robot — the edge's feature frames (every 10 ms, arriving at
+//! the end of their hop, stamped as the edge stamps them with their first sample), point clouds (every [`CLOUD_PERIOD_MS`] ms) and the measured robot
 //! state — and the controller's jerk-limited setpoint becomes the simulated arm's target.
 //! Inference requests are answered `latency` of virtual time after they are made, so the
 //! stale-action logic, the 10 Hz receding horizon, Ruckig smoothing and every safety check run

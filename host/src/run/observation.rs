@@ -506,6 +506,13 @@ mod tests {
     }
 
     #[test]
+    fn an_audio_sample_is_timed_by_its_arrival_not_its_stamp() {
+        let mut f = frame(0, 1_032_000);
+        f.t_rx_us = 1_040_000;
+        assert_eq!(Sample::Audio(f).t(), Seconds(1.04));
+    }
+
+    #[test]
     fn a_new_dsp_epoch_restarts_the_audio_window() {
         let mut h = History::new(layout());
         for seq in 0..150 {
